@@ -1,0 +1,156 @@
+"""Sources by URI: a small registry, so ``--source replay:nyu`` is a lookup, not an if-chain.
+
+URI grammar (options after ``?`` as ``key=value`` pairs joined by ``&``)::
+
+    replay:nyu[:PATH][?split=test&view=1]    NYU hand pose dataset (bundled clip without PATH)
+    replay:icvl:PATH[?split=test]           ICVL
+    replay:msra:PATH[?subjects=P0,P1&gestures=1,IP]   MSRA 2015
+    replay:PATH                              our own recording (a directory with meta.json)
+    synthetic[:PRESET][?seed=0&frames=1000]  the synthetic renderer
+
+A module registers a factory with ``@register_source("replay:nyu")``; the factory receives the
+parsed :class:`SourceSpec`.
+"""
+
+from __future__ import annotations
+
+import abc
+import importlib
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+
+from hhpe.replay.errors import SourceError
+from hhpe.replay.frame import Frame
+
+
+class Source(abc.ABC):
+    """A stream of :class:`Frame`. ``fps`` is the recorded rate (None when unknown)."""
+
+    name: str = "source"
+    fps: float | None = None
+
+    @abc.abstractmethod
+    def __iter__(self) -> Iterator[Frame]: ...
+
+    def close(self) -> None:
+        """Release files or devices. Idempotent."""
+
+    def __enter__(self) -> Source:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class IndexedSource(Source):
+    """A finite source with random access (datasets, recordings, the bundled clip)."""
+
+    @abc.abstractmethod
+    def __len__(self) -> int: ...
+
+    @abc.abstractmethod
+    def read(self, index: int) -> Frame:
+        """Frame ``index`` (0-based); raises ``IndexError`` outside ``range(len(self))``."""
+
+    def __getitem__(self, index: int) -> Frame:
+        n = len(self)
+        if not -n <= index < n:
+            raise IndexError(f"{self.name}: frame {index} out of range (0..{n - 1})")
+        return self.read(index % n)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for i in range(len(self)):
+            yield self.read(i)
+
+
+@dataclass(frozen=True)
+class SourceSpec:
+    """A parsed source URI."""
+
+    uri: str
+    scheme: str
+    path: str | None = None
+    options: dict[str, str] = field(default_factory=dict)
+
+    def option(self, key: str, default: str | None = None) -> str | None:
+        return self.options.get(key, default)
+
+    def int_option(self, key: str, default: int) -> int:
+        raw = self.options.get(key)
+        if raw is None:
+            return default
+        try:
+            return int(raw)
+        except ValueError:
+            raise SourceError(f"{self.uri}: option {key}={raw!r} is not an integer") from None
+
+    def check_options(self, allowed: set[str]) -> None:
+        unknown = sorted(set(self.options) - allowed)
+        if unknown:
+            raise SourceError(f"{self.uri}: unknown option(s) {', '.join(unknown)}; "
+                              f"{self.scheme} takes {', '.join(sorted(allowed)) or 'none'}")
+
+
+SourceFactory = Callable[[SourceSpec], Source]
+_REGISTRY: dict[str, SourceFactory] = {}
+_BUILTIN_MODULES = (
+    "hhpe.replay.nyu",
+    "hhpe.replay.icvl",
+    "hhpe.replay.msra",
+    "hhpe.replay.recording",
+    "hhpe.replay.synthetic",
+)
+_builtins_loaded = False
+
+
+def register_source(scheme: str) -> Callable[[SourceFactory], SourceFactory]:
+    """Decorator: ``factory`` opens URIs of ``scheme`` (``"replay:nyu"``, ``"synthetic"``, ...)."""
+
+    def deco(factory: SourceFactory) -> SourceFactory:
+        if scheme in _REGISTRY and _REGISTRY[scheme] is not factory:
+            raise ValueError(f"source scheme {scheme!r} is registered twice")
+        _REGISTRY[scheme] = factory
+        return factory
+
+    return deco
+
+
+def _load_builtins() -> None:
+    global _builtins_loaded
+    if not _builtins_loaded:
+        for module in _BUILTIN_MODULES:
+            importlib.import_module(module)
+        _builtins_loaded = True
+
+
+def registered_schemes() -> list[str]:
+    _load_builtins()
+    return sorted(_REGISTRY)
+
+
+def parse_uri(uri: str) -> SourceSpec:
+    """Split a URI into scheme, path and options (no file is touched)."""
+    if not isinstance(uri, str) or not uri.strip():
+        raise SourceError(f"empty source URI {uri!r}")
+    _load_builtins()
+    body, _, query = uri.partition("?")
+    options: dict[str, str] = {}
+    if query:
+        for item in query.split("&"):
+            key, eq, value = item.partition("=")
+            if not eq or not key:
+                raise SourceError(f"{uri}: option {item!r} is not key=value")
+            options[key] = value
+    head, _, rest = body.partition(":")
+    sub, _, subrest = rest.partition(":")
+    if f"{head}:{sub}" in _REGISTRY:
+        return SourceSpec(uri, f"{head}:{sub}", subrest or None, options)
+    if head in _REGISTRY:
+        return SourceSpec(uri, head, rest or None, options)
+    raise SourceError(f"unknown source {uri!r}; known: {', '.join(sorted(_REGISTRY))}")
+
+
+def open_source(uri: str) -> Source:
+    """Open a source by URI. Raises :class:`SourceError` (or a subclass) with a clear message."""
+    spec = parse_uri(uri)
+    return _REGISTRY[spec.scheme](spec)

@@ -34,14 +34,14 @@ _ensure_cache_dir()
 import numba  # noqa: E402
 
 #: fastmath without ``nnan``/``ninf``: we rely on NaN checks inside kernels (see NOTES-API).
-SAFE_FASTMATH = frozenset({"contract", "arcp", "reassoc", "nsz"})
+SAFE_FASTMATH = {"contract", "arcp", "reassoc", "nsz"}
 
 
 def kernel(*args, **kwargs):
     """``numba.njit`` with our defaults: cached, GIL released, NaN-safe fastmath."""
     kwargs.setdefault("cache", True)
     kwargs.setdefault("nogil", True)
-    kwargs.setdefault("fastmath", SAFE_FASTMATH)
+    kwargs.setdefault("fastmath", set(SAFE_FASTMATH))
     return numba.njit(*args, **kwargs)
 
 

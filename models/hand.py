@@ -30,7 +30,6 @@ from dataclasses import dataclass, field, replace
 from enum import IntEnum
 
 import numpy as np
-
 from hhpe.models.rotation import kabsch, matrix_to_quat, quat_to_matrix, rot_x, rot_y, rot_z
 
 N_JOINTS = 21
@@ -162,6 +161,9 @@ class HandShape:
             raise ValueError(f"HandShape.scale must be in (0.2, 5), got {self.scale}")
         if np.any(self.bone_mm * self.bone_scale <= 0):
             raise ValueError("HandShape bone lengths must be positive")
+        frames = _root_frames(self.palm_mm)
+        frames.flags.writeable = False
+        object.__setattr__(self, "_root_frames", frames)
 
     def scaled(self, scale: float) -> HandShape:
         """The same hand with a different global scale."""
@@ -186,9 +188,9 @@ class HandShape:
         """(5, 3, 3) frame of each wrist → root bone in the hand frame (columns x, y, z).
 
         y runs along the bone; x is the hand's x made orthogonal to it; the thumb's frame is
-        twisted by ``THUMB_ROOT_TWIST_RAD`` about its y axis.
+        twisted by ``THUMB_ROOT_TWIST_RAD`` about its y axis. Computed once (read-only).
         """
-        return _root_frames(self.palm_mm)
+        return self._root_frames
 
 
 def _root_frames(palm_mm: np.ndarray) -> np.ndarray:

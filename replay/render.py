@@ -1,0 +1,229 @@
+"""Synthetic labelled depth frames: a hand of tapered capsules, a palm volume, a forearm, an
+optional scene (wall, table, the rest of the body, clutter), ray-cast in numba, then a sensor
+model (structured light as NYU's Kinect, or active stereo as an OAK-D).
+
+Labels are exact: the joints that placed the geometry, plus a per-pixel part image.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from statistics import NormalDist
+
+import numpy as np
+from hhpe.models.camera import Intrinsics
+from hhpe.models.hand import DEFAULT_SHAPE, HandShape
+from hhpe.models.hand_kernels import forward_kinematics_nb
+from hhpe.models.rotation import quat_to_matrix, rot_x, rot_z
+from hhpe.replay import render_kernels as rk
+
+# Part labels of the label image (uint8). 1..20: the bone ending at joint k (hand.BONES order,
+# child index); PALM_FILL: the extra palm volume; then arm, body and scene.
+PALM_FILL = 21
+FOREARM = 22
+BODY = 30
+TABLE = 31
+WALL = 32
+CLUTTER = 33
+HAND_LABELS = (1, PALM_FILL)  # inclusive range of labels that are the hand itself
+
+#: The palm volume in the hand frame (x radial, y distal, z dorsal), mm at scale 1: round cones
+#: (a, ra, b, rb) and their labels. It is rigid, like the six layer-0 joints it surrounds.
+PALM_PRIMS_HAND_MM = np.array([
+    # metacarpals from the carpus to the MCPs (labelled as the palm bone of their finger)
+    [14.0, 15.0, 0.0, 13.0, 23.0, 86.0, 0.0, 10.0],
+    [2.0, 15.0, 0.0, 13.0, 0.0, 90.0, 0.0, 10.5],
+    [-10.0, 15.0, -1.0, 12.5, -19.0, 84.0, -1.0, 9.8],
+    [-20.0, 15.0, -2.0, 12.0, -35.0, 74.0, -3.0, 8.8],
+    # thenar eminence up to the thumb CMC
+    [12.0, 10.0, -6.0, 15.0, 24.0, 26.0, -10.0, 12.5],
+    # carpus across the wrist, hypothenar along the little-finger side
+    [15.0, 8.0, 0.0, 15.0, -15.0, 8.0, 0.0, 15.0],
+    [-20.0, 20.0, -4.0, 13.0, -30.0, 60.0, -4.0, 11.0],
+    # mid-palm and the knuckle row with the web, slightly distal to the MCPs
+    [20.0, 50.0, -2.0, 13.0, -28.0, 45.0, -3.0, 12.0],
+    [22.0, 92.0, -1.0, 10.5, -34.0, 79.0, -4.0, 9.0],
+])
+_PALM_PRIM_LABELS = np.array([2, 3, 4, 5, 1, 21, 21, 21, 21], dtype=np.uint8)
+FOREARM_RADIUS_MM = (21.0, 30.0)
+FOREARM_LENGTH_MM = 260.0
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """A depth sensor's error model (see ``render_kernels.sensor``). Lengths mm, disparities px."""
+
+    name: str
+    baseline_mm: float
+    subpixel: float
+    sigma_disp_px: float
+    shadow_side: int
+    edge_mm: float = 20.0
+    p_edge_drop: float = 0.3
+    p_edge_fly: float = 0.2
+    p_dropout: float = 0.0005
+    min_mm: float = 200.0
+    max_mm: float = 8000.0
+    holes_per_frame: float = 1.5
+    hole_radius_px: tuple[float, float] = (1.0, 3.5)
+
+
+#: Structured light (Kinect v1, NYU): projector 75 mm to the right, 1/8 px disparity steps.
+KINECT = SensorModel("structured-light", baseline_mm=75.0, subpixel=8.0, sigma_disp_px=0.07,
+                     shadow_side=+1, p_edge_drop=0.35, p_edge_fly=0.15, max_mm=5000.0)
+#: Active stereo (OAK-D): second camera 75 mm to the left, 3 subpixel bits, fatter edges.
+OAK_STEREO = SensorModel("active-stereo", baseline_mm=75.0, subpixel=8.0, sigma_disp_px=0.12,
+                         shadow_side=-1, p_edge_drop=0.25, p_edge_fly=0.35, p_dropout=0.002,
+                         holes_per_frame=3.0)
+#: No sensor effects: the ideal z-buffer rounded to mm (for tests and label checks).
+IDEAL = SensorModel("ideal", baseline_mm=75.0, subpixel=0.0, sigma_disp_px=0.0, shadow_side=0,
+                    p_edge_drop=0.0, p_edge_fly=0.0, p_dropout=0.0, max_mm=65535.0,
+                    holes_per_frame=0.0)
+
+SENSORS: dict[str, SensorModel] = {"kinect": KINECT, "oak": OAK_STEREO, "ideal": IDEAL}
+
+_NORMAL_TABLE_SIZE = 1 << 14
+_NORMAL_TABLE = np.array([NormalDist().inv_cdf((i + 0.5) / _NORMAL_TABLE_SIZE)
+                          for i in range(_NORMAL_TABLE_SIZE)], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Everything but the hand: round cones (K, 8) and planes (Q, 4: nx, ny, nz, d; n·p = d)."""
+
+    prims: np.ndarray = field(default_factory=lambda: np.zeros((0, 8)))
+    prim_labels: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.uint8))
+    planes: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    plane_labels: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.uint8))
+    shoulder_mm: np.ndarray | None = None
+
+
+EMPTY_SCENE = Scene()
+_STRAIGHT_FOREARM = np.array([0.0, -1.0, 0.0])
+
+
+@dataclass(frozen=True)
+class Rendered:
+    """One rendered frame: ``depth_mm`` (H, W) uint16, ``labels`` (H, W) uint8 part image,
+    ``joints_mm`` (21, 3) float32 camera frame."""
+
+    depth_mm: np.ndarray
+    labels: np.ndarray
+    joints_mm: np.ndarray
+
+
+def forearm_direction(wrist_flex_rad: float, wrist_dev_rad: float) -> np.ndarray:
+    """Unit vector from the wrist along the forearm, hand frame, for a wrist bent by
+    ``wrist_flex_rad`` (palmar flexion positive) and ``wrist_dev_rad`` (ulnar deviation positive)."""
+    d = np.array([0.0, -1.0, 0.0])
+    return rot_z(-wrist_dev_rad) @ rot_x(-wrist_flex_rad) @ d
+
+
+class Renderer:
+    """Renders labelled depth frames for one camera and sensor.
+
+    Keeps its z-buffer between calls (no per-frame allocation but the output arrays); not
+    thread-safe: use one Renderer per thread.
+    """
+
+    def __init__(self, intrinsics: Intrinsics, sensor: SensorModel = KINECT) -> None:
+        self.intrinsics = intrinsics
+        self.sensor = sensor
+        self._zbuf = np.empty(intrinsics.shape, dtype=np.float32)
+        self._labels = np.empty(intrinsics.shape, dtype=np.uint8)
+        K = intrinsics
+        self._rays = rk.ray_table(K.fx, K.fy, K.cx, K.cy, K.height, K.width)
+        self._lut = rk.depth_lut_for(K.fx, sensor.baseline_mm, sensor.subpixel, sensor.min_mm,
+                                     sensor.max_mm)
+        self._bg_scene: Scene | None = None
+        self._bg_zbuf = self._bg_labels = None
+        self._n_palm = len(PALM_PRIMS_HAND_MM)
+        self._hand = np.empty((self._n_palm + 15 + 1, 8))
+        self._hand_labels = np.concatenate([_PALM_PRIM_LABELS, np.arange(6, 21), [FOREARM]]).astype(np.uint8)
+
+    def hand_primitives(self, pose: np.ndarray, joints_mm: np.ndarray, forearm_dir_hand: np.ndarray,
+                        shape: HandShape = DEFAULT_SHAPE) -> np.ndarray:
+        """(P, 8) round cones of palm, fingers and forearm, camera frame, mm.
+
+        ``pose``: (52,) the pose that produced ``joints_mm`` (21, 3) with ``shape``;
+        ``forearm_dir_hand``: unit vector from the wrist along the forearm in the hand frame
+        (``forearm_direction``).
+        """
+        R = quat_to_matrix(pose[0:4])
+        t = pose[4:7]
+        j = joints_mm
+        s = shape.scale
+        prims = self._hand
+        p = self._n_palm
+        prims[:p, 0:3] = (PALM_PRIMS_HAND_MM[:, 0:3] * s) @ R.T + t
+        prims[:p, 4:7] = (PALM_PRIMS_HAND_MM[:, 4:7] * s) @ R.T + t
+        prims[:p, 3] = PALM_PRIMS_HAND_MM[:, 3] * s
+        prims[:p, 7] = PALM_PRIMS_HAND_MM[:, 7] * s
+        radii = shape.radii
+        pa, pb = j[1:16], j[6:21].copy()
+        # Fingertips: the label is the end of the finger, so the end sphere sits one radius back.
+        d = pb[10:] - pa[10:]
+        d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+        pb[10:] -= d * radii[3][:, None]
+        prims[p:p + 15, 0:3] = pa
+        prims[p:p + 15, 3] = radii[:3].reshape(-1)
+        prims[p:p + 15, 4:7] = pb
+        prims[p:p + 15, 7] = radii[1:].reshape(-1)
+        fd = R @ forearm_dir_hand
+        prims[p + 15, 0:3] = j[0] + 5.0 * s * fd
+        prims[p + 15, 3] = FOREARM_RADIUS_MM[0] * s
+        prims[p + 15, 4:7] = j[0] + FOREARM_LENGTH_MM * s * fd
+        prims[p + 15, 7] = FOREARM_RADIUS_MM[1] * s
+        return prims
+
+    def render(self, pose: np.ndarray, *, shape: HandShape = DEFAULT_SHAPE,
+               forearm_dir_hand: np.ndarray = _STRAIGHT_FOREARM, scene: Scene = EMPTY_SCENE,
+               extra_prims: np.ndarray | None = None, extra_labels: np.ndarray | None = None,
+               cache_scene: bool = False, seed: int = 0, with_labels: bool = True) -> Rendered:
+        """Render the hand of ``shape`` in ``pose`` (52,) in front of ``scene``.
+
+        ``extra_prims`` (K, 8) with ``extra_labels`` are drawn with the hand (things that move
+        with it, such as the upper arm). ``cache_scene``: keep the z-buffer of ``scene`` and reuse
+        it while the same Scene object is passed (static backgrounds of a sequence).
+        Edge effects of the sensor apply around the hand. Deterministic for ``seed``.
+        The returned arrays are new (safe to keep), except ``labels`` when ``with_labels`` is
+        False (then it is the renderer's buffer, overwritten by the next call).
+        """
+        pose = np.asarray(pose, dtype=np.float64)
+        joints = forward_kinematics_nb(pose, shape)
+        hand = self.hand_primitives(pose, joints, forearm_dir_hand, shape)
+        K = self.intrinsics
+        if scene is self._bg_scene:
+            self._zbuf[...] = self._bg_zbuf
+            self._labels[...] = self._bg_labels
+        else:
+            rk.clear_with_planes(scene.planes, scene.plane_labels, K.fx, K.fy, K.cx, K.cy,
+                                 self._zbuf, self._labels)
+            rk.draw_cones(scene.prims, scene.prim_labels, K.fx, K.fy, K.cx, K.cy, self._rays,
+                          self._zbuf, self._labels)
+            if cache_scene:
+                self._bg_scene = scene
+                self._bg_zbuf = self._zbuf.copy()
+                self._bg_labels = self._labels.copy()
+        if extra_prims is not None and len(extra_prims):
+            prims = np.concatenate([hand, extra_prims])
+            prim_labels = np.concatenate([self._hand_labels, extra_labels])
+        else:
+            prims, prim_labels = hand, self._hand_labels
+        box = rk.draw_cones(prims, prim_labels, K.fx, K.fy, K.cx, K.cy, self._rays,
+                            self._zbuf, self._labels)
+        depth = np.empty(K.shape, dtype=np.uint16)
+        s = self.sensor
+        rng = np.random.default_rng(seed)
+        rk.sensor(self._zbuf, depth, _NORMAL_TABLE, self._lut, np.uint64(rng.integers(1, 2**63)),
+                  K.fx, s.baseline_mm, s.subpixel, s.sigma_disp_px,
+                  s.shadow_side, s.edge_mm, s.p_edge_drop, s.p_edge_fly, s.p_dropout,
+                  s.min_mm, s.max_mm, np.array(box, dtype=np.int64))
+        n_holes = rng.poisson(s.holes_per_frame) if s.holes_per_frame > 0 else 0
+        if n_holes and box[0] < box[1]:
+            centres = np.column_stack([rng.uniform(box[0], box[1], n_holes),
+                                       rng.uniform(box[2], box[3], n_holes)])
+            radii = rng.uniform(*s.hole_radius_px, n_holes)
+            rk.stamp_holes(depth, self._labels, centres, radii, HAND_LABELS[0], HAND_LABELS[1])
+        labels = self._labels.copy() if with_labels else self._labels
+        return Rendered(depth, labels, joints.astype(np.float32))

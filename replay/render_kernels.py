@@ -1,0 +1,322 @@
+"""numba kernels of the synthetic depth renderer: ray-cast round cones and planes, sensor models.
+
+Everything is in the camera frame (x right, y down, z forward, mm). A *round cone* is the convex
+hull of two spheres (centre a, radius ra; centre b, radius rb): a tapered capsule. Kernels are
+small and pure; ``hhpe.replay.render`` wraps them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hhpe.models._numba import kernel
+
+# Row layout of the primitive table: ax, ay, az, ra, bx, by, bz, rb.
+PRIM_COLS = 8
+NO_HIT = np.float32(np.inf)
+
+
+@kernel
+def _cone_hit(ox, oy, oz, rr, m0, m1, m5, m7, ra, rb, bax, bay, baz, dx, dy, dz):
+    """Distance along the unit ray d (origin at the camera) to a round cone, or -1 (Quilez)."""
+    m2 = bax * dx + bay * dy + baz * dz
+    m3 = dx * ox + dy * oy + dz * oz                 # d · (o - a), with o - a = -a
+    m6 = dx * (ox - bax) + dy * (oy - bay) + dz * (oz - baz)  # d · (o - b)
+    d2 = m0 - rr * rr
+    k2 = d2 - m2 * m2
+    k1 = d2 * m3 - m1 * m2 + m2 * rr * ra
+    k0 = d2 * m5 - m1 * m1 + m1 * rr * ra * 2.0 - m0 * ra * ra
+    h = k1 * k1 - k0 * k2
+    if h < 0.0:
+        return -1.0
+    if k2 != 0.0:
+        t = (-math.sqrt(h) - k1) / k2
+        y = m1 - ra * rr + t * m2
+        if 0.0 < y < d2:
+            return t
+    h1 = m3 * m3 - m5 + ra * ra
+    h2 = m6 * m6 - m7 + rb * rb
+    if h1 < 0.0 and h2 < 0.0:
+        return -1.0
+    r = 1e30
+    if h1 > 0.0:
+        r = -m3 - math.sqrt(h1)
+    if h2 > 0.0:
+        r = min(r, -m6 - math.sqrt(h2))
+    return r
+
+
+@kernel
+def _sphere_bounds(cx_, cy_, cz, r, fx, fy, cx, cy):
+    """Conservative pixel box of a sphere; empty box if it reaches behind the camera."""
+    zn = cz - r
+    if zn < 1.0:
+        return 1, 0, 1, 0
+    zf = cz + r
+    u0 = cx + fx * min((cx_ - r) / zn, (cx_ - r) / zf)
+    u1 = cx + fx * max((cx_ + r) / zn, (cx_ + r) / zf)
+    v0 = cy + fy * min((cy_ - r) / zn, (cy_ - r) / zf)
+    v1 = cy + fy * max((cy_ + r) / zn, (cy_ + r) / zf)
+    return int(math.floor(u0)), int(math.ceil(u1)), int(math.floor(v0)), int(math.ceil(v1))
+
+
+@kernel
+def ray_table(fx, fy, cx, cy, H, W):
+    """(H, W, 3) unit ray directions of every pixel."""
+    rays = np.empty((H, W, 3), dtype=np.float32)
+    for v in range(H):
+        ry = (v - cy) / fy
+        for u in range(W):
+            rx = (u - cx) / fx
+            inv = 1.0 / math.sqrt(rx * rx + ry * ry + 1.0)
+            rays[v, u, 0] = rx * inv
+            rays[v, u, 1] = ry * inv
+            rays[v, u, 2] = inv
+    return rays
+
+
+@kernel
+def clear_with_planes(planes, plane_labels, fx, fy, cx, cy, zbuf, labels):
+    """Reset ``zbuf`` (H, W) float32 (mm along z, inf = empty) and ``labels`` (H, W) uint8, then
+    draw ``planes`` (Q, 4: n, d with n·p = d) with their ``plane_labels``."""
+    H, W = zbuf.shape
+    for v in range(H):
+        ry = (v - cy) / fy
+        for u in range(W):
+            rx = (u - cx) / fx
+            best = np.inf
+            lab = 0
+            for q in range(planes.shape[0]):
+                den = planes[q, 0] * rx + planes[q, 1] * ry + planes[q, 2]
+                if den != 0.0:
+                    z = planes[q, 3] / den
+                    if 0.0 < z < best:
+                        best = z
+                        lab = plane_labels[q]
+            zbuf[v, u] = best
+            labels[v, u] = lab
+
+
+@kernel
+def _row_span(p0u, p0v, p1u, p1v, rho, v):
+    """Columns where row ``v`` meets the rectangle around the 2-D segment p0 → p1 grown by rho."""
+    tu, tv = p1u - p0u, p1v - p0v
+    n = math.sqrt(tu * tu + tv * tv)
+    if n < 1e-9:
+        tu, tv = 1.0, 0.0
+    else:
+        tu, tv = tu / n, tv / n
+    nu, nv = -tv, tu
+    cu = (p0u - rho * tu + rho * nu, p1u + rho * tu + rho * nu, p1u + rho * tu - rho * nu,
+          p0u - rho * tu - rho * nu)
+    cv = (p0v - rho * tv + rho * nv, p1v + rho * tv + rho * nv, p1v + rho * tv - rho * nv,
+          p0v - rho * tv - rho * nv)
+    lo, hi = np.inf, -np.inf
+    for i in range(4):
+        j = (i + 1) % 4
+        ya, yb = cv[i], cv[j]
+        if (ya - v) * (yb - v) <= 0.0:
+            if ya == yb:
+                lo = min(lo, cu[i], cu[j])
+                hi = max(hi, cu[i], cu[j])
+            else:
+                x = cu[i] + (v - ya) * (cu[j] - cu[i]) / (yb - ya)
+                lo = min(lo, x)
+                hi = max(hi, x)
+    return lo, hi
+
+
+@kernel
+def draw_cones(prims, prim_labels, fx, fy, cx, cy, rays, zbuf, labels):
+    """Z-buffer ``prims`` (P, 8) round cones with ``prim_labels`` into ``zbuf``/``labels``.
+
+    ``rays``: ``ray_table`` of the same camera. Only pixels inside a conservative rectangle
+    around each cone's projection are tested. Returns the pixel box (u0, u1, v0, v1) touched.
+    """
+    H, W = zbuf.shape
+    bu0, bu1, bv0, bv1 = W, 0, H, 0
+    for p in range(prims.shape[0]):
+        ax, ay, az, ra = prims[p, 0], prims[p, 1], prims[p, 2], prims[p, 3]
+        bx, by, bz, rb = prims[p, 4], prims[p, 5], prims[p, 6], prims[p, 7]
+        a0, a1, a2, a3 = _sphere_bounds(ax, ay, az, ra, fx, fy, cx, cy)
+        b0, b1, b2, b3 = _sphere_bounds(bx, by, bz, rb, fx, fy, cx, cy)
+        if a0 > a1 or b0 > b1:
+            continue  # reaches behind the camera: not rendered
+        u0 = max(min(a0, b0), 0)
+        u1 = min(max(a1, b1) + 1, W)
+        v0 = max(min(a2, b2), 0)
+        v1 = min(max(a3, b3) + 1, H)
+        if u0 >= u1 or v0 >= v1:
+            continue
+        bu0, bu1, bv0, bv1 = min(bu0, u0), max(bu1, u1), min(bv0, v0), max(bv1, v1)
+        # Each sphere projects inside its box, so inside the box's circumcircle.
+        pau, pav = 0.5 * (a0 + a1), 0.5 * (a2 + a3)
+        pbu, pbv = 0.5 * (b0 + b1), 0.5 * (b2 + b3)
+        rho = 0.5 * max(math.hypot(a1 - a0, a3 - a2), math.hypot(b1 - b0, b3 - b2)) + 1.0
+        bax, bay, baz = bx - ax, by - ay, bz - az
+        ox, oy, oz = -ax, -ay, -az
+        rr = ra - rb
+        m0 = bax * bax + bay * bay + baz * baz
+        m1 = bax * ox + bay * oy + baz * oz
+        m5 = ox * ox + oy * oy + oz * oz
+        m7 = (ox - bax) ** 2 + (oy - bay) ** 2 + (oz - baz) ** 2
+        lab = prim_labels[p]
+        for v in range(v0, v1):
+            lo, hi = _row_span(pau, pav, pbu, pbv, rho, float(v))
+            if lo > hi:
+                continue
+            for u in range(max(u0, int(math.floor(lo))), min(u1, int(math.ceil(hi)) + 1)):
+                dz = rays[v, u, 2]
+                t = _cone_hit(ox, oy, oz, rr, m0, m1, m5, m7, ra, rb, bax, bay, baz,
+                              rays[v, u, 0], rays[v, u, 1], dz)
+                if t > 0.0:
+                    z = t * dz
+                    if z < zbuf[v, u]:
+                        zbuf[v, u] = z
+                        labels[v, u] = lab
+    return bu0, bu1, bv0, bv1
+
+
+# -- sensor models ----------------------------------------------------------------------------
+
+@kernel
+def _next_u64(state):
+    # splitmix64: tiny, fast and good enough for sensor noise; state is a 1-element uint64 array.
+    state[0] += np.uint64(0x9E3779B97F4A7C15)
+    z = state[0]
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+@kernel
+def _uniform(state):
+    return (_next_u64(state) >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+
+
+@kernel
+def sensor(zbuf, out, normal_table, depth_lut, seed, focal_px, baseline_mm, subpixel, sigma_disp,
+           shadow_side, edge_mm, p_edge_drop, p_edge_fly, p_dropout, min_mm, max_mm, box):
+    """Turn an ideal z-buffer into a depth-sensor frame (uint16 mm, 0 = no depth) in ``out``.
+
+    - occlusion shadows: a pixel the projector (structured light, ``shadow_side`` = +1: projector
+      to the right) or the second camera (stereo, -1: to the left) cannot see gets no depth;
+    - disparity noise ``sigma_disp`` px and quantisation to ``1/subpixel`` px (0: none), so depth
+      noise and depth steps grow with z²; ``shadow_side`` 0: no shadows;
+    - along depth discontinuities larger than ``edge_mm`` (inside ``box``, the primitives' pixel
+      box): missing pixels with probability ``p_edge_drop`` and flying pixels (a mix of the two
+      depths) with probability ``p_edge_fly``;
+    - random dropouts with probability ``p_dropout``; range limits ``min_mm``/``max_mm``.
+    ``depth_lut`` (``depth_lut_for``) maps a quantised disparity index to its depth (0 outside the
+    range); with ``subpixel`` 0 depth is rounded directly. Deterministic for a given ``seed``.
+    """
+    H, W = zbuf.shape
+    state = np.empty(1, dtype=np.uint64)
+    state[0] = np.uint64(seed) ^ np.uint64(0x5DEECE66D)
+    fb = focal_px * baseline_mm
+    mask = np.uint64(normal_table.shape[0] - 1)  # the table's size is a power of two
+    nlut = depth_lut.shape[0]
+    # Pass 1, row by row: shadows (a scan in disparity space, towards the emitter or second
+    # camera), dropouts, disparity noise, quantisation, range limits.
+    lcg = np.uint64(seed) | np.uint64(1)
+    drop = np.uint64(p_dropout * 4294967296.0)
+    for v in range(H):
+        m = np.inf if shadow_side > 0 else -np.inf
+        for k in range(W):
+            u = W - 1 - k if shadow_side > 0 else k
+            z = zbuf[v, u]
+            if not (z < np.inf):
+                out[v, u] = 0
+                continue
+            d = fb / z
+            if shadow_side > 0:
+                xp = u - d
+                if xp > m + 0.5:
+                    out[v, u] = 0
+                    continue
+                m = min(m, xp)
+            elif shadow_side < 0:
+                xp = u + d
+                if xp < m - 0.5:
+                    out[v, u] = 0
+                    continue
+                m = max(m, xp)
+            lcg = lcg * np.uint64(6364136223846793005) + np.uint64(1442695040888963407)
+            r = lcg >> np.uint64(16)
+            if (r >> np.uint64(16)) & np.uint64(0xFFFFFFFF) < drop:
+                out[v, u] = 0
+                continue
+            d += sigma_disp * normal_table[r & mask]
+            if subpixel > 0.0:
+                idx = int(math.floor(d * subpixel + 0.5))
+                out[v, u] = depth_lut[idx] if 0 < idx < nlut else 0
+                continue
+            if d <= 0.0:
+                out[v, u] = 0
+                continue
+            zq = fb / d
+            if zq < min_mm or zq > max_mm:
+                out[v, u] = 0
+            else:
+                out[v, u] = np.uint16(zq + 0.5)
+    # Pass 2: silhouettes inside the box: missing and flying pixels.
+    if p_edge_drop <= 0.0 and p_edge_fly <= 0.0:
+        return
+    u0 = max(box[0] - 1, 1)
+    u1 = min(box[1] + 1, W - 1)
+    v0 = max(box[2] - 1, 1)
+    v1 = min(box[3] + 1, H - 1)
+    for v in range(v0, v1):
+        for u in range(u0, u1):
+            z = zbuf[v, u]
+            if not (z < np.inf) or out[v, u] == 0:
+                continue
+            far = z
+            for k in range(4):
+                if k == 0:
+                    zn = zbuf[v, u - 1]
+                elif k == 1:
+                    zn = zbuf[v, u + 1]
+                elif k == 2:
+                    zn = zbuf[v - 1, u]
+                else:
+                    zn = zbuf[v + 1, u]
+                if zn > far:
+                    far = zn
+            if far - z <= edge_mm:
+                continue
+            x = _uniform(state)
+            if x < p_edge_drop:
+                out[v, u] = 0
+            elif x < p_edge_drop + p_edge_fly and far < max_mm:
+                w = _uniform(state)
+                out[v, u] = np.uint16(z + w * (far - z) + 0.5)
+
+
+def depth_lut_for(focal_px: float, baseline_mm: float, subpixel: float, min_mm: float,
+                  max_mm: float) -> np.ndarray:
+    """Depth (uint16 mm, 0 outside [min_mm, max_mm]) of each quantised disparity index
+    ``round(disparity_px * subpixel)``."""
+    if subpixel <= 0:
+        return np.zeros(1, dtype=np.uint16)
+    fb = focal_px * baseline_mm
+    n = int(np.ceil(fb / min_mm * subpixel)) + 2
+    idx = np.arange(n, dtype=np.float64)
+    with np.errstate(divide="ignore"):
+        z = fb * subpixel / idx
+    lut = np.where((z >= min_mm) & (z <= max_mm), np.floor(z + 0.5), 0.0)
+    return lut.astype(np.uint16)
+
+
+@kernel
+def stamp_holes(out, labels, centres, radii, label_lo, label_hi):
+    """Zero discs (``centres`` (K, 2) u, v px; ``radii`` (K,) px) on pixels whose label is in
+    [label_lo, label_hi]: specular or dark patches the sensor cannot measure."""
+    H, W = out.shape
+    for k in range(centres.shape[0]):
+        cu, cv, r = centres[k, 0], centres[k, 1], radii[k]
+        for v in range(max(int(cv - r), 0), min(int(cv + r) + 1, H)):
+            for u in range(max(int(cu - r), 0), min(int(cu + r) + 1, W)):
+                if (u - cu) ** 2 + (v - cv) ** 2 <= r * r and label_lo <= labels[v, u] <= label_hi:
+                    out[v, u] = 0

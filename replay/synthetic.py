@@ -1,0 +1,189 @@
+"""``synthetic[:PRESET]``: the renderer as a source of labelled frames, deterministic by seed.
+
+Presets (camera, sensor, views, background):
+
+- ``nyu``: NYU's Kinect (640×480), structured-light noise, NYU-like views, scene background.
+- ``full``: as ``nyu`` with the full range of views (any orientation, as MSRC in the paper).
+- ``oak``: OAK-D stereo depth (640×400), active-stereo noise, NYU-like views, background.
+- ``icvl``: ICVL's 320×240 camera, structured-light-like noise, NYU-like views.
+- ``clean``: NYU camera, ideal depth (no noise, no shadows), no background.
+
+Options: ``seed`` (default 0), ``frames`` (default 3000), ``mode`` (``sequence``: smooth
+video-like motion between random keyframes every ``keyframe_every`` frames; ``iid``:
+independent samples, for training).
+
+Frame ``i`` depends only on (preset, seed, mode, i): random access is deterministic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from hhpe.models.camera import ICVL_CAMERA, NYU_KINECT, Intrinsics, OAK_D_640x400
+from hhpe.models.hand import DEFAULT_SHAPE, HandShape
+from hhpe.models.rotation import quat_to_matrix
+from hhpe.replay import render as R
+from hhpe.replay import sampler as S
+from hhpe.replay.errors import SourceError
+from hhpe.replay.frame import Frame
+from hhpe.replay.sources import IndexedSource, SourceSpec, register_source
+
+
+@dataclass(frozen=True)
+class SyntheticConfig:
+    """What a synthetic source renders."""
+
+    name: str
+    intrinsics: Intrinsics
+    sensor: R.SensorModel
+    regime: str = "nyu"
+    scene: S.SceneConfig = S.DEFAULT_SCENE
+    z_range: tuple[float, float] = (300.0, 900.0)
+    hand_scale: tuple[float, float] = (1.0, 1.0)
+    fps: float = 30.0
+
+
+PRESETS: dict[str, SyntheticConfig] = {
+    "nyu": SyntheticConfig("nyu", NYU_KINECT, R.KINECT),
+    "full": SyntheticConfig("full", NYU_KINECT, R.KINECT, regime="full"),
+    "oak": SyntheticConfig("oak", OAK_D_640x400, R.OAK_STEREO),
+    "icvl": SyntheticConfig("icvl", ICVL_CAMERA, R.KINECT, z_range=(250.0, 600.0)),
+    "clean": SyntheticConfig("clean", NYU_KINECT, R.IDEAL, scene=S.NO_SCENE),
+}
+
+
+@dataclass(frozen=True)
+class Sample:
+    """Everything known about one synthetic frame."""
+
+    frame: Frame
+    pose: np.ndarray          # (52,) φ
+    shape: HandShape
+    labels: np.ndarray        # (H, W) uint8 part image (render.HAND_LABELS are the hand)
+
+
+class SyntheticSource(IndexedSource):
+    """Rendered frames. See the module docstring for presets and determinism."""
+
+    notice: str | None = None
+
+    def __init__(self, config: SyntheticConfig, *, seed: int = 0, frames: int = 3000,
+                 mode: str = "sequence", keyframe_every: int = 30) -> None:
+        if mode not in ("sequence", "iid"):
+            raise SourceError(f"synthetic: mode must be 'sequence' or 'iid', got {mode!r}")
+        if frames < 1:
+            raise SourceError(f"synthetic: frames must be >= 1, got {frames}")
+        if keyframe_every < 1:
+            raise SourceError(f"synthetic: keyframe_every must be >= 1, got {keyframe_every}")
+        self.config = config
+        self.seed = int(seed)
+        self.frames = int(frames)
+        self.mode = mode
+        self.keyframe_every = keyframe_every
+        self.name = f"synthetic:{config.name}"
+        self.fps = config.fps
+        self.intrinsics = config.intrinsics
+        self._renderer = R.Renderer(config.intrinsics, config.sensor)
+        self._keyframes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._scene: R.Scene | None = None
+        self._shape: HandShape | None = None
+
+    def __len__(self) -> int:
+        return self.frames
+
+    # -- sampling -----------------------------------------------------------------------------
+    def _rng(self, *key: int) -> np.random.Generator:
+        return np.random.default_rng([self.seed, *key])
+
+    def _sample_shape(self, rng: np.random.Generator) -> HandShape:
+        lo, hi = self.config.hand_scale
+        return DEFAULT_SHAPE if lo == hi == 1.0 else DEFAULT_SHAPE.scaled(rng.uniform(lo, hi))
+
+    def _keyframe(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        if k not in self._keyframes:
+            rng = self._rng(1, k)
+            pose = S.sample_poses(rng, 1, self.intrinsics, regime=self.config.regime,
+                                  z_range=self.config.z_range, shape=self._sequence_shape())[0]
+            self._keyframes[k] = (pose, S.sample_wrist(rng, 1)[0])
+            if len(self._keyframes) > 8:
+                self._keyframes.pop(next(iter(self._keyframes)))
+        return self._keyframes[k]
+
+    def _sequence_shape(self) -> HandShape:
+        if self._shape is None:
+            self._shape = self._sample_shape(self._rng(0, 0))
+        return self._shape
+
+    def _sequence_scene(self) -> R.Scene:
+        if self._scene is None:
+            pose, wrist = self._keyframe(0)
+            fd = quat_to_matrix(pose[0:4]) @ R.forearm_direction(*wrist)
+            self._scene = S.sample_scene(self._rng(2, 0), pose[4:7], fd, self.intrinsics,
+                                         self.config.scene)
+        return self._scene
+
+    def sample(self, index: int) -> Sample:
+        """Frame ``index`` with its pose, shape and part labels."""
+        if not 0 <= index < self.frames:
+            raise IndexError(f"{self.name}: frame {index} out of range (0..{self.frames - 1})")
+        if self.mode == "iid":
+            rng = self._rng(3, index)
+            shape = self._sample_shape(rng)
+            pose = S.sample_poses(rng, 1, self.intrinsics, regime=self.config.regime,
+                                  z_range=self.config.z_range, shape=shape)[0]
+            wrist = S.sample_wrist(rng, 1)[0]
+            fd = quat_to_matrix(pose[0:4]) @ R.forearm_direction(*wrist)
+            scene = S.sample_scene(rng, pose[4:7], fd, self.intrinsics, self.config.scene)
+        else:
+            k, r = divmod(index, self.keyframe_every)
+            (pa, wa), (pb, wb) = self._keyframe(k), self._keyframe(k + 1)
+            t = np.array([r / self.keyframe_every])
+            pose = S.interpolate_keyframes(pa, pb, t)[0]
+            s = float(S._smooth(t)[0])
+            wrist = wa + s * (wb - wa)
+            shape = self._sequence_shape()
+            scene = self._sequence_scene()
+        forearm_hand = R.forearm_direction(*wrist)
+        elbow = pose[4:7] + quat_to_matrix(pose[0:4]) @ forearm_hand * R.FOREARM_LENGTH_MM * shape.scale
+        arm = S.upper_arm(scene, elbow)
+        out = self._renderer.render(
+            pose, shape=shape, forearm_dir_hand=forearm_hand, scene=scene, extra_prims=arm,
+            extra_labels=np.full(len(arm), R.BODY, dtype=np.uint8), cache_scene=self.mode == "sequence",
+            seed=int(np.random.SeedSequence([self.seed, 4, index]).generate_state(1)[0]))
+        frame = Frame(
+            depth_mm=out.depth_mm, intrinsics=self.intrinsics,
+            capture_ns=round(index * 1e9 / self.fps), source=self.name, index=index,
+            joints_mm=out.joints_mm, native_joints_mm=out.joints_mm, native_layout="hhpe21",
+            label=f"{self.name}?seed={self.seed}&mode={self.mode} frame {index}",
+            extras={"hand_scale": shape.scale},
+        )
+        return Sample(frame=frame, pose=pose, shape=shape, labels=out.labels)
+
+    def read(self, index: int) -> Frame:
+        return self.sample(index).frame
+
+
+def open_synthetic(preset: str = "nyu", **kwargs) -> SyntheticSource:
+    """A synthetic source by preset name; ``kwargs`` as ``SyntheticSource``."""
+    if preset not in PRESETS:
+        raise SourceError(f"unknown synthetic preset {preset!r}; known: {', '.join(PRESETS)}")
+    return SyntheticSource(PRESETS[preset], **kwargs)
+
+
+@register_source("synthetic")
+def _from_spec(spec: SourceSpec) -> SyntheticSource:
+    spec.check_options({"seed", "frames", "mode", "keyframe_every", "hand_scale"})
+    preset = spec.path or "nyu"
+    if preset not in PRESETS:
+        raise SourceError(f"{spec.uri}: unknown synthetic preset {preset!r}; known: {', '.join(PRESETS)}")
+    config = PRESETS[preset]
+    if "hand_scale" in spec.options:
+        try:
+            lo, _, hi = spec.options["hand_scale"].partition(",")
+            config = replace(config, hand_scale=(float(lo), float(hi or lo)))
+        except ValueError:
+            raise SourceError(f"{spec.uri}: hand_scale must be 'LO,HI' or 'S'") from None
+    return SyntheticSource(config, seed=spec.int_option("seed", 0), frames=spec.int_option("frames", 3000),
+                           mode=spec.option("mode", "sequence"),
+                           keyframe_every=spec.int_option("keyframe_every", 30))

@@ -32,10 +32,10 @@ from hhpe.models.camera import ICVL_CAMERA, Intrinsics
 from hhpe.replay.errors import DatasetFormatError, SourceError
 from hhpe.replay.frame import Frame
 from hhpe.replay.native import (
-    FRAME_NS_30FPS,
     ICVL16,
     NOMINAL_FPS,
     check_index,
+    dataset_frame,
     parse_rows,
     read_label_lines,
     read_png,
@@ -127,18 +127,9 @@ class IcvlSource(IndexedSource):
         i = check_index(self.name, index, len(self))
         path = self._paths[i]
         depth = read_png(path, shape=self.intrinsics.shape, dtype=np.uint16, what="ICVL depth PNG")
-        return Frame(
-            depth_mm=depth,
-            intrinsics=self.intrinsics,
-            capture_ns=i * FRAME_NS_30FPS,
-            source=self.name,
-            index=i,
-            joints_mm=self._joints[i].copy(),
-            native_joints_mm=self._native[i].copy(),
-            native_layout=ICVL16.name,
-            label=str(path),
-            extras={"sequence": self._sequences[i]},
-        )
+        return dataset_frame(source=self.name, intrinsics=self.intrinsics, depth_mm=depth, index=i,
+                             native_joints_mm=self._native[i], layout=ICVL16, joints_mm=self._joints[i],
+                             path=path, extras={"sequence": self._sequences[i]})
 
 
 @register_source("replay:icvl")

@@ -29,10 +29,10 @@ from hhpe.models.camera import MSRA_CAMERA, Intrinsics
 from hhpe.replay.errors import DatasetFormatError, DatasetNotFoundError, SourceError
 from hhpe.replay.frame import Frame
 from hhpe.replay.native import (
-    FRAME_NS_30FPS,
     MSRA21,
     NOMINAL_FPS,
     check_index,
+    dataset_frame,
     parse_rows,
     read_label_lines,
     require_dir,
@@ -190,18 +190,10 @@ class MsraSource(IndexedSource):
         s = int(np.searchsorted(self._starts, i, side="right")) - 1
         seq, k = self._sequences[s], i - int(self._starts[s])
         path = seq.folder / msra_depth_name(k)
-        return Frame(
-            depth_mm=read_msra_bin(path, self.intrinsics),
-            intrinsics=self.intrinsics,
-            capture_ns=i * FRAME_NS_30FPS,
-            source=self.name,
-            index=i,
-            joints_mm=self._joints[s][k].copy(),
-            native_joints_mm=seq.native[k].copy(),
-            native_layout=MSRA21.name,
-            label=str(path),
-            extras={"subject": seq.subject, "gesture": seq.gesture},
-        )
+        depth = read_msra_bin(path, self.intrinsics)
+        return dataset_frame(source=self.name, intrinsics=self.intrinsics, depth_mm=depth, index=i,
+                             native_joints_mm=seq.native[k], layout=MSRA21, joints_mm=self._joints[s][k],
+                             path=path, extras={"subject": seq.subject, "gesture": seq.gesture})
 
 
 def _list_option(spec: SourceSpec, key: str) -> list[str] | None:

@@ -32,8 +32,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from hhpe.models.camera import Intrinsics
 from hhpe.models.hand import JOINT_NAMES, N_JOINTS, Joint
 from hhpe.replay.errors import DatasetFormatError, DatasetNotFoundError
+from hhpe.replay.frame import Frame
 
 
 @dataclass(frozen=True)
@@ -152,10 +154,29 @@ MSRA21 = LayoutMap.from_names("msra21", MSRA21_NAMES, {
 LAYOUTS: dict[str, LayoutMap] = {m.name: m for m in (NYU36, ICVL16, MSRA21)}
 
 
-#: The datasets have no timestamps: frames are numbered at 30 fps (NYU's Kinect rate; ICVL's
-#: and MSRA's Creative camera also ran at 30 fps), ``capture_ns = index * FRAME_NS_30FPS``.
+#: The datasets carry no timestamps: frames are numbered at a nominal 30 fps (NYU's Kinect
+#: rate; for ICVL and MSRA it is a convention, not a recorded rate),
+#: ``capture_ns = index * FRAME_NS_30FPS``.
 NOMINAL_FPS = 30.0
 FRAME_NS_30FPS = 33_333_333
+
+
+def dataset_frame(*, source: str, intrinsics: Intrinsics, depth_mm: np.ndarray, index: int,
+                  native_joints_mm: np.ndarray, layout: LayoutMap, joints_mm: np.ndarray, path: Path,
+                  extras: dict) -> Frame:
+    """The Frame of a labelled dataset frame: timestamps at the nominal rate, labels copied."""
+    return Frame(
+        depth_mm=depth_mm,
+        intrinsics=intrinsics,
+        capture_ns=index * FRAME_NS_30FPS,
+        source=source,
+        index=index,
+        joints_mm=joints_mm.copy(),
+        native_joints_mm=native_joints_mm.copy(),
+        native_layout=layout.name,
+        label=str(path),
+        extras=extras,
+    )
 
 
 # -- files ------------------------------------------------------------------------------------
@@ -192,7 +213,8 @@ def read_png(path: Path, *, shape: tuple[int, ...], dtype: type[np.generic], wha
     if not data.startswith(PNG_SIGNATURE):
         raise DatasetFormatError(path, f"{what} is not a PNG file (bad signature, {len(data)} bytes)")
     if not data.endswith(PNG_IEND):
-        raise DatasetFormatError(path, f"{what} is truncated (no IEND chunk at the end, {len(data)} bytes)")
+        raise DatasetFormatError(path, f"{what} is truncated ({len(data)} bytes, not ending with the "
+                                       f"IEND chunk)")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise DatasetFormatError(path, f"{what} is corrupt (OpenCV cannot decode it)")

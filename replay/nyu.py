@@ -50,13 +50,13 @@ from hhpe.models.hand import N_JOINTS, Joint
 from hhpe.replay.errors import DatasetFormatError, SourceError
 from hhpe.replay.frame import Frame
 from hhpe.replay.native import (
-    FRAME_NS_30FPS,
     NOMINAL_FPS,
     NYU36,
     NYU36_NAMES,
     NYU_EVAL_JOINT_NAMES,
     NYU_EVAL_JOINTS,
     check_index,
+    dataset_frame,
     read_png,
     require_dir,
     require_file,
@@ -218,7 +218,7 @@ def write_nyu_split(root: str | Path, split: str, depth_frames: Iterable[np.ndar
 
 
 def _load_joints(path: Path, view: int) -> np.ndarray:
-    """(N, 36, 3) float32 joints of ``view`` from joint_data.mat, our frame (y down), mm."""
+    """(N, 36, 3) float64 joints of ``view`` from joint_data.mat, our frame (y down), mm."""
     require_file(path, "NYU joint_data.mat")
     try:
         shapes = {name: shape for name, shape, _ in scipy.io.whosmat(path)}
@@ -236,7 +236,7 @@ def _load_joints(path: Path, view: int) -> np.ndarray:
                                        f"joint_xyz {xyz.shape}")
     if xyz.shape[0] < view:
         raise DatasetFormatError(path, f"joint_xyz has {xyz.shape[0]} camera(s); view {view} asked for")
-    return _flip_y(xyz[view - 1]).astype(np.float32)
+    return _flip_y(xyz[view - 1].astype(np.float64))
 
 
 class NyuSource(IndexedSource):
@@ -270,8 +270,10 @@ class NyuSource(IndexedSource):
         self.split_dir = require_dir(self.root / split, f"NYU {split} split directory")
         self.split, self.view, self.intrinsics = split, view, intrinsics
         mat_path = self.split_dir / JOINT_FILE
-        self._native = _load_joints(mat_path, view)
-        self._joints = NYU36.to_hhpe21(self._native)
+        native = _load_joints(mat_path, view)
+        # The wrist midpoint is taken in float64, then everything is stored as float32.
+        self._native = native.astype(np.float32)
+        self._joints = NYU36.to_hhpe21(native).astype(np.float32)
         self._check_pngs(mat_path)
         self.read(0)
 
@@ -299,18 +301,9 @@ class NyuSource(IndexedSource):
         extras = {}
         if self.split == "test" and len(self) == NYU_TEST_ROWS:
             extras["subject"] = 1 if i < NYU_TEST_SUBJECT2_FIRST_ROW else 2
-        return Frame(
-            depth_mm=decode_nyu_depth(img),
-            intrinsics=self.intrinsics,
-            capture_ns=i * FRAME_NS_30FPS,
-            source=self.name,
-            index=i,
-            joints_mm=self._joints[i].copy(),
-            native_joints_mm=self._native[i].copy(),
-            native_layout=NYU36.name,
-            label=str(path),
-            extras=extras,
-        )
+        return dataset_frame(source=self.name, intrinsics=self.intrinsics, depth_mm=decode_nyu_depth(img),
+                             index=i, native_joints_mm=self._native[i], layout=NYU36,
+                             joints_mm=self._joints[i], path=path, extras=extras)
 
 
 @register_source("replay:nyu")

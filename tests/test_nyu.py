@@ -136,7 +136,8 @@ def test_writer_reader_round_trip(tmp_path):
     for i, f in enumerate(src):
         np.testing.assert_array_equal(f.depth_mm, depth[i])
         np.testing.assert_array_equal(f.joints_mm[1:], joints[i, 1:].astype(np.float32))
-        np.testing.assert_allclose(f.joints_mm[0], joints[i, 0], atol=1e-3)  # mean of PALM_1, PALM_2
+        # Mean of PALM_1 and PALM_2 = wrist ± 22 mm: the wrist, up to float rounding.
+        np.testing.assert_allclose(f.joints_mm[0], joints[i, 0].astype(np.float32), rtol=1e-6)
 
 
 def test_writer_refuses_bad_input(tmp_path):

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field, replace
 from enum import IntEnum
 
 import numpy as np
+
 from hhpe.models.rotation import kabsch, matrix_to_quat, quat_to_matrix, rot_x, rot_y, rot_z
 
 N_JOINTS = 21

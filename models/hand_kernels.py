@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from hhpe.models._numba import kernel
 from hhpe.models.hand import DEFAULT_SHAPE, HandShape
 

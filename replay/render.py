@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from statistics import NormalDist
 
 import numpy as np
+
 from hhpe.models.camera import Intrinsics
 from hhpe.models.hand import DEFAULT_SHAPE, HandShape
 from hhpe.models.hand_kernels import forward_kinematics_nb

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from hhpe.models._numba import kernel
 
 # Row layout of the primitive table: ax, ay, az, ra, bx, by, bz, rb.

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from hhpe.models.camera import Intrinsics
 from hhpe.models.hand import DEFAULT_PALM_MM, DEFAULT_SHAPE, POSE_DIM, POSE_LIMITS, HandShape, clamp_pose
 from hhpe.models.rotation import (

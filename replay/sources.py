@@ -32,7 +32,7 @@ class Source(abc.ABC):
     @abc.abstractmethod
     def __iter__(self) -> Iterator[Frame]: ...
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 (a no-op by default: most sources hold nothing open)
         """Release files or devices. Idempotent."""
 
     def __enter__(self) -> Source:

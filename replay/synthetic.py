@@ -20,6 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+
 from hhpe.models.camera import ICVL_CAMERA, NYU_KINECT, Intrinsics, OAK_D_640x400
 from hhpe.models.hand import DEFAULT_SHAPE, HandShape
 from hhpe.models.rotation import quat_to_matrix

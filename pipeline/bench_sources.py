@@ -1,0 +1,57 @@
+"""Benchmarks of the sources: renderer and reader frames per second (not a test).
+
+Everything runs in this process on one thread (numba kernels are single-threaded), after a
+warm-up that compiles the kernels and fills the OS file cache.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+from hhpe.replay.sources import IndexedSource, open_source
+
+
+def _time(source: IndexedSource, frames: int, read=None) -> dict:
+    read = read or source.read
+    n = min(frames, len(source))
+    for i in range(min(5, n)):
+        read(i)
+    t0 = time.perf_counter()
+    for i in range(n):
+        read(i)
+    dt = time.perf_counter() - t0
+    return {"frames": n, "fps": round(n / dt, 1), "ms_per_frame": round(dt / n * 1e3, 3)}
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    return f"{cpu}, {os.cpu_count()} cores, {platform.system()}, Python {platform.python_version()}"
+
+
+def run_benchmarks(*, frames: int = 600, nyu: str | None = None, icvl: str | None = None,
+                   msra: str | None = None) -> dict:
+    from hhpe.replay.recording import RecordingWriter
+    from hhpe.replay.synthetic import open_synthetic
+
+    results: dict[str, dict] = {}
+    for preset, mode in (("nyu", "sequence"), ("nyu", "iid"), ("full", "iid"), ("oak", "sequence"),
+                         ("clean", "iid")):
+        src = open_synthetic(preset, seed=7, frames=frames + 5, mode=mode)
+        results[f"render synthetic:{preset} ({mode})"] = _time(src, frames, src.sample)
+    clip = open_source("replay:nyu")
+    results["read replay:nyu (bundled clip, NYU format)"] = _time(clip, frames)
+    with tempfile.TemporaryDirectory() as tmp:
+        rec = Path(tmp) / "rec"
+        src = open_synthetic("nyu", seed=8, frames=min(frames, 300))
+        with RecordingWriter(rec, intrinsics=src.intrinsics, fps=src.fps) as w:
+            for f in src:
+                w.write(f)
+        results["read replay:PATH (hhpe recording)"] = _time(open_source(f"replay:{rec}"), frames)
+    for name, root in (("nyu", nyu), ("icvl", icvl), ("msra", msra)):
+        if root:
+            results[f"read replay:{name}:{root}"] = _time(open_source(f"replay:{name}:{root}"), frames)
+    return {"machine": machine(), "results": results}

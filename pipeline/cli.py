@@ -1,0 +1,105 @@
+"""Command-line entry points. Each reports hhpe's typed errors once, in one line, exit code 2."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from hhpe.replay.errors import HhpeError
+
+
+def _run(main: Callable[[argparse.Namespace], int], parser: argparse.ArgumentParser,
+         argv: Sequence[str] | None) -> int:
+    args = parser.parse_args(argv)
+    try:
+        return main(args)
+    except HhpeError as e:
+        print(f"{parser.prog}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+# -- hhpe-replay ------------------------------------------------------------------------------
+
+def _replay(args: argparse.Namespace) -> int:
+    from hhpe.replay.sources import open_source
+
+    with open_source(args.source) as src:
+        if getattr(src, "notice", None):
+            print(src.notice, file=sys.stderr)
+        total = len(src) if hasattr(src, "__len__") else None
+        print(f"{args.source}: {src.name}, "
+              f"{total if total is not None else 'unknown number of'} frames"
+              f"{f' at {src.fps:g} fps' if src.fps else ''}")
+        t0 = time.perf_counter()
+        n = labelled = 0
+        for frame in src:
+            if args.frames is not None and n >= args.frames:
+                break
+            valid = frame.depth_mm > 0
+            if frame.joints_mm is not None:
+                labelled += 1
+            if args.every and n % args.every == 0:
+                d = frame.depth_mm[valid]
+                depth = f"{d.min()}..{d.max()} mm" if d.size else "empty"
+                wrist = ("wrist " + " ".join(f"{v:.1f}" for v in frame.joints_mm[0]) + " mm"
+                         if frame.joints_mm is not None and np.all(np.isfinite(frame.joints_mm[0]))
+                         else "no wrist label")
+                print(f"  frame {frame.index:6d}  t={frame.capture_ns / 1e9:8.3f} s  "
+                      f"{frame.intrinsics.width}x{frame.intrinsics.height}  valid "
+                      f"{valid.mean() * 100:5.1f} %  depth {depth}  {wrist}")
+            n += 1
+        dt = time.perf_counter() - t0
+    summary = {"source": args.source, "frames": n, "labelled": labelled, "seconds": round(dt, 3),
+               "fps": round(n / dt, 1) if dt > 0 else None}
+    print(json.dumps(summary) if args.json else
+          f"read {n} frames ({labelled} labelled) in {dt:.2f} s: {summary['fps']} frames/s")
+    return 0
+
+
+def replay_main(argv: Sequence[str] | None = None) -> int:
+    """``hhpe-replay --source URI``: play a source and show what it holds."""
+    p = argparse.ArgumentParser(prog="hhpe-replay", description=(
+        "Play a source of depth frames (datasets, recordings, the renderer) and print what it "
+        "holds. Without a dataset, replay:nyu plays hhpe's bundled synthetic clip."))
+    p.add_argument("--source", default="replay:nyu", help="source URI (default: replay:nyu)")
+    p.add_argument("--frames", type=int, default=None, help="stop after N frames")
+    p.add_argument("--every", type=int, default=30, help="print one line every K frames (0: none)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    return _run(_replay, p, argv)
+
+
+# -- hhpe-bench-sources -----------------------------------------------------------------------
+
+def bench_sources_main(argv: Sequence[str] | None = None) -> int:
+    """``hhpe-bench-sources``: frames per second of the renderer and the readers."""
+    p = argparse.ArgumentParser(prog="hhpe-bench-sources", description=(
+        "Measure frames per second of the synthetic renderer (labelled 640x480 frames, one core) "
+        "and of the dataset and recording readers."))
+    p.add_argument("--frames", type=int, default=600, help="frames per measurement")
+    p.add_argument("--json", metavar="PATH", help="also write the results as JSON")
+    p.add_argument("--nyu", metavar="ROOT", help="also time the NYU reader on a real dataset")
+    p.add_argument("--icvl", metavar="ROOT", help="also time the ICVL reader on a real dataset")
+    p.add_argument("--msra", metavar="ROOT", help="also time the MSRA reader on a real dataset")
+
+    def main(args: argparse.Namespace) -> int:
+        from hhpe.pipeline.bench_sources import run_benchmarks
+
+        results = run_benchmarks(frames=args.frames, nyu=args.nyu, icvl=args.icvl, msra=args.msra)
+        width = max(len(k) for k in results["results"])
+        print(f"{'what':<{width}}  frames/s   ms/frame  (frames)")
+        for name, r in results["results"].items():
+            print(f"{name:<{width}}  {r['fps']:8.1f}  {r['ms_per_frame']:9.3f}  ({r['frames']})")
+        print(f"machine: {results['machine']}")
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(results, f, indent=2)
+        return 0
+
+    return _run(main, p, argv)

@@ -18,7 +18,7 @@ def test_subpackages_import_under_hhpe():
 
 def test_plain_install_puts_only_hhpe_in_site_packages(tmp_path):
     target = tmp_path / "site"
-    subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
+    subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps",
                     "--target", str(target), str(ROOT)], check=True, timeout=300,
                    env={**os.environ, "PIP_NO_INPUT": "1"})
     tops = {p.name for p in target.iterdir() if not p.name.endswith((".dist-info", ".egg-info"))}

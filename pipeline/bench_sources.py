@@ -1,7 +1,9 @@
 """Benchmarks of the sources: renderer and reader frames per second (not a test).
 
 Everything runs in this process on one thread (numba kernels are single-threaded), after a
-warm-up that compiles the kernels and fills the OS file cache.
+warm-up that compiles the kernels and fills the OS file cache. Each frame is timed on its own:
+``fps`` is frames over total time, ``p50_ms``/``p90_ms`` the per-frame percentiles (robust to a
+busy machine).
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from hhpe.replay.sources import IndexedSource, open_source
 
 
@@ -20,11 +24,15 @@ def _time(source: IndexedSource, frames: int, read=None) -> dict:
     n = min(frames, len(source))
     for i in range(min(5, n)):
         read(i)
-    t0 = time.perf_counter()
+    times = np.empty(n)
     for i in range(n):
+        t0 = time.perf_counter()
         read(i)
-    dt = time.perf_counter() - t0
-    return {"frames": n, "fps": round(n / dt, 1), "ms_per_frame": round(dt / n * 1e3, 3)}
+        times[i] = time.perf_counter() - t0
+    total = float(times.sum())
+    return {"frames": n, "fps": round(n / total, 1), "ms_per_frame": round(total / n * 1e3, 3),
+            "p50_ms": round(float(np.median(times)) * 1e3, 3),
+            "p90_ms": round(float(np.percentile(times, 90)) * 1e3, 3)}
 
 
 def machine() -> str:

@@ -93,9 +93,10 @@ def bench_sources_main(argv: Sequence[str] | None = None) -> int:
 
         results = run_benchmarks(frames=args.frames, nyu=args.nyu, icvl=args.icvl, msra=args.msra)
         width = max(len(k) for k in results["results"])
-        print(f"{'what':<{width}}  frames/s   ms/frame  (frames)")
+        print(f"{'what':<{width}}  frames/s   ms/frame    p50 ms    p90 ms  (frames)")
         for name, r in results["results"].items():
-            print(f"{name:<{width}}  {r['fps']:8.1f}  {r['ms_per_frame']:9.3f}  ({r['frames']})")
+            print(f"{name:<{width}}  {r['fps']:8.1f}  {r['ms_per_frame']:9.3f}  {r['p50_ms']:8.3f}  "
+                  f"{r['p90_ms']:8.3f}  ({r['frames']})")
         print(f"machine: {results['machine']}")
         if args.json:
             with open(args.json, "w") as f:

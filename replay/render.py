@@ -7,6 +7,7 @@ Labels are exact: the joints that placed the geometry, plus a per-pixel part ima
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from statistics import NormalDist
 
@@ -15,7 +16,6 @@ import numpy as np
 from hhpe.models.camera import Intrinsics
 from hhpe.models.hand import DEFAULT_SHAPE, HandShape
 from hhpe.models.hand_kernels import forward_kinematics_nb
-from hhpe.models.rotation import quat_to_matrix, rot_x, rot_z
 from hhpe.replay import render_kernels as rk
 
 # Part labels of the label image (uint8). 1..20: the bone ending at joint k (hand.BONES order,
@@ -115,9 +115,12 @@ class Rendered:
 
 def forearm_direction(wrist_flex_rad: float, wrist_dev_rad: float) -> np.ndarray:
     """Unit vector from the wrist along the forearm, hand frame, for a wrist bent by
-    ``wrist_flex_rad`` (palmar flexion positive) and ``wrist_dev_rad`` (ulnar deviation positive)."""
-    d = np.array([0.0, -1.0, 0.0])
-    return rot_z(-wrist_dev_rad) @ rot_x(-wrist_flex_rad) @ d
+    ``wrist_flex_rad`` (palmar flexion positive) and ``wrist_dev_rad`` (ulnar deviation positive):
+    ``Rz(-dev) @ Rx(-flex) @ (0, -1, 0)``."""
+    cf, sf = math.cos(wrist_flex_rad), math.sin(wrist_flex_rad)
+    cd, sd = math.cos(wrist_dev_rad), math.sin(wrist_dev_rad)
+    # Rx(-flex) @ (0, -1, 0) = (0, -cf, sf); then Rz(-dev).
+    return np.array([-sd * cf, -cd * cf, sf])
 
 
 class Renderer:
@@ -144,38 +147,18 @@ class Renderer:
 
     def hand_primitives(self, pose: np.ndarray, joints_mm: np.ndarray, forearm_dir_hand: np.ndarray,
                         shape: HandShape = DEFAULT_SHAPE) -> np.ndarray:
-        """(P, 8) round cones of palm, fingers and forearm, camera frame, mm.
+        """(P, 8) round cones of palm, fingers and forearm, camera frame, mm (the renderer's
+        buffer, overwritten by the next call).
 
         ``pose``: (52,) the pose that produced ``joints_mm`` (21, 3) with ``shape``;
         ``forearm_dir_hand``: unit vector from the wrist along the forearm in the hand frame
         (``forearm_direction``).
         """
-        R = quat_to_matrix(pose[0:4])
-        t = pose[4:7]
-        j = joints_mm
-        s = shape.scale
-        prims = self._hand
-        p = self._n_palm
-        prims[:p, 0:3] = (PALM_PRIMS_HAND_MM[:, 0:3] * s) @ R.T + t
-        prims[:p, 4:7] = (PALM_PRIMS_HAND_MM[:, 4:7] * s) @ R.T + t
-        prims[:p, 3] = PALM_PRIMS_HAND_MM[:, 3] * s
-        prims[:p, 7] = PALM_PRIMS_HAND_MM[:, 7] * s
-        radii = shape.radii
-        pa, pb = j[1:16], j[6:21].copy()
-        # Fingertips: the label is the end of the finger, so the end sphere sits one radius back.
-        d = pb[10:] - pa[10:]
-        d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
-        pb[10:] -= d * radii[3][:, None]
-        prims[p:p + 15, 0:3] = pa
-        prims[p:p + 15, 3] = radii[:3].reshape(-1)
-        prims[p:p + 15, 4:7] = pb
-        prims[p:p + 15, 7] = radii[1:].reshape(-1)
-        fd = R @ forearm_dir_hand
-        prims[p + 15, 0:3] = j[0] + 5.0 * s * fd
-        prims[p + 15, 3] = FOREARM_RADIUS_MM[0] * s
-        prims[p + 15, 4:7] = j[0] + FOREARM_LENGTH_MM * s * fd
-        prims[p + 15, 7] = FOREARM_RADIUS_MM[1] * s
-        return prims
+        rk.hand_cones(np.asarray(pose, dtype=np.float64), np.asarray(joints_mm, dtype=np.float64),
+                      PALM_PRIMS_HAND_MM, shape.radii, np.asarray(forearm_dir_hand, dtype=np.float64),
+                      shape.scale, FOREARM_RADIUS_MM[0], FOREARM_RADIUS_MM[1], FOREARM_LENGTH_MM,
+                      self._hand)
+        return self._hand
 
     def render(self, pose: np.ndarray, *, shape: HandShape = DEFAULT_SHAPE,
                forearm_dir_hand: np.ndarray = _STRAIGHT_FOREARM, scene: Scene = EMPTY_SCENE,

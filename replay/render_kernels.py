@@ -179,6 +179,59 @@ def draw_cones(prims, prim_labels, fx, fy, cx, cy, rays, zbuf, labels):
     return bu0, bu1, bv0, bv1
 
 
+@kernel
+def hand_cones(pose, joints, palm_hand, radii, forearm_hand, scale, forearm_r0, forearm_r1,
+               forearm_len, out):
+    """Fill ``out`` (9 + 15 + 1, 8) with the hand's round cones, camera frame, mm.
+
+    ``palm_hand`` (9, 8): palm cones in the hand frame at scale 1; ``radii`` (4, 5): finger radii
+    per layer (scaled); ``forearm_hand``: unit forearm direction in the hand frame. Fingertip
+    labels are the end of the finger, so the last sphere sits one radius back from the tip.
+    """
+    w, x, y, z = pose[0], pose[1], pose[2], pose[3]
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    R = np.empty((3, 3))
+    R[0, 0] = 1 - 2 * (y * y + z * z)
+    R[0, 1] = 2 * (x * y - w * z)
+    R[0, 2] = 2 * (x * z + w * y)
+    R[1, 0] = 2 * (x * y + w * z)
+    R[1, 1] = 1 - 2 * (x * x + z * z)
+    R[1, 2] = 2 * (y * z - w * x)
+    R[2, 0] = 2 * (x * z - w * y)
+    R[2, 1] = 2 * (y * z + w * x)
+    R[2, 2] = 1 - 2 * (x * x + y * y)
+    P = palm_hand.shape[0]
+    for p in range(P):
+        for e in range(2):
+            o = 4 * e
+            for i in range(3):
+                out[p, o + i] = scale * (R[i, 0] * palm_hand[p, o] + R[i, 1] * palm_hand[p, o + 1]
+                                         + R[i, 2] * palm_hand[p, o + 2]) + pose[4 + i]
+            out[p, o + 3] = scale * palm_hand[p, o + 3]
+    for b in range(15):
+        layer, f = b // 5 + 1, b % 5
+        a, c = 5 * (layer - 1) + f + 1, 5 * layer + f + 1
+        ra, rb = radii[layer - 1, f], radii[layer, f]
+        back = 0.0
+        if layer == 3:
+            L = math.sqrt((joints[c, 0] - joints[a, 0]) ** 2 + (joints[c, 1] - joints[a, 1]) ** 2
+                          + (joints[c, 2] - joints[a, 2]) ** 2)
+            back = rb / L if L > 1e-9 else 0.0
+        for i in range(3):
+            out[P + b, i] = joints[a, i]
+            out[P + b, 4 + i] = joints[c, i] - back * (joints[c, i] - joints[a, i])
+        out[P + b, 3] = ra
+        out[P + b, 7] = rb
+    q = P + 15
+    for i in range(3):
+        d = R[i, 0] * forearm_hand[0] + R[i, 1] * forearm_hand[1] + R[i, 2] * forearm_hand[2]
+        out[q, i] = joints[0, i] + 5.0 * scale * d
+        out[q, 4 + i] = joints[0, i] + forearm_len * scale * d
+    out[q, 3] = forearm_r0 * scale
+    out[q, 7] = forearm_r1 * scale
+
+
 # -- sensor models ----------------------------------------------------------------------------
 
 @kernel

@@ -1,9 +1,8 @@
 """Benchmarks of the sources: renderer and reader frames per second (not a test).
 
 Everything runs in this process on one thread (numba kernels are single-threaded), after a
-warm-up that compiles the kernels and fills the OS file cache. Each frame is timed on its own:
-``fps`` is frames over total time, ``p50_ms``/``p90_ms`` the per-frame percentiles (robust to a
-busy machine).
+warm-up that compiles the kernels and fills the OS file cache. Each frame is timed on its own,
+and each measurement is repeated (see ``_time``).
 """
 
 from __future__ import annotations
@@ -19,18 +18,22 @@ import numpy as np
 from hhpe.replay.sources import IndexedSource, open_source
 
 
-def _time(source: IndexedSource, frames: int, read=None) -> dict:
+def _time(source: IndexedSource, frames: int, read=None, repeats: int = 3) -> dict:
+    """Time ``read(i)`` over the first ``frames`` frames, ``repeats`` times: ``fps`` is from the
+    fastest pass (as ``timeit`` does: the others were slowed by something else on the machine),
+    ``p50_ms``/``p90_ms`` are over every frame of every pass."""
     read = read or source.read
     n = min(frames, len(source))
     for i in range(min(5, n)):
         read(i)
-    times = np.empty(n)
-    for i in range(n):
-        t0 = time.perf_counter()
-        read(i)
-        times[i] = time.perf_counter() - t0
-    total = float(times.sum())
-    return {"frames": n, "fps": round(n / total, 1), "ms_per_frame": round(total / n * 1e3, 3),
+    times = np.empty((repeats, n))
+    for r in range(repeats):
+        for i in range(n):
+            t0 = time.perf_counter()
+            read(i)
+            times[r, i] = time.perf_counter() - t0
+    best = float(times.sum(axis=1).min())
+    return {"frames": n, "repeats": repeats, "fps": round(n / best, 1), "ms_per_frame": round(best / n * 1e3, 3),
             "p50_ms": round(float(np.median(times)) * 1e3, 3),
             "p90_ms": round(float(np.percentile(times, 90)) * 1e3, 3)}
 

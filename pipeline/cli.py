@@ -82,7 +82,7 @@ def bench_sources_main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="hhpe-bench-sources", description=(
         "Measure frames per second of the synthetic renderer (labelled 640x480 frames, one core) "
         "and of the dataset and recording readers."))
-    p.add_argument("--frames", type=int, default=600, help="frames per measurement")
+    p.add_argument("--frames", type=int, default=600, help="frames per measurement (each repeated 3 times)")
     p.add_argument("--json", metavar="PATH", help="also write the results as JSON")
     p.add_argument("--nyu", metavar="ROOT", help="also time the NYU reader on a real dataset")
     p.add_argument("--icvl", metavar="ROOT", help="also time the ICVL reader on a real dataset")

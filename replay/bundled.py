@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-CLIP_VERSION = 1
+#: Bump when the renderer's output changes, so caches of an older clip are not reused.
+CLIP_VERSION = 2
 CLIP_FRAMES = 240
 CLIP_SEED = 2016
 CLIP_PRESET = "nyu"

@@ -97,9 +97,12 @@ class Scene:
     planes: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
     plane_labels: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.uint8))
     shoulder_mm: np.ndarray | None = None
+    seed: int = 0  # seeds the sensor noise of a cached background (Renderer.render(cache_scene=True))
 
 
 EMPTY_SCENE = Scene()
+#: Noise realisations kept for a cached static background (see Renderer.render).
+BACKGROUND_NOISE_BANK = 4
 _STRAIGHT_FOREARM = np.array([0.0, -1.0, 0.0])
 
 
@@ -141,6 +144,7 @@ class Renderer:
                                      sensor.max_mm)
         self._bg_scene: Scene | None = None
         self._bg_zbuf = self._bg_labels = None
+        self._bg_bank: list[np.ndarray] = []
         self._n_palm = len(PALM_PRIMS_HAND_MM)
         self._hand = np.empty((self._n_palm + 15 + 1, 8))
         self._hand_labels = np.concatenate([_PALM_PRIM_LABELS, np.arange(6, 21), [FOREARM]]).astype(np.uint8)
@@ -160,6 +164,38 @@ class Renderer:
                       self._hand)
         return self._hand
 
+    def _sense(self, depth: np.ndarray, seed: np.uint64, box: np.ndarray, region: np.ndarray) -> None:
+        s, K = self.sensor, self.intrinsics
+        rk.sensor(self._zbuf, depth, _NORMAL_TABLE, self._lut, seed, K.fx, s.baseline_mm, s.subpixel,
+                  s.sigma_disp_px, s.shadow_side, s.edge_mm, s.p_edge_drop, s.p_edge_fly, s.p_dropout,
+                  s.min_mm, s.max_mm, box, region)
+
+    def _cache_background(self, scene: Scene) -> None:
+        K = self.intrinsics
+        self._bg_scene = scene
+        self._bg_zbuf = self._zbuf.copy()
+        self._bg_labels = self._labels.copy()
+        everything = np.array([0, K.width, 0, K.height], dtype=np.int64)
+        rng = np.random.default_rng(scene.seed)
+        bank = []
+        for _ in range(BACKGROUND_NOISE_BANK):
+            d = np.empty(K.shape, dtype=np.uint16)
+            self._sense(d, np.uint64(rng.integers(1, 2**63)), everything, everything)
+            bank.append(d)
+        self._bg_bank = bank
+
+    def _hand_region(self, box: np.ndarray, prims: np.ndarray) -> np.ndarray:
+        """Pixels the hand (drawn inside ``box``) can change: the box, widened on the shadow side
+        by the largest disparity of its nearest point, plus a pixel for silhouette effects."""
+        K, s = self.intrinsics, self.sensor
+        if box[0] >= box[1]:
+            return np.array([0, 0, 0, 0], dtype=np.int64)
+        z_near = max(float(np.min(prims[:, [2, 6]] - prims[:, [3, 7]])), 1.0)
+        shadow = int(np.ceil(K.fx * s.baseline_mm / z_near)) + 2 if s.shadow_side else 0
+        u0 = box[0] - 2 - (shadow if s.shadow_side > 0 else 0)
+        u1 = box[1] + 2 + (shadow if s.shadow_side < 0 else 0)
+        return np.array([u0, u1, box[2] - 2, box[3] + 2], dtype=np.int64)
+
     def render(self, pose: np.ndarray, *, shape: HandShape = DEFAULT_SHAPE,
                forearm_dir_hand: np.ndarray = _STRAIGHT_FOREARM, scene: Scene = EMPTY_SCENE,
                extra_prims: np.ndarray | None = None, extra_labels: np.ndarray | None = None,
@@ -168,7 +204,10 @@ class Renderer:
 
         ``extra_prims`` (K, 8) with ``extra_labels`` are drawn with the hand (things that move
         with it, such as the upper arm). ``cache_scene``: keep the z-buffer of ``scene`` and reuse
-        it while the same Scene object is passed (static backgrounds of a sequence).
+        it while the same Scene object is passed (static backgrounds of a sequence); its sensor
+        noise then comes from ``BACKGROUND_NOISE_BANK`` realisations seeded by ``scene.seed``,
+        picked at random each frame, and only the region the hand and its shadow can reach gets
+        fresh noise.
         Edge effects of the sensor apply around the hand. Deterministic for ``seed``.
         The returned arrays are new (safe to keep), except ``labels`` when ``with_labels`` is
         False (then it is the renderer's buffer, overwritten by the next call).
@@ -177,7 +216,9 @@ class Renderer:
         joints = forward_kinematics_nb(pose, shape)
         hand = self.hand_primitives(pose, joints, forearm_dir_hand, shape)
         K = self.intrinsics
-        if scene is self._bg_scene:
+        s = self.sensor
+        cached = scene is self._bg_scene
+        if cached:
             self._zbuf[...] = self._bg_zbuf
             self._labels[...] = self._bg_labels
         else:
@@ -186,23 +227,26 @@ class Renderer:
             rk.draw_cones(scene.prims, scene.prim_labels, K.fx, K.fy, K.cx, K.cy, self._rays,
                           self._zbuf, self._labels)
             if cache_scene:
-                self._bg_scene = scene
-                self._bg_zbuf = self._zbuf.copy()
-                self._bg_labels = self._labels.copy()
+                self._cache_background(scene)
+                cached = True
         if extra_prims is not None and len(extra_prims):
             prims = np.concatenate([hand, extra_prims])
             prim_labels = np.concatenate([self._hand_labels, extra_labels])
         else:
             prims, prim_labels = hand, self._hand_labels
-        box = rk.draw_cones(prims, prim_labels, K.fx, K.fy, K.cx, K.cy, self._rays,
-                            self._zbuf, self._labels)
-        depth = np.empty(K.shape, dtype=np.uint16)
-        s = self.sensor
+        box = np.array(rk.draw_cones(prims, prim_labels, K.fx, K.fy, K.cx, K.cy, self._rays,
+                                     self._zbuf, self._labels), dtype=np.int64)
         rng = np.random.default_rng(seed)
-        rk.sensor(self._zbuf, depth, _NORMAL_TABLE, self._lut, np.uint64(rng.integers(1, 2**63)),
-                  K.fx, s.baseline_mm, s.subpixel, s.sigma_disp_px,
-                  s.shadow_side, s.edge_mm, s.p_edge_drop, s.p_edge_fly, s.p_dropout,
-                  s.min_mm, s.max_mm, np.array(box, dtype=np.int64))
+        noise_seed = np.uint64(rng.integers(1, 2**63))
+        if cached:
+            # The static background's sensor noise comes from a bank of realisations made when it
+            # was cached; only the part of the image the hand and its shadow can touch is new.
+            depth = self._bg_bank[rng.integers(len(self._bg_bank))].copy()
+            region = self._hand_region(box, prims)
+        else:
+            depth = np.empty(K.shape, dtype=np.uint16)
+            region = np.array([0, K.width, 0, K.height], dtype=np.int64)
+        self._sense(depth, noise_seed, box, region)
         n_holes = rng.poisson(s.holes_per_frame) if s.holes_per_frame > 0 else 0
         if n_holes and box[0] < box[1]:
             centres = np.column_stack([rng.uniform(box[0], box[1], n_holes),

@@ -251,7 +251,7 @@ def _uniform(state):
 
 @kernel
 def sensor(zbuf, out, normal_table, depth_lut, seed, focal_px, baseline_mm, subpixel, sigma_disp,
-           shadow_side, edge_mm, p_edge_drop, p_edge_fly, p_dropout, min_mm, max_mm, box):
+           shadow_side, edge_mm, p_edge_drop, p_edge_fly, p_dropout, min_mm, max_mm, box, region):
     """Turn an ideal z-buffer into a depth-sensor frame (uint16 mm, 0 = no depth) in ``out``.
 
     - occlusion shadows: a pixel the projector (structured light, ``shadow_side`` = +1: projector
@@ -264,6 +264,8 @@ def sensor(zbuf, out, normal_table, depth_lut, seed, focal_px, baseline_mm, subp
     - random dropouts with probability ``p_dropout``; range limits ``min_mm``/``max_mm``.
     ``depth_lut`` (``depth_lut_for``) maps a quantised disparity index to its depth (0 outside the
     range); with ``subpixel`` 0 depth is rounded directly. Deterministic for a given ``seed``.
+    Only pixels inside ``region`` (u0, u1, v0, v1) are written (the rest of ``out`` is kept):
+    the caller passes the whole image, or the part a moving hand can change.
     """
     H, W = zbuf.shape
     state = np.empty(1, dtype=np.uint64)
@@ -271,31 +273,42 @@ def sensor(zbuf, out, normal_table, depth_lut, seed, focal_px, baseline_mm, subp
     fb = focal_px * baseline_mm
     mask = np.uint64(normal_table.shape[0] - 1)  # the table's size is a power of two
     nlut = depth_lut.shape[0]
-    # Pass 1, row by row: shadows (a scan in disparity space, towards the emitter or second
-    # camera), dropouts, disparity noise, quantisation, range limits.
+    # Pass 1, row by row: shadows (a scan in disparity space, from the side of the emitter or
+    # second camera), dropouts, disparity noise, quantisation, range limits.
     lcg = np.uint64(seed) | np.uint64(1)
     drop = np.uint64(p_dropout * 4294967296.0)
-    for v in range(H):
+    ru0, ru1, rv0, rv1 = max(region[0], 0), min(region[1], W), max(region[2], 0), min(region[3], H)
+    for v in range(rv0, rv1):
         m = np.inf if shadow_side > 0 else -np.inf
         for k in range(W):
             u = W - 1 - k if shadow_side > 0 else k
+            if (shadow_side > 0 and u < ru0) or (shadow_side <= 0 and u >= ru1):
+                break  # the scan has passed the region: nothing left to write
+            inside = ru0 <= u < ru1
             z = zbuf[v, u]
             if not (z < np.inf):
-                out[v, u] = 0
+                if inside:
+                    out[v, u] = 0
                 continue
             d = fb / z
+            shadowed = False
             if shadow_side > 0:
                 xp = u - d
                 if xp > m + 0.5:
-                    out[v, u] = 0
-                    continue
-                m = min(m, xp)
+                    shadowed = True
+                else:
+                    m = min(m, xp)
             elif shadow_side < 0:
                 xp = u + d
                 if xp < m - 0.5:
-                    out[v, u] = 0
-                    continue
-                m = max(m, xp)
+                    shadowed = True
+                else:
+                    m = max(m, xp)
+            if not inside:
+                continue
+            if shadowed:
+                out[v, u] = 0
+                continue
             lcg = lcg * np.uint64(6364136223846793005) + np.uint64(1442695040888963407)
             r = lcg >> np.uint64(16)
             if (r >> np.uint64(16)) & np.uint64(0xFFFFFFFF) < drop:

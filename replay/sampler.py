@@ -218,6 +218,7 @@ def sample_scene(rng: np.random.Generator, wrist_mm: np.ndarray, forearm_cam: np
         planes=np.array(planes, dtype=np.float64).reshape(-1, 4),
         plane_labels=np.array(qlabels, dtype=np.uint8),
         shoulder_mm=shoulder,
+        seed=int(rng.integers(0, 2**62)),
     )
 
 

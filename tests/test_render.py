@@ -149,9 +149,26 @@ def test_scene_cache_gives_the_same_frame():
     rng = np.random.default_rng(8)
     pose = sample_poses(rng, 1, NYU_KINECT, regime="nyu")[0]
     scene = sample_scene(rng, pose[4:7], np.array([0.0, 1.0, 0.0]), NYU_KINECT, DEFAULT_SCENE)
-    r1, r2 = R.Renderer(NYU_KINECT, R.KINECT), R.Renderer(NYU_KINECT, R.KINECT)
-    first = r1.render(pose, scene=scene, cache_scene=True, seed=1)
-    again = r1.render(pose, scene=scene, cache_scene=True, seed=1)
-    plain = r2.render(pose, scene=scene, seed=1)
-    assert np.array_equal(first.depth_mm, again.depth_mm)
-    assert np.array_equal(first.depth_mm, plain.depth_mm)
+    # Ideal depth: the cached background is exactly the background.
+    r1, r2 = R.Renderer(NYU_KINECT, R.IDEAL), R.Renderer(NYU_KINECT, R.IDEAL)
+    first = r1.render(pose, scene=scene, cache_scene=True)
+    again = r1.render(pose, scene=scene, cache_scene=True)
+    plain = r2.render(pose, scene=scene)
+    assert np.array_equal(first.depth_mm, plain.depth_mm) and np.array_equal(again.depth_mm, plain.depth_mm)
+    assert np.array_equal(first.labels, plain.labels)
+    # With sensor noise: deterministic by seed whatever was rendered before, the same
+    # statistics as an uncached frame, fresh noise on the hand.
+    k1, k2 = R.Renderer(NYU_KINECT, R.KINECT), R.Renderer(NYU_KINECT, R.KINECT)
+    k1.render(pose, scene=scene, cache_scene=True, seed=5)
+    a = k1.render(pose, scene=scene, cache_scene=True, seed=1)
+    b = k2.render(pose, scene=scene, cache_scene=True, seed=1)
+    c = k2.render(pose, scene=scene, cache_scene=True, seed=2)
+    u = R.Renderer(NYU_KINECT, R.KINECT).render(pose, scene=scene, seed=1)
+    assert np.array_equal(a.depth_mm, b.depth_mm)
+    hand = (a.labels >= 1) & (a.labels <= R.HAND_LABELS[1])
+    assert not np.array_equal(a.depth_mm[hand], c.depth_mm[hand])
+    valid_a, valid_u = a.depth_mm > 0, u.depth_mm > 0
+    assert abs(valid_a.mean() - valid_u.mean()) < 0.01
+    both = valid_a & valid_u
+    diff = a.depth_mm[both].astype(float) - u.depth_mm[both]
+    assert abs(np.median(diff)) <= 1.0 and np.mean(np.abs(diff) > 100) < 0.01

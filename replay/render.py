@@ -90,11 +90,12 @@ _NORMAL_TABLE = np.array([NormalDist().inv_cdf((i + 0.5) / _NORMAL_TABLE_SIZE)
 
 @dataclass(frozen=True)
 class Scene:
-    """Everything but the hand: round cones (K, 8) and planes (Q, 4: nx, ny, nz, d; n·p = d)."""
+    """Everything but the hand: round cones (K, 8) and planes (Q, 5: nx, ny, nz, d, z_near;
+    n·p = d for depths z >= z_near)."""
 
     prims: np.ndarray = field(default_factory=lambda: np.zeros((0, 8)))
     prim_labels: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.uint8))
-    planes: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    planes: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))
     plane_labels: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.uint8))
     shoulder_mm: np.ndarray | None = None
     seed: int = 0  # seeds the sensor noise of a cached background (Renderer.render(cache_scene=True))
@@ -150,17 +151,17 @@ class Renderer:
         self._hand_labels = np.concatenate([_PALM_PRIM_LABELS, np.arange(6, 21), [FOREARM]]).astype(np.uint8)
 
     def hand_primitives(self, pose: np.ndarray, joints_mm: np.ndarray, forearm_dir_hand: np.ndarray,
-                        shape: HandShape = DEFAULT_SHAPE) -> np.ndarray:
+                        shape: HandShape = DEFAULT_SHAPE, forearm_length: float = 1.0) -> np.ndarray:
         """(P, 8) round cones of palm, fingers and forearm, camera frame, mm (the renderer's
         buffer, overwritten by the next call).
 
         ``pose``: (52,) the pose that produced ``joints_mm`` (21, 3) with ``shape``;
         ``forearm_dir_hand``: unit vector from the wrist along the forearm in the hand frame
-        (``forearm_direction``).
+        (``forearm_direction``); ``forearm_length``: fraction of ``FOREARM_LENGTH_MM``.
         """
         rk.hand_cones(np.asarray(pose, dtype=np.float64), np.asarray(joints_mm, dtype=np.float64),
                       PALM_PRIMS_HAND_MM, shape.radii, np.asarray(forearm_dir_hand, dtype=np.float64),
-                      shape.scale, FOREARM_RADIUS_MM[0], FOREARM_RADIUS_MM[1], FOREARM_LENGTH_MM,
+                      shape.scale, FOREARM_RADIUS_MM[0], FOREARM_RADIUS_MM[1], FOREARM_LENGTH_MM * forearm_length,
                       self._hand)
         return self._hand
 
@@ -197,7 +198,8 @@ class Renderer:
         return np.array([u0, u1, box[2] - 2, box[3] + 2], dtype=np.int64)
 
     def render(self, pose: np.ndarray, *, shape: HandShape = DEFAULT_SHAPE,
-               forearm_dir_hand: np.ndarray = _STRAIGHT_FOREARM, scene: Scene = EMPTY_SCENE,
+               forearm_dir_hand: np.ndarray = _STRAIGHT_FOREARM, forearm_length: float = 1.0,
+               scene: Scene = EMPTY_SCENE,
                extra_prims: np.ndarray | None = None, extra_labels: np.ndarray | None = None,
                cache_scene: bool = False, seed: int = 0, with_labels: bool = True) -> Rendered:
         """Render the hand of ``shape`` in ``pose`` (52,) in front of ``scene``.
@@ -214,7 +216,7 @@ class Renderer:
         """
         pose = np.asarray(pose, dtype=np.float64)
         joints = forward_kinematics_nb(pose, shape)
-        hand = self.hand_primitives(pose, joints, forearm_dir_hand, shape)
+        hand = self.hand_primitives(pose, joints, forearm_dir_hand, shape, forearm_length)
         K = self.intrinsics
         s = self.sensor
         cached = scene is self._bg_scene

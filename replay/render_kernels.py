@@ -80,7 +80,8 @@ def ray_table(fx, fy, cx, cy, H, W):
 @kernel
 def clear_with_planes(planes, plane_labels, fx, fy, cx, cy, zbuf, labels):
     """Reset ``zbuf`` (H, W) float32 (mm along z, inf = empty) and ``labels`` (H, W) uint8, then
-    draw ``planes`` (Q, 4: n, d with n·p = d) with their ``plane_labels``."""
+    draw ``planes`` (Q, 5: n, d with n·p = d, and z_near: the plane is only there at depths
+    z >= z_near, so a table can start behind the hand) with their ``plane_labels``."""
     H, W = zbuf.shape
     for v in range(H):
         ry = (v - cy) / fy
@@ -92,7 +93,7 @@ def clear_with_planes(planes, plane_labels, fx, fy, cx, cy, zbuf, labels):
                 den = planes[q, 0] * rx + planes[q, 1] * ry + planes[q, 2]
                 if den != 0.0:
                     z = planes[q, 3] / den
-                    if 0.0 < z < best:
+                    if planes[q, 4] <= z < best and z > 0.0:
                         best = z
                         lab = plane_labels[q]
             zbuf[v, u] = best

@@ -151,6 +151,32 @@ def sample_wrist(rng: np.random.Generator, n: int) -> np.ndarray:
     return np.column_stack([rng.uniform(-0.6, 0.6, n), rng.uniform(-0.25, 0.3, n)])
 
 
+#: The forearm must run away from the camera at least this much (z of its unit direction):
+#: people hold a hand out in front of themselves, and the datasets' hands are nearest the camera.
+MIN_FOREARM_AWAY = 0.1
+#: Forearm length (fraction) when the hand's orientation points it at the camera anyway: the arm
+#: leaves the view; we keep a stub rather than let it hide the hand.
+FOREARM_STUB = 0.35
+
+
+def arm_for_view(q: np.ndarray, wrist: np.ndarray) -> tuple[np.ndarray, float]:
+    """Forearm direction (hand frame) and length factor for a hand at orientation ``q``.
+
+    Uses the sampled wrist (flexion, deviation); if the forearm would point at the camera, the
+    opposite flexion; if it still would, a stub (``FOREARM_STUB``).
+    """
+    from hhpe.replay.render import forearm_direction
+
+    R = quat_to_matrix(q)
+    best, best_z = None, -np.inf
+    for flex in (wrist[0], -wrist[0]):
+        d = forearm_direction(flex, wrist[1])
+        z = float((R @ d)[2])
+        if z > best_z:
+            best, best_z = d, z
+    return best, (1.0 if best_z >= MIN_FOREARM_AWAY else FOREARM_STUB)
+
+
 # -- scenes -----------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -180,13 +206,14 @@ def sample_scene(rng: np.random.Generator, wrist_mm: np.ndarray, forearm_cam: np
         n = np.array([rng.normal(0, 0.1), rng.normal(0, 0.1), 1.0])
         n /= np.linalg.norm(n)
         zw = max(rng.uniform(*config.wall_depth), wrist_mm[2] + 400.0)
-        planes.append([*n, n[2] * zw])
+        planes.append([*n, n[2] * zw, 0.0])
         qlabels.append(R.WALL)
     if rng.random() < config.p_table:
         n = np.array([rng.normal(0, 0.08), 1.0, rng.normal(0, 0.15)])
         n /= np.linalg.norm(n)
         below = wrist_mm + np.array([0.0, rng.uniform(150.0, 350.0), 0.0])
-        planes.append([*n, float(n @ below)])
+        # The table's near edge is behind the hand.
+        planes.append([*n, float(n @ below), wrist_mm[2] + rng.uniform(60.0, 300.0)])
         qlabels.append(R.TABLE)
     if rng.random() < config.p_body:
         elbow = wrist_mm + forearm_cam * 260.0
@@ -200,9 +227,10 @@ def sample_scene(rng: np.random.Generator, wrist_mm: np.ndarray, forearm_cam: np
         plabels.append(R.BODY)
         shoulder = torso + [0.0, -80.0, 0.0]
     for _ in range(rng.integers(0, config.max_clutter + 1)):
+        # Clutter stands behind the hand (the hand is the nearest thing, as in the datasets).
         for _try in range(10):
             uvz = [rng.uniform(0, intrinsics.width), rng.uniform(0, intrinsics.height),
-                   rng.uniform(400, 2000)]
+                   rng.uniform(wrist_mm[2] + 200.0, max(wrist_mm[2] + 400.0, 2200.0))]
             c = intrinsics.backproject(np.array(uvz))
             if np.linalg.norm(c - wrist_mm) > 250.0:
                 break
@@ -210,12 +238,13 @@ def sample_scene(rng: np.random.Generator, wrist_mm: np.ndarray, forearm_cam: np
             continue
         r = rng.uniform(20, 90)
         e = c + rng.normal(0, 1, 3) * rng.uniform(0, 150)
+        e[2] = max(e[2], c[2])
         prims.append([*c, r, *e, r * rng.uniform(0.5, 1.2)])
         plabels.append(R.CLUTTER)
     return R.Scene(
         prims=np.array(prims, dtype=np.float64).reshape(-1, 8),
         prim_labels=np.array(plabels, dtype=np.uint8),
-        planes=np.array(planes, dtype=np.float64).reshape(-1, 4),
+        planes=np.array(planes, dtype=np.float64).reshape(-1, 5),
         plane_labels=np.array(qlabels, dtype=np.uint8),
         shoulder_mm=shoulder,
         seed=int(rng.integers(0, 2**62)),

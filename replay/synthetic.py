@@ -119,7 +119,7 @@ class SyntheticSource(IndexedSource):
     def _sequence_scene(self) -> R.Scene:
         if self._scene is None:
             pose, wrist = self._keyframe(0)
-            fd = quat_to_matrix(pose[0:4]) @ R.forearm_direction(*wrist)
+            fd = quat_to_matrix(pose[0:4]) @ S.arm_for_view(pose[0:4], wrist)[0]
             self._scene = S.sample_scene(self._rng(2, 0), pose[4:7], fd, self.intrinsics,
                                          self.config.scene)
         return self._scene
@@ -134,7 +134,7 @@ class SyntheticSource(IndexedSource):
             pose = S.sample_poses(rng, 1, self.intrinsics, regime=self.config.regime,
                                   z_range=self.config.z_range, shape=shape)[0]
             wrist = S.sample_wrist(rng, 1)[0]
-            fd = quat_to_matrix(pose[0:4]) @ R.forearm_direction(*wrist)
+            fd = quat_to_matrix(pose[0:4]) @ S.arm_for_view(pose[0:4], wrist)[0]
             scene = S.sample_scene(rng, pose[4:7], fd, self.intrinsics, self.config.scene)
         else:
             k, r = divmod(index, self.keyframe_every)
@@ -145,11 +145,11 @@ class SyntheticSource(IndexedSource):
             wrist = wa + s * (wb - wa)
             shape = self._sequence_shape()
             scene = self._sequence_scene()
-        forearm_hand = R.forearm_direction(*wrist)
+        forearm_hand, length = S.arm_for_view(pose[0:4], wrist)
         elbow = pose[4:7] + quat_to_matrix(pose[0:4]) @ forearm_hand * R.FOREARM_LENGTH_MM * shape.scale
-        arm = S.upper_arm(scene, elbow)
+        arm = S.upper_arm(scene, elbow) if length == 1.0 else np.zeros((0, 8))
         out = self._renderer.render(
-            pose, shape=shape, forearm_dir_hand=forearm_hand, scene=scene, extra_prims=arm,
+            pose, shape=shape, forearm_dir_hand=forearm_hand, forearm_length=length, scene=scene, extra_prims=arm,
             extra_labels=np.full(len(arm), R.BODY, dtype=np.uint8), cache_scene=self.mode == "sequence",
             seed=int(np.random.SeedSequence([self.seed, 4, index]).generate_state(1)[0]))
         frame = Frame(

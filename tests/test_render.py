@@ -87,7 +87,7 @@ def wall_frames(sensor, z, n=4, K=NYU_KINECT):
     pose = np.zeros(52)
     pose[0] = 1.0
     pose[4:7] = [0, 0, -1000]  # behind the camera: not drawn
-    scene = R.Scene(planes=np.array([[0.0, 0, 1, z]]), plane_labels=np.array([R.WALL], np.uint8))
+    scene = R.Scene(planes=np.array([[0.0, 0, 1, z, 0.0]]), plane_labels=np.array([R.WALL], np.uint8))
     return np.stack([renderer.render(pose, scene=scene, seed=s).depth_mm for s in range(n)])
 
 
@@ -114,7 +114,7 @@ def test_occlusion_shadow_falls_on_the_emitter_far_side(sensor, K, side):
     pose[0] = 1.0
     pose[4:7] = [0, 0, -1000]
     scene = R.Scene(prims=np.array([[0.0, 0, 600, 60, 0, 0, 600, 60]]), prim_labels=np.array([R.CLUTTER], np.uint8),
-                    planes=np.array([[0.0, 0, 1, 1500]]), plane_labels=np.array([R.WALL], np.uint8))
+                    planes=np.array([[0.0, 0, 1, 1500, 0.0]]), plane_labels=np.array([R.WALL], np.uint8))
     out = renderer.render(pose, scene=scene, seed=1)
     v = round(K.cy)
     ball = np.flatnonzero(out.labels[v] == R.CLUTTER)

@@ -1,0 +1,259 @@
+"""``hhpe-record`` and ``hhpe-listen``. Each reports hhpe's typed errors once, in one line, exit code 2.
+
+- ``hhpe-record --source URI --out DIR [--frames N] [--mcap | --no-mcap]`` records any source
+  to hhpe's recording format (``replay:DIR`` plays it back). From an OAK it also records
+  depthai's own ``DIR.mcap`` next to it, with its sidecar ``DIR.mcap.json``
+  (``replay:DIR.mcap`` plays that); ``--mcap`` does the same for any other source, through a
+  host-only depthai pipeline.
+- ``hhpe-listen [--endpoint E] [--count N] [--out FILE.jsonl] [--timeout S]`` subscribes to
+  ``hhpe-stream``'s ZeroMQ messages and prints one line per message, or records them as JSON lines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import ExitStack, contextmanager
+from pathlib import Path
+from typing import Any, TextIO
+
+from hhpe.replay.errors import HhpeError
+
+
+def mcap_path_for(out: Path) -> Path:
+    """Where the .mcap of a recording directory goes: ``DIR.mcap`` next to ``DIR``."""
+    return out.with_name(out.name + ".mcap")
+
+
+class RecordError(HhpeError):
+    """A frame that cannot join the recording (e.g. the intrinsics changed mid-way)."""
+
+
+class _Terminated(Exception):
+    """SIGTERM, turned into an exception so the recording is closed properly."""
+
+
+def _run(main: Callable[[argparse.Namespace], int], parser: argparse.ArgumentParser,
+         argv: Sequence[str] | None) -> int:
+    args = parser.parse_args(argv)
+    try:
+        return main(args)
+    except HhpeError as e:
+        print(f"{parser.prog}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+@contextmanager
+def _sigterm_as_exception() -> Iterator[None]:
+    """While inside, SIGTERM raises :class:`_Terminated` in the main thread (where it is handled)."""
+    def handler(signum: int, frame: Any) -> None:
+        raise _Terminated
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+# -- hhpe-record ------------------------------------------------------------------------------
+
+def _open_for_recording(uri: str, out: Path, *, mcap: bool | None) -> tuple[Any, Path | None, bool]:
+    """(source, mcap path or None, whether the source itself records the mcap)."""
+    from hhpe.replay.sources import open_source, parse_uri
+
+    spec = parse_uri(uri)
+    if spec.scheme == "oak":
+        from hhpe.device.oak import OakSource, config_from_spec
+
+        config, policy = config_from_spec(spec)
+        path = None if mcap is False else mcap_path_for(out)
+
+        def report(status: Any) -> None:
+            if status.state in ("reconnecting", "lost"):
+                print(f"hhpe-record: {status.message}", file=sys.stderr)
+
+        source = OakSource(spec.path, config=config, reconnect=policy, record_mcap=path, on_status=report)
+        return source, path, True
+    return open_source(uri), (mcap_path_for(out) if mcap else None), False
+
+
+def _record(args: argparse.Namespace) -> int:
+    from hhpe.replay.recording import RecordingWriter
+
+    out = Path(args.out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        from hhpe.replay.recording import RecordingExistsError
+
+        raise RecordingExistsError(f"{out}: exists and is not an empty directory; refusing to overwrite a recording")
+    if args.frames is not None and args.frames < 1:
+        raise RecordError(f"--frames must be >= 1, got {args.frames}")
+    if args.mcap is not False and mcap_path_for(out).exists():
+        from hhpe.device.mcap import McapExistsError
+
+        raise McapExistsError(f"{mcap_path_for(out)}: exists; refusing to overwrite a recording")
+    n = 0
+    interrupted = False
+    t0 = time.monotonic()
+    with ExitStack() as stack, _sigterm_as_exception():
+        source, mcap_path, device_records = _open_for_recording(args.source, out, mcap=args.mcap)
+        stack.callback(source.close)
+        writer = mcap_writer = None
+        first = None
+        try:
+            for frame in source:
+                if writer is None:
+                    first = frame
+                    device = dict(getattr(source, "device_info", None) or getattr(source, "device", None) or {})
+                    device.setdefault("source", args.source)
+                    writer = stack.enter_context(RecordingWriter(out, intrinsics=frame.intrinsics, fps=source.fps,
+                                                                 device=device))
+                    if mcap_path is not None and not device_records:
+                        from hhpe.device.mcap import McapWriter
+
+                        mcap_writer = stack.enter_context(McapWriter(mcap_path, fps=source.fps, device=device))
+                try:
+                    writer.write(frame)
+                except ValueError as e:
+                    raise RecordError(f"{args.source}: frame {frame.index}: {e}") from None
+                if mcap_writer is not None:
+                    mcap_writer.write(frame)
+                n += 1
+                if not args.quiet and n % 30 == 0:
+                    print(f"\rrecorded {n} frames", end="", file=sys.stderr, flush=True)
+                if args.frames is not None and n >= args.frames:
+                    break
+        except (KeyboardInterrupt, _Terminated):
+            interrupted = True
+        # Leaving the stack closes the writers, then the source (an OAK's .mcap gets its footer
+        # when its pipeline stops).
+    if mcap_path is not None and device_records and first is not None and mcap_path.exists():
+        from hhpe.device.mcap import write_sidecar
+
+        write_sidecar(mcap_path, intrinsics=first.intrinsics, fps=source.fps,
+                      device=getattr(source, "device_info", None), frames=None)
+    dt = time.monotonic() - t0
+    if not args.quiet and n >= 30:
+        print(file=sys.stderr)
+    extra = f" and {mcap_path}" if mcap_path is not None and mcap_path.exists() else ""
+    print(f"recorded {n} frames from {args.source} to {out}{extra} in {dt:.1f} s"
+          f"{' (interrupted)' if interrupted else ''}")
+    if n == 0:
+        print(f"hhpe-record: error: {args.source} delivered no frame", file=sys.stderr)
+        return 2
+    return 130 if interrupted else 0
+
+
+def record_main(argv: Sequence[str] | None = None) -> int:
+    """``hhpe-record --source URI --out DIR``: record a source to hhpe's recording format."""
+    p = argparse.ArgumentParser(prog="hhpe-record", description=(
+        "Record any source (oak, oak:MXID, replay:..., synthetic:...) to hhpe's recording format, "
+        "which replay:DIR plays back. From an OAK, depthai's own DIR.mcap is recorded next to it."))
+    p.add_argument("--source", required=True, help="source URI, e.g. oak or synthetic:oak?frames=300")
+    p.add_argument("--out", required=True, help="directory to create (must not exist or be empty)")
+    p.add_argument("--frames", type=int, default=None, help="stop after N frames (default: end of source or Ctrl-C)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--mcap", dest="mcap", action="store_true", default=None,
+                   help="also record DIR.mcap through depthai (default for OAK sources)")
+    g.add_argument("--no-mcap", dest="mcap", action="store_false", help="do not record the .mcap")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    return _run(_record, p, argv)
+
+
+# -- hhpe-listen ------------------------------------------------------------------------------
+
+def message_line(msg: Any) -> str:
+    """One human line for a joints or status message."""
+    from hhpe.pipeline.wire import StatusMessage
+
+    if isinstance(msg, StatusMessage):
+        return f"status {msg.state}: {msg.message}"
+    total = msg.latency_ms.get("total")
+    err = msg.error_mm
+    degraded = msg.header.get("degraded")
+    return (f"seq {msg.seq:6d}  frame {msg.frame_index:6d}  {msg.status:<8s}  total {total:7.2f} ms"
+            + (f"  error {err:6.1f} mm" if err is not None else "")
+            + (f"  degraded: {', '.join(degraded)}" if degraded else ""))
+
+
+def message_record(msg: Any) -> dict:
+    """A JSON-ready record of a message: ``{"header": ..., "joints_mm": 21 x [x, y, z] (null for NaN),
+    "raw_joints_mm": ... (with raw joints)}`` or ``{"status": header}``."""
+    from hhpe.pipeline.wire import StatusMessage
+    from hhpe.replay.recording import joints_to_json
+
+    if isinstance(msg, StatusMessage):
+        return {"status": msg.header}
+    record = {"header": msg.header, "joints_mm": joints_to_json(msg.joints)}
+    if msg.raw_joints is not None:
+        record["raw_joints_mm"] = joints_to_json(msg.raw_joints)
+    return record
+
+
+def _listen(args: argparse.Namespace) -> int:
+    from hhpe.pipeline.client import subscribe
+
+    if args.count is not None and args.count < 1:
+        raise HhpeError(f"--count must be >= 1, got {args.count}")
+    if args.timeout is not None and args.timeout <= 0:
+        raise HhpeError(f"--timeout must be > 0, got {args.timeout}")
+    n = 0
+    with ExitStack() as stack, _sigterm_as_exception():
+        out: TextIO | None = None
+        if args.out:
+            try:
+                out = stack.enter_context(open(args.out, "w", encoding="utf-8"))
+            except OSError as e:
+                raise HhpeError(f"{args.out}: cannot write ({e.strerror})") from None
+        sub = stack.enter_context(subscribe(args.endpoint, timeout_s=args.timeout, latest_only=args.latest,
+                                            include_status=args.status))
+        try:
+            for msg in sub:
+                if out is not None:
+                    out.write(json.dumps(message_record(msg), separators=(",", ":"), allow_nan=False) + "\n")
+                    out.flush()
+                if not args.quiet:
+                    print(message_line(msg), flush=True)
+                n += 1
+                if args.count is not None and n >= args.count:
+                    break
+        except _Terminated:
+            pass
+        malformed, skipped = sub.malformed, sub.skipped
+    note = f" ({malformed} malformed, {skipped} skipped as stale)" if malformed or skipped else ""
+    print(f"hhpe-listen: {n} messages from {args.endpoint}{note}"
+          + (f" to {args.out}" if args.out else ""), file=sys.stderr)
+    if n == 0 or (args.count is not None and n < args.count):
+        got = "no message" if n == 0 else f"only {n} of {args.count} messages"
+        print(f"hhpe-listen: {got} within {args.timeout:g} s" if args.timeout else f"hhpe-listen: {got}",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def listen_main(argv: Sequence[str] | None = None) -> int:
+    """``hhpe-listen``: print or record what ``hhpe-stream`` publishes."""
+    from hhpe.pipeline.zmq_sink import DEFAULT_ENDPOINT
+
+    p = argparse.ArgumentParser(prog="hhpe-listen", description=(
+        "Subscribe to hhpe-stream's ZeroMQ messages (wire format v1) and print one line per message "
+        "(seq, frame, status, total latency, error), or record them as JSON lines."))
+    p.add_argument("--endpoint", default=DEFAULT_ENDPOINT,
+                   help=f"where the stream publishes (default {DEFAULT_ENDPOINT})")
+    p.add_argument("--count", type=int, default=None, help="stop after N messages")
+    p.add_argument("--out", metavar="FILE.jsonl", help="record the messages (header and joints) as JSON lines")
+    p.add_argument("--timeout", type=float, default=None, help="stop after S seconds without a message")
+    p.add_argument("--latest", action="store_true", help="skip to the newest message when behind")
+    p.add_argument("--status", action="store_true", help="also show status messages (device reconnects)")
+    p.add_argument("--quiet", action="store_true", help="do not print a line per message")
+    return _run(_listen, p, argv)

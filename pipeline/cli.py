@@ -104,3 +104,44 @@ def bench_sources_main(argv: Sequence[str] | None = None) -> int:
         return 0
 
     return _run(main, p, argv)
+
+
+# -- hhpe-bench-estimator ---------------------------------------------------------------------
+
+def bench_estimator_main(argv: Sequence[str] | None = None) -> int:
+    """``hhpe-bench-estimator``: per-stage inference time of a variant on rendered frames."""
+    p = argparse.ArgumentParser(prog="hhpe-bench-estimator", description=(
+        "Per-stage inference time (segmentation, crops, each layer's ONNX calls) of estimator "
+        "variants on a source, one thread, after a warm-up."))
+    p.add_argument("--source", default="synthetic:nyu-test?frames=300")
+    p.add_argument("--variants", default="hier_sa,holi,holi_derot,holi_sa")
+    p.add_argument("--models", default=None, help="model folder (default: the shipped models)")
+    p.add_argument("--json", metavar="PATH")
+
+    def main(args: argparse.Namespace) -> int:
+        from hhpe.pipeline.estimator import ModelSet, create_estimator
+        from hhpe.replay.sources import open_source
+
+        src = open_source(args.source)
+        frames = [src[i] for i in range(len(src))]
+        models = ModelSet(args.models)
+        results = {}
+        for v in args.variants.split(","):
+            est = create_estimator(v, models)
+            for f in frames[:10]:
+                est(f.depth_mm, f.intrinsics)
+            lat: dict[str, list[float]] = {}
+            for f in frames:
+                for k, ms in est(f.depth_mm, f.intrinsics).latency_ms.items():
+                    lat.setdefault(k, []).append(ms)
+            results[v] = {k: {"p50_ms": round(float(np.median(x)), 3), "p90_ms": round(float(np.percentile(x, 90)), 3),
+                              "frames": len(x)} for k, x in lat.items()}
+            print(f"{v}:")
+            for k, r in results[v].items():
+                print(f"  {k:<14} p50 {r['p50_ms']:7.3f} ms   p90 {r['p90_ms']:7.3f} ms   ({r['frames']} frames)")
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump({"source": args.source, "results": results}, fh, indent=2)
+        return 0
+
+    return _run(main, p, argv)

@@ -7,6 +7,8 @@ Presets (camera, sensor, views, background):
 - ``oak``: OAK-D stereo depth (640×400), active-stereo noise, NYU-like views, background.
 - ``icvl``: ICVL's 320×240 camera, structured-light-like noise, NYU-like views.
 - ``clean``: NYU camera, ideal depth (no noise, no shadows), no background.
+- ``nyu-test``, ``full-test``: the held-out test sets (``TEST_SETS``): fixed seeds, 2000
+  independent frames of ``nyu`` and ``full``; only ``frames`` (fewer) may be given.
 
 Options: ``seed`` (default 0), ``frames`` (default 3000), ``mode`` (``sequence``: smooth
 video-like motion between random keyframes every ``keyframe_every`` frames; ``iid``:
@@ -51,6 +53,14 @@ PRESETS: dict[str, SyntheticConfig] = {
     "oak": SyntheticConfig("oak", OAK_D_640x400, R.OAK_STEREO),
     "icvl": SyntheticConfig("icvl", ICVL_CAMERA, R.KINECT, z_range=(250.0, 600.0)),
     "clean": SyntheticConfig("clean", NYU_KINECT, R.IDEAL, scene=S.NO_SCENE),
+}
+
+
+#: Held-out test sets (Sec. 5.1 of the paper, on our renderer): preset, seed, frames. Their
+#: seeds are disjoint from every training seed of hhpe-train (100, 200, 900, 901).
+TEST_SETS: dict[str, tuple[str, int, int]] = {
+    "nyu-test": ("nyu", 1001, 2000),   # NYU-like views, Kinect noise, scene background
+    "full-test": ("full", 1002, 2000),  # the full range of views
 }
 
 
@@ -174,8 +184,17 @@ def open_synthetic(preset: str = "nyu", **kwargs) -> SyntheticSource:
 
 @register_source("synthetic")
 def _from_spec(spec: SourceSpec) -> SyntheticSource:
-    spec.check_options({"seed", "frames", "mode", "keyframe_every", "hand_scale"})
     preset = spec.path or "nyu"
+    if preset in TEST_SETS:
+        spec.check_options({"frames"})
+        base, seed, n = TEST_SETS[preset]
+        frames = spec.int_option("frames", n)
+        if not 1 <= frames <= n:
+            raise SourceError(f"{spec.uri}: the test set has {n} frames; frames must be 1..{n}")
+        src = SyntheticSource(PRESETS[base], seed=seed, frames=frames, mode="iid")
+        src.name = f"synthetic:{preset}"
+        return src
+    spec.check_options({"seed", "frames", "mode", "keyframe_every", "hand_scale"})
     if preset not in PRESETS:
         raise SourceError(f"{spec.uri}: unknown synthetic preset {preset!r}; known: {', '.join(PRESETS)}")
     config = PRESETS[preset]

@@ -1,0 +1,158 @@
+"""Training data for the cascades: rendered frames, localised and cropped as at run time.
+
+Each chunk is a folder of ``.npy`` files (no pickle) with, per frame:
+
+- ``image``   (N, S, S) uint8   the normalised cube crop, ``(x + 1) / 2 · 255`` (255 = background)
+- ``centre``  (N, 3) float32    the *detected* hand centre, mm, camera frame
+- ``camera``  (N, 4) float32    fx, fy, cx, cy of the frame
+- ``joints``  (N, 21, 3) float32 ground truth in crop coordinates (see hhpe.pipeline.segment)
+- ``joints_mm`` (N, 21, 3) float32 ground truth, mm, camera frame
+- ``located`` (N,) bool          whether the runtime localiser found a hand
+
+Chunks are written atomically (a temporary folder renamed into place), so an interrupted run
+resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hhpe.models.camera import Intrinsics
+from hhpe.pipeline.segment import DEFAULT_LOCATE, HandLocator, camera_to_crop, crop_to_camera
+
+CROP_SIZE = 64
+FIELDS = ("image", "centre", "camera", "joints", "joints_mm", "located")
+
+
+@dataclass(frozen=True)
+class ChunkSpec:
+    """Frames [start, start + count) of ``synthetic:<preset>?seed=<seed>&mode=iid``."""
+
+    preset: str
+    seed: int
+    start: int
+    count: int
+    hand_scale: tuple[float, float] = (1.0, 1.0)
+
+    @property
+    def name(self) -> str:
+        return f"{self.preset}-s{self.seed}-{self.start:07d}-{self.count}"
+
+
+def encode_image(x: np.ndarray) -> np.ndarray:
+    return np.clip(np.rint((x + 1.0) * 127.5), 0, 255).astype(np.uint8)
+
+
+def decode_image(q: np.ndarray) -> np.ndarray:
+    return q.astype(np.float32) * (2.0 / 255.0) - 1.0
+
+
+def render_chunk(spec: ChunkSpec, out_dir: Path) -> Path:
+    """Render, localise and crop one chunk into ``out_dir/spec.name`` (skipped if it exists)."""
+    from dataclasses import replace
+
+    from hhpe.replay.synthetic import PRESETS, SyntheticSource
+
+    final = out_dir / spec.name
+    if (final / "done.json").is_file():
+        return final
+    config = replace(PRESETS[spec.preset], hand_scale=spec.hand_scale)
+    src = SyntheticSource(config, seed=spec.seed, frames=spec.start + spec.count, mode="iid")
+    loc = HandLocator(DEFAULT_LOCATE, size=CROP_SIZE)
+    n = spec.count
+    data = {
+        "image": np.full((n, CROP_SIZE, CROP_SIZE), 255, np.uint8),
+        "centre": np.zeros((n, 3), np.float32),
+        "camera": np.zeros((n, 4), np.float32),
+        "joints": np.zeros((n, 21, 3), np.float32),
+        "joints_mm": np.zeros((n, 21, 3), np.float32),
+        "located": np.zeros(n, bool),
+    }
+    buf = np.empty((CROP_SIZE, CROP_SIZE), np.float32)
+    for k in range(n):
+        f = src.read(spec.start + k)
+        K = f.intrinsics
+        data["camera"][k] = (K.fx, K.fy, K.cx, K.cy)
+        data["joints_mm"][k] = f.joints_mm
+        centre = loc.locate(f.depth_mm, K)
+        if centre is None:
+            continue
+        crop = loc.crop(f.depth_mm, K, centre, out=buf)
+        data["image"][k] = encode_image(crop.image)
+        data["centre"][k] = centre
+        data["joints"][k] = crop.to_crop(f.joints_mm)
+        data["located"][k] = True
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{spec.name}-", dir=out_dir))
+    for key, value in data.items():
+        np.save(tmp / f"{key}.npy", value, allow_pickle=False)
+    (tmp / "done.json").write_text(json.dumps({**asdict(spec), "located": int(data["located"].sum())}) + "\n")
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    return final
+
+
+def render_chunks(specs: list[ChunkSpec], out_dir: Path, *, workers: int = 2, progress=None) -> list[Path]:
+    """Render every chunk (in ``workers`` processes), skipping those already done."""
+    todo = [s for s in specs if not (out_dir / s.name / "done.json").is_file()]
+    done = [out_dir / s.name for s in specs if s not in todo]
+    if progress:
+        progress(len(done), len(specs))
+    if todo:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for path in pool.map(render_chunk, todo, [out_dir] * len(todo)):
+                done.append(path)
+                if progress:
+                    progress(len(done), len(specs))
+    return sorted(done)
+
+
+@dataclass
+class Dataset:
+    """Chunks concatenated in memory."""
+
+    image: np.ndarray
+    centre: np.ndarray
+    camera: np.ndarray
+    joints: np.ndarray
+    joints_mm: np.ndarray
+    located: np.ndarray
+
+    @classmethod
+    def load(cls, paths: list[Path], *, located_only: bool = True) -> Dataset:
+        parts = {k: [] for k in FIELDS}
+        for p in paths:
+            for k in FIELDS:
+                parts[k].append(np.load(p / f"{k}.npy", allow_pickle=False))
+        d = cls(**{k: np.concatenate(v) for k, v in parts.items()})
+        return d.subset(d.located) if located_only else d
+
+    def subset(self, sel: np.ndarray) -> Dataset:
+        return Dataset(**{k: getattr(self, k)[sel] for k in FIELDS})
+
+    def __len__(self) -> int:
+        return len(self.image)
+
+    def intrinsics(self, i: int) -> Intrinsics:
+        fx, fy, cx, cy = (float(v) for v in self.camera[i])
+        return Intrinsics(fx, fy, cx, cy, 640, 480)
+
+    def crop_to_mm(self, crop_xyz: np.ndarray, cube_mm: float = DEFAULT_LOCATE.cube_mm) -> np.ndarray:
+        """(N, J, 3) crop coordinates of every frame → mm, camera frame."""
+        out = np.empty(crop_xyz.shape, dtype=np.float64)
+        for i in range(len(self)):
+            out[i] = crop_to_camera(crop_xyz[i], self.centre[i], cube_mm, self.intrinsics(i))
+        return out
+
+
+__all__ = ["CROP_SIZE", "ChunkSpec", "Dataset", "camera_to_crop", "crop_to_camera", "decode_image",
+           "encode_image", "render_chunk", "render_chunks"]

@@ -1,0 +1,161 @@
+"""Export the trained cascades to ONNX (fixed opset), quantise them statically to INT8 (QDQ,
+calibrated on rendered frames), compare INT8 with fp32, and write the manifest.
+
+Run time (``hhpe.pipeline.estimator``) only ever sees the ONNX files and the manifest.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import torch
+from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+from onnxruntime.quantization.shape_inference import quant_pre_process
+
+from hhpe.models import nets
+from hhpe.models.data import Dataset
+from hhpe.models.train import Cascade, in_plane_angle, lambda_crops, load_state, patches
+
+OPSET = 17
+MANIFEST = "manifest.json"
+
+
+def load_cascade(workdir: Path) -> Cascade:
+    """The trained nets of ``workdir`` (checkpoints marked done) with their Φ scales."""
+    meta = json.loads((workdir / "cascade.json").read_text())
+    hidden = int(meta["holi_hidden"])
+    make = {
+        "hier_sa.init": lambda: nets.Regressor(18),
+        "hier_sa.ref0": lambda: nets.HeadsNet(48, nets.LAMBDA_CROP, 6),
+        "hier_sa.l1": lambda: nets.HeadsNet(3, nets.PATCH, 5),
+        "hier_sa.l2": lambda: nets.HeadsNet(3, nets.PATCH, 5),
+        "hier_sa.l3": lambda: nets.HeadsNet(3, nets.PATCH, 5),
+        "holi": lambda: nets.Regressor(63, hidden=hidden),
+        "holi_sa.ref": lambda: nets.HeadsNet(48, nets.LAMBDA_CROP, 21),
+        "holi_derot.rot": lambda: nets.Regressor(2),
+        "holi_derot.pose": lambda: nets.Regressor(63),
+    }
+    c = Cascade(b=dict(meta["b"]))
+    for name, fn in make.items():
+        ckpt = workdir / "ckpt" / name
+        js = Path(f"{ckpt}.json")
+        if js.is_file() and json.loads(js.read_text()).get("done"):
+            m = fn()
+            load_state(ckpt, m, None)
+            c.nets[name] = m.eval()
+    return c
+
+
+def stage_inputs(c: Cascade, val: Dataset, n: int = 256) -> dict[str, np.ndarray]:
+    """Representative inputs of every network, made by running the torch cascade on ``n`` frames."""
+    idx = np.arange(min(n, len(val)))
+    x = torch.from_numpy(val.image[idx]).float()[:, None] * (2.0 / 255.0) - 1.0
+    out: dict[str, np.ndarray] = {}
+    with torch.no_grad():
+        for name, m in c.nets.items():
+            if isinstance(m, nets.Regressor):
+                out[name] = x.numpy()
+        if "hier_sa.init" in c.nets:
+            j, lam = c.nets["hier_sa.init"](x)
+            s0 = j.view(-1, 6, 3)
+            out["hier_sa.ref0"] = lambda_crops(lam, in_plane_angle(s0), s0, c.b["hier_sa.ref0"])[0].numpy()
+            truth = torch.from_numpy(val.joints[idx])
+            th = in_plane_angle(s0)
+            # Layers 1-3: patches around the true previous layer (representative for calibration).
+            for layer in (1, 2, 3):
+                name = f"hier_sa.l{layer}"
+                if name in c.b:
+                    prev = truth[:, 5 * layer - 4: 5 * layer + 1]
+                    out[name] = patches(x, th, prev, c.b[name])[0].numpy()
+        if "holi_sa.ref" in c.nets:
+            j, lam = c.nets["holi"](x)
+            s = j.view(-1, 21, 3)
+            out["holi_sa.ref"] = lambda_crops(lam, in_plane_angle(s), s, c.b["holi_sa.ref"])[0].numpy()
+    return out
+
+
+def export_onnx(model: torch.nn.Module, example: np.ndarray, path: Path) -> None:
+    model.eval()
+    regressor = isinstance(model, nets.Regressor)
+    names_out = ["joints", "lambda"] if regressor else ["heads"]
+    torch.onnx.export(model, (torch.from_numpy(example[:1]),), str(path), opset_version=OPSET,
+                      input_names=["input"], output_names=names_out, dynamo=False,
+                      dynamic_axes={"input": {0: "n"}, **{k: {0: "n"} for k in names_out}})
+
+
+class _Reader(CalibrationDataReader):
+    def __init__(self, data: np.ndarray, batch: int = 16) -> None:
+        self.items = [{"input": data[i:i + batch]} for i in range(0, len(data), batch)]
+        self.i = 0
+
+    def get_next(self):
+        if self.i >= len(self.items):
+            return None
+        self.i += 1
+        return self.items[self.i - 1]
+
+
+def quantize(fp32: Path, int8: Path, calib: np.ndarray) -> None:
+    pre = fp32.with_suffix(".pre.onnx")
+    quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=True)
+    quantize_static(str(pre), str(int8), _Reader(calib), quant_format=QuantFormat.QDQ, per_channel=True,
+                    activation_type=QuantType.QInt8, weight_type=QuantType.QInt8)
+    pre.unlink()
+
+
+def session(path: Path) -> ort.InferenceSession:
+    o = ort.SessionOptions()
+    o.intra_op_num_threads = 1
+    o.inter_op_num_threads = 1
+    o.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    o.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(str(path), o, providers=["CPUExecutionProvider"])
+
+
+def sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def export_cascade(c: Cascade, val: Dataset, out_dir: Path, *, workdir: Path, keep_fp32: bool = False) -> dict:
+    """Write ``<net>.int8.onnx`` for every trained net and ``manifest.json`` into ``out_dir``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fp32_dir = workdir / "fp32"
+    fp32_dir.mkdir(parents=True, exist_ok=True)
+    inputs = stage_inputs(c, val)
+    meta = json.loads((workdir / "cascade.json").read_text()) if (workdir / "cascade.json").is_file() else {}
+    models = {}
+    for name, m in c.nets.items():
+        x = inputs[name].astype(np.float32)
+        f32 = fp32_dir / f"{name}.onnx"
+        i8 = out_dir / f"{name}.int8.onnx"
+        export_onnx(m, x, f32)
+        quantize(f32, i8, x)
+        a, b = session(f32), session(i8)
+        ya, yb = a.run(None, {"input": x})[0], b.run(None, {"input": x})[0]
+        if keep_fp32:
+            (out_dir / f"{name}.fp32.onnx").write_bytes(f32.read_bytes())
+        models[name] = {
+            "file": i8.name,
+            "sha256": sha256(i8),
+            "inputs": [{"name": i.name, "shape": i.shape, "type": i.type} for i in b.get_inputs()],
+            "outputs": [{"name": o.name, "shape": o.shape, "type": o.type} for o in b.get_outputs()],
+            "parameters": nets.parameter_count(m),
+            "fp32_bytes": 4 * nets.parameter_count(m),
+            "int8_vs_fp32_mean_abs_output": float(np.abs(ya - yb).mean()),
+        }
+        print(f"export {name}: int8 vs fp32 mean |Δoutput| {models[name]['int8_vs_fp32_mean_abs_output']:.5f}",
+              file=sys.stderr)
+    manifest = {
+        "format": "hhpe-models", "version": 1, "opset": OPSET, "quantisation": "static INT8 QDQ, per channel",
+        "crop": {"size": nets.IMAGE, "cube_mm": 300.0}, "lambda": nets.LAMBDA, "lambda_crop": nets.LAMBDA_CROP,
+        "patch": nets.PATCH, "b": c.b, "models": models,
+        "training": {k: meta.get(k) for k in ("train_frames", "val_frames", "data")},
+        "evaluation": {},
+    }
+    (out_dir / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    return manifest

@@ -1,0 +1,85 @@
+"""The networks (torch; training only — run time uses their ONNX exports).
+
+Inputs are the normalised 64×64 cube crop (hhpe.pipeline.segment); the multi-resolution inputs
+of the paper (full, /2, /4) are made inside the networks by 2×2 average pooling, so the
+exported models take the one crop. Joint outputs are crop coordinates (layer-0 initialisers and
+holistic nets) or offsets/residuals in the attended space of Φ (refinement and layer nets).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+IMAGE = 64          # crop size
+LAMBDA = 16         # side of the feature maps Λ given to refinement stages
+LAMBDA_CROP = 8     # side of Φ's crops of Λ
+PATCH = 24          # side of the per-finger multi-resolution patches of layers 1–3
+
+
+def _conv(cin: int, cout: int, k: int = 3) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, k, padding=k // 2), nn.ReLU(inplace=True))
+
+
+class MultiRes(nn.Module):
+    """Three branches on the crop at full, /2 and /4 resolution, joined at 8×8.
+
+    Returns the joined features (N, F) and Λ, the full-resolution branch's 16×16 maps.
+    """
+
+    def __init__(self, c0: int = 16, c1: int = 32, c2: int = 48) -> None:
+        super().__init__()
+        self.full_a = nn.Sequential(_conv(1, c0, 5), nn.MaxPool2d(2), _conv(c0, c1), nn.MaxPool2d(2), _conv(c1, c2))
+        self.full_b = nn.MaxPool2d(2)
+        self.halfres = nn.Sequential(_conv(1, c0, 5), nn.MaxPool2d(2), _conv(c0, c1), nn.MaxPool2d(2))
+        self.quarterres = nn.Sequential(_conv(1, c0), _conv(c0, c1), nn.MaxPool2d(2))
+        self.pool = nn.AvgPool2d(2)
+        self.lambda_channels = c2
+        self.features = (c2 + 2 * c1) * 8 * 8
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x2 = self.pool(x)
+        x4 = self.pool(x2)
+        lam = self.full_a(x)
+        f = torch.cat([self.full_b(lam), self.halfres(x2), self.quarterres(x4)], dim=1)
+        return f.flatten(1), lam
+
+
+class Regressor(nn.Module):
+    """MultiRes → FC → FC: ``n_out`` values (and Λ)."""
+
+    def __init__(self, n_out: int, hidden: int = 256, widths: tuple[int, int, int] = (16, 32, 48)) -> None:
+        super().__init__()
+        self.body = MultiRes(*widths)
+        self.head = nn.Sequential(nn.Linear(self.body.features, hidden), nn.ReLU(inplace=True),
+                                  nn.Dropout(0.1), nn.Linear(hidden, n_out))
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        f, lam = self.body(x)
+        return self.head(f), lam
+
+
+class HeadsNet(nn.Module):
+    """A small CNN on crops with one linear head per joint (or finger): (N, heads, 3).
+
+    The caller keeps head k for crop k (the crops of a frame are batched together).
+    """
+
+    def __init__(self, cin: int, size: int, heads: int, width: int = 64, hidden: int = 256) -> None:
+        super().__init__()
+        layers = [_conv(cin, width // 2), nn.MaxPool2d(2), _conv(width // 2, width)]
+        s = size // 2
+        if s >= 12:
+            layers += [nn.MaxPool2d(2), _conv(width, width)]
+            s //= 2
+        self.body = nn.Sequential(*layers)
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(width * s * s, hidden), nn.ReLU(inplace=True),
+                                  nn.Linear(hidden, heads * 3))
+        self.heads = heads
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.body(x)).view(-1, self.heads, 3)
+
+
+def parameter_count(*modules: nn.Module) -> int:
+    return sum(p.numel() for m in modules for p in m.parameters())

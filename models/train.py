@@ -1,0 +1,475 @@
+"""``hhpe-train``: render data, train the cascades layer by layer, export ONNX, quantise INT8.
+
+Stages, in order (each trained on the previous stage's *predicted* outputs, as the paper does):
+
+- ``hier_sa.init``  f_0^0: the six layer-0 joints from the multi-resolution crop, and Λ.
+- ``hier_sa.ref0``  K0 = 1 refinement: per layer-0 joint, Φ crops Λ around the estimate, rotated
+                    upright, and a regressor predicts the residual in that space (Eq. 5–6).
+- ``hier_sa.l1..l3`` initialisers of layers 1–3 on rotated multi-resolution patches centred on
+                    the previous layer's joints; offsets in the rotated space (Sec. 4.3).
+- ``holi``          Holi: one CNN for the whole pose.
+- ``holi_sa.ref``   Holi_SA: Holi's pose refined joint by joint with spatial attention on its Λ.
+- ``holi_derot.rot``, ``holi_derot.pose``  Holi_Derot: in-plane rotation, then a CNN on the
+                    de-rotated crop.
+
+The scale b of every Φ comes from training statistics (Sec. 4.3): twice the mean absolute offset
+(or residual) in the rotated space, and never below what the feature-map resolution allows.
+Checkpoints (``.npz`` state, no pickle) after every epoch; ``--resume`` continues.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from hhpe.models import nets
+from hhpe.models import torch_attention as TA
+from hhpe.models.data import ChunkSpec, Dataset, render_chunks
+from hhpe.models.hand import LAYER_JOINTS
+
+WRIST, MIDDLE_MCP = 0, 3
+TRAIN_SEEDS = {"nyu": 100, "full": 200}
+VAL_SEEDS = {"nyu": 900, "full": 901}
+
+
+# -- progress and checkpoints ---------------------------------------------------------------------
+
+class Progress:
+    """A one-line progress bar on stderr."""
+
+    def __init__(self, label: str, total: int) -> None:
+        self.label, self.total, self.t0, self.last = label, max(total, 1), time.time(), 0.0
+
+    def update(self, done: int, **info: float) -> None:
+        now = time.time()
+        if now - self.last < 0.5 and done < self.total:
+            return
+        self.last = now
+        frac = done / self.total
+        bar = "#" * int(frac * 30)
+        eta = (now - self.t0) / max(frac, 1e-9) * (1 - frac)
+        extra = " ".join(f"{k} {v:.4g}" for k, v in info.items())
+        print(f"\r{self.label:<16} [{bar:<30}] {frac * 100:5.1f}% eta {eta:5.0f}s {extra}   ",
+              end="" if done < self.total else "\n", file=sys.stderr, flush=True)
+
+
+def _files(path: Path) -> tuple[Path, Path]:
+    # Stage names contain dots ("hier_sa.init"): append suffixes, never replace them.
+    return Path(f"{path}.npz"), Path(f"{path}.json")
+
+
+def save_state(path: Path, model: nn.Module, opt: torch.optim.Optimizer | None, meta: dict) -> None:
+    arrays = {f"model/{k}": v.detach().cpu().numpy() for k, v in model.state_dict().items()}
+    if opt is not None:
+        for i, st in opt.state_dict()["state"].items():
+            for k, v in st.items():
+                arrays[f"opt/{i}/{k}"] = np.asarray(v.cpu().numpy() if torch.is_tensor(v) else v)
+    npz, js = _files(path)
+    tmp = Path(f"{path}.tmp.npz")
+    np.savez(tmp, **arrays)
+    tmp.replace(npz)
+    js.write_text(json.dumps(meta, indent=2) + "\n")
+
+
+def load_state(path: Path, model: nn.Module, opt: torch.optim.Optimizer | None) -> dict:
+    npz, js = _files(path)
+    with np.load(npz, allow_pickle=False) as z:
+        model.load_state_dict({k[6:]: torch.from_numpy(z[k]) for k in z.files if k.startswith("model/")})
+        if opt is not None:
+            sd = opt.state_dict()
+            state: dict[int, dict] = {}
+            for k in z.files:
+                if k.startswith("opt/"):
+                    _, i, name = k.split("/", 2)
+                    v = z[k]
+                    state.setdefault(int(i), {})[name] = torch.tensor(v) if name == "step" else torch.from_numpy(v)
+            sd["state"] = state
+            opt.load_state_dict(sd)
+    return json.loads(js.read_text())
+
+
+# -- geometry helpers (torch) -------------------------------------------------------------------
+
+def in_plane_angle(joints: torch.Tensor) -> torch.Tensor:
+    v = joints[:, MIDDLE_MCP, :2] - joints[:, WRIST, :2]
+    return torch.atan2(-v[:, 0], -v[:, 1])
+
+
+def residual_targets(A: torch.Tensor, b: float, prev: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+    """Targets in the attended space: xy of ``truth`` through Φ⁻¹, z as (z* - z) / b."""
+    xy = TA.to_attention(A, truth[:, None])[:, 0, :2]
+    return torch.cat([xy, ((truth[:, 2] - prev[:, 2]) / b)[:, None]], dim=1)
+
+
+def apply_residual(A: torch.Tensor, b: float, prev: torch.Tensor, res: torch.Tensor) -> torch.Tensor:
+    xy = TA.from_attention(A, torch.cat([res[:, :2], torch.zeros_like(res[:, :1])], 1)[:, None])[:, 0, :2]
+    return torch.cat([xy, (prev[:, 2] + b * res[:, 2])[:, None]], dim=1)
+
+
+def pyramid(img: torch.Tensor) -> list[torch.Tensor]:
+    x2 = nn.functional.avg_pool2d(img, 2)
+    return [img, x2, nn.functional.avg_pool2d(x2, 2)]
+
+
+def patches(img: torch.Tensor, theta: torch.Tensor, centres: torch.Tensor,
+            b: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Multi-resolution patches (N·K, 3, PATCH, PATCH) around ``centres`` (N, K, 3) and their Φ."""
+    N, K = centres.shape[:2]
+    th = theta[:, None].expand(N, K).reshape(-1)
+    t = centres[..., :2].reshape(-1, 2)
+    out = []
+    for level, src in enumerate(pyramid(img)):
+        A = TA.attention_matrix(th, t, b * 2**level)
+        src_k = src.repeat_interleave(K, dim=0)
+        out.append(TA.warp(src_k, A, (nets.PATCH, nets.PATCH), pad=1.0))
+    return torch.cat(out, dim=1), TA.attention_matrix(th, t, b)
+
+
+def lambda_crops(lam: torch.Tensor, theta: torch.Tensor, joints: torch.Tensor,
+                 b: float) -> tuple[torch.Tensor, torch.Tensor]:
+    N, K = joints.shape[:2]
+    th = theta[:, None].expand(N, K).reshape(-1)
+    A = TA.attention_matrix(th, joints[..., :2].reshape(-1, 2), b)
+    return TA.warp(lam.repeat_interleave(K, dim=0), A, (nets.LAMBDA_CROP, nets.LAMBDA_CROP)), A
+
+
+def select_heads(out: torch.Tensor, K: int) -> torch.Tensor:
+    """(N·K, K, 3) → (N·K, 3): head k for crop k."""
+    idx = torch.arange(out.shape[0]) % K
+    return out[torch.arange(out.shape[0]), idx]
+
+
+# -- the training loop --------------------------------------------------------------------------
+
+@dataclass
+class Trainer:
+    workdir: Path
+    train: Dataset
+    val: Dataset
+    batch: int = 128
+    lr: float = 1e-3
+    epochs: dict[str, int] = field(default_factory=dict)
+    samples_per_epoch: int = 40000
+    seed: int = 0
+
+    def images(self, d: Dataset, idx: np.ndarray) -> torch.Tensor:
+        x = torch.from_numpy(d.image[idx]).float() * (2.0 / 255.0) - 1.0
+        return x[:, None]
+
+    def fit(self, name: str, model: nn.Module, step: Callable[[Dataset, np.ndarray], torch.Tensor],
+            resume: bool) -> nn.Module:
+        """Train ``model`` minimising ``step(dataset, batch_indices)`` (a loss), with checkpoints."""
+        ckpt = self.workdir / "ckpt" / name
+        ckpt.parent.mkdir(parents=True, exist_ok=True)
+        epochs = self.epochs.get(name, self.epochs.get("default", 4))
+        opt = torch.optim.Adam(model.parameters(), lr=self.lr)
+        start, history = 0, []
+        if resume and _files(ckpt)[1].is_file():
+            meta = load_state(ckpt, model, opt)
+            start, history = meta["epoch"] + 1, meta["history"]
+            if meta.get("done"):
+                print(f"{name}: trained ({epochs} epochs), loaded", file=sys.stderr)
+                model.eval()
+                return model
+        n_batches = self.samples_per_epoch // self.batch
+        total_steps = epochs * n_batches
+        for epoch in range(start, epochs):
+            model.train()
+            rng = np.random.default_rng([self.seed, epoch, zlib.crc32(name.encode())])
+            bar = Progress(f"{name} {epoch + 1}/{epochs}", n_batches)
+            running = 0.0
+            for b in range(n_batches):
+                lr = self.lr * 0.5 * (1 + math.cos(math.pi * (epoch * n_batches + b) / total_steps))
+                for g in opt.param_groups:
+                    g["lr"] = lr
+                idx = rng.integers(0, len(self.train), self.batch)
+                loss = step(self.train, idx)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                running = 0.98 * running + 0.02 * loss.item() if b else loss.item()
+                bar.update(b + 1, loss=running)
+            model.eval()
+            with torch.no_grad():
+                vals = [float(step(self.val, np.arange(i, min(i + 256, len(self.val)))))
+                        for i in range(0, min(len(self.val), 2048), 256)]
+            history.append({"epoch": epoch, "train_loss": running, "val_loss": float(np.mean(vals))})
+            print(f"{name}: epoch {epoch + 1} val loss {history[-1]['val_loss']:.5f}", file=sys.stderr)
+            save_state(ckpt, model, opt, {"epoch": epoch, "history": history, "done": epoch == epochs - 1})
+        model.eval()
+        return model
+
+
+def mse(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a - b).square().mean()
+
+
+@dataclass
+class Cascade:
+    """Trained stages and their Φ scales, as exported."""
+
+    nets: dict[str, nn.Module] = field(default_factory=dict)
+    b: dict[str, float] = field(default_factory=dict)
+
+
+def _batched(fn: Callable[[np.ndarray], torch.Tensor], n: int, size: int = 512) -> torch.Tensor:
+    with torch.no_grad():
+        return torch.cat([fn(np.arange(i, min(i + size, n))) for i in range(0, n, size)])
+
+
+def _scale_from_offsets(offsets_xy: torch.Tensor, floor: float) -> float:
+    """Sec. 4.3: twice the larger mean absolute offset, never below ``floor``."""
+    m = offsets_xy.abs().reshape(-1, 2).mean(0).max().item()
+    return float(max(2.0 * m, floor))
+
+
+def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade) -> None:
+    init = nets.Regressor(18)
+
+    def step_init(d, idx):
+        out, _ = init(t.images(d, idx))
+        return mse(out.view(-1, 6, 3), torch.from_numpy(d.joints[idx, :6]))
+
+    t.fit("hier_sa.init", init, step_init, resume)
+    cascade.nets["hier_sa.init"] = init
+
+    def predict_init(d):
+        return _batched(lambda i: init(t.images(d, i))[0].view(-1, 6, 3), len(d))
+
+    # b of the refinement: residuals of the initial stage in the rotated space (b = 1).
+    p0 = predict_init(t.val)
+    th = in_plane_angle(p0)
+    A1 = TA.attention_matrix(th[:, None].expand(-1, 6).reshape(-1), p0[..., :2].reshape(-1, 2), 1.0)
+    res = TA.to_attention(A1, torch.from_numpy(t.val.joints[:, :6]).reshape(-1, 1, 3))[:, 0, :2]
+    b_ref = _scale_from_offsets(res, nets.LAMBDA_CROP / nets.LAMBDA)
+    cascade.b["hier_sa.ref0"] = b_ref
+    ref = nets.HeadsNet(init.body.lambda_channels, nets.LAMBDA_CROP, 6)
+
+    def refine0(d, idx, with_grad=True):
+        with torch.no_grad():
+            out, lam = init(t.images(d, idx))
+            s0 = out.view(-1, 6, 3)
+            crops, A = lambda_crops(lam, in_plane_angle(s0), s0, b_ref)
+        r = select_heads(ref(crops), 6)
+        return s0.reshape(-1, 3), A, r
+
+    def step_ref(d, idx):
+        prev, A, r = refine0(d, idx)
+        truth = torch.from_numpy(d.joints[idx, :6]).reshape(-1, 3)
+        return mse(r, residual_targets(A, b_ref, prev, truth))
+
+    t.fit("hier_sa.ref0", ref, step_ref, resume)
+    cascade.nets["hier_sa.ref0"] = ref
+
+    def predict_layer0(d):
+        def fn(i):
+            prev, A, r = refine0(d, i)
+            return apply_residual(A, b_ref, prev, r).view(-1, 6, 3)
+        return _batched(fn, len(d))
+
+    pred = {"train": predict_layer0(t.train), "val": predict_layer0(t.val)}
+    theta = {k: in_plane_angle(v) for k, v in pred.items()}
+    prev = {k: v[:, 1:6] for k, v in pred.items()}  # finger roots
+    split_of = {id(t.train): "train", id(t.val): "val"}
+    for layer in (1, 2, 3):
+        name = f"hier_sa.l{layer}"
+        joints = list(LAYER_JOINTS[layer])
+        # b: offsets of this layer's truth from the previous layer's estimate, rotated, b = 1.
+        th = theta["val"][:, None].expand(-1, 5).reshape(-1)
+        A1 = TA.attention_matrix(th, prev["val"][..., :2].reshape(-1, 2), 1.0)
+        off = TA.to_attention(A1, torch.from_numpy(t.val.joints[:, joints]).reshape(-1, 1, 3))[:, 0, :2]
+        b_l = _scale_from_offsets(off, 2.0 / nets.IMAGE * 4)
+        cascade.b[name] = b_l
+        model = nets.HeadsNet(3, nets.PATCH, 5)
+
+        def forward(d, idx, model=model, b_l=b_l):
+            s = split_of[id(d)]
+            x = t.images(d, idx)
+            p, A = patches(x, theta[s][idx], prev[s][idx], b_l)
+            return A, select_heads(model(p), 5), prev[s][idx].reshape(-1, 3)
+
+        def step_layer(d, idx, forward=forward, joints=joints, b_l=b_l):
+            A, r, pr = forward(d, idx)
+            truth = torch.from_numpy(d.joints[idx][:, joints]).reshape(-1, 3)
+            return mse(r, residual_targets(A, b_l, pr, truth))
+
+        t.fit(name, model, step_layer, resume)
+        cascade.nets[name] = model
+        for s, d in (("train", t.train), ("val", t.val)):
+            def fn(i, d=d, forward=forward, b_l=b_l):
+                A, r, pr = forward(d, i)
+                return apply_residual(A, b_l, pr, r).view(-1, 5, 3)
+            prev[s] = _batched(fn, len(d))
+
+
+def train_holi(t: Trainer, resume: bool, cascade: Cascade, hidden: int) -> None:
+    holi = nets.Regressor(63, hidden=hidden)
+
+    def step(d, idx):
+        out, _ = holi(t.images(d, idx))
+        return mse(out.view(-1, 21, 3), torch.from_numpy(d.joints[idx]))
+
+    t.fit("holi", holi, step, resume)
+    cascade.nets["holi"] = holi
+
+
+def train_holi_sa(t: Trainer, resume: bool, cascade: Cascade) -> None:
+    holi = cascade.nets["holi"]
+    p = _batched(lambda i: holi(t.images(t.val, i))[0].view(-1, 21, 3), len(t.val))
+    th = in_plane_angle(p)[:, None].expand(-1, 21).reshape(-1)
+    A1 = TA.attention_matrix(th, p[..., :2].reshape(-1, 2), 1.0)
+    res = TA.to_attention(A1, torch.from_numpy(t.val.joints).reshape(-1, 1, 3))[:, 0, :2]
+    b_ref = _scale_from_offsets(res, nets.LAMBDA_CROP / nets.LAMBDA)
+    cascade.b["holi_sa.ref"] = b_ref
+    ref = nets.HeadsNet(holi.body.lambda_channels, nets.LAMBDA_CROP, 21)
+
+    def step(d, idx):
+        with torch.no_grad():
+            out, lam = holi(t.images(d, idx))
+            s = out.view(-1, 21, 3)
+            crops, A = lambda_crops(lam, in_plane_angle(s), s, b_ref)
+        r = select_heads(ref(crops), 21)
+        truth = torch.from_numpy(d.joints[idx]).reshape(-1, 3)
+        return mse(r, residual_targets(A, b_ref, s.reshape(-1, 3), truth))
+
+    t.fit("holi_sa.ref", ref, step, resume)
+    cascade.nets["holi_sa.ref"] = ref
+
+
+def train_holi_derot(t: Trainer, resume: bool, cascade: Cascade) -> None:
+    rot = nets.Regressor(2)
+
+    def true_theta(d, idx):
+        return in_plane_angle(torch.from_numpy(d.joints[idx]))
+
+    def step_rot(d, idx):
+        out, _ = rot(t.images(d, idx))
+        th = true_theta(d, idx)
+        return mse(out, torch.stack([torch.cos(th), torch.sin(th)], 1))
+
+    t.fit("holi_derot.rot", rot, step_rot, resume)
+    cascade.nets["holi_derot.rot"] = rot
+    pose = nets.Regressor(63)
+
+    def step_pose(d, idx):
+        x = t.images(d, idx)
+        with torch.no_grad():
+            cs, _ = rot(x)
+            th = torch.atan2(cs[:, 1], cs[:, 0])
+            A = TA.attention_matrix(th, torch.zeros(len(idx), 2), 1.0)
+            xd = TA.warp(x, A, (nets.IMAGE, nets.IMAGE), pad=1.0)
+        out, _ = pose(xd)
+        truth = TA.to_attention(A, torch.from_numpy(d.joints[idx]))
+        return mse(out.view(-1, 21, 3), truth)
+
+    t.fit("holi_derot.pose", pose, step_pose, resume)
+    cascade.nets["holi_derot.pose"] = pose
+
+
+# -- data ---------------------------------------------------------------------------------------
+
+def data_specs(frames: int, val_frames: int, chunk: int = 2000) -> tuple[list[ChunkSpec], list[ChunkSpec]]:
+    """Half NYU-like views, half the full range; hands scaled 0.9–1.1. Seeds disjoint from the
+    test sets (synthetic:nyu-test, synthetic:full-test)."""
+    train, val = [], []
+    per = frames // 2
+    for preset, seed in TRAIN_SEEDS.items():
+        for start in range(0, per, chunk):
+            train.append(ChunkSpec(preset, seed, start, min(chunk, per - start), hand_scale=(0.9, 1.1)))
+    for preset, seed in VAL_SEEDS.items():
+        val.append(ChunkSpec(preset, seed, 0, val_frames // 2))
+    return train, val
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="hhpe-train", description=__doc__.split("\n\n")[0])
+    p.add_argument("--workdir", type=Path, required=True, help="data, checkpoints and exports go here")
+    p.add_argument("--frames", type=int, default=60000, help="training frames to render")
+    p.add_argument("--val-frames", type=int, default=2000)
+    p.add_argument("--variants", default="hier_sa,holi,holi_sa,holi_derot")
+    p.add_argument("--epochs", default="default=4", help="e.g. default=4,hier_sa.init=6")
+    p.add_argument("--samples-per-epoch", type=int, default=40000)
+    p.add_argument("--batch", type=int, default=128)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--workers", type=int, default=2, help="processes that render the data")
+    p.add_argument("--resume", action="store_true", help="continue from the checkpoints in --workdir")
+    p.add_argument("--export", type=Path, default=None, help="export ONNX + INT8 models to this folder")
+    args = p.parse_args(argv)
+    torch.manual_seed(0)
+    torch.set_num_threads(args.threads)
+    epochs = {k: int(v) for k, v in (item.split("=") for item in args.epochs.split(","))}
+    train_specs, val_specs = data_specs(args.frames, args.val_frames)
+    data_dir = args.workdir / "data"
+    bar = Progress("render data", len(train_specs) + len(val_specs))
+    paths = render_chunks(train_specs + val_specs, data_dir, workers=args.workers,
+                          progress=lambda a, b: bar.update(a))
+    names = {s.name for s in val_specs}
+    train = Dataset.load([q for q in paths if q.name not in names])
+    val = Dataset.load([q for q in paths if q.name in names])
+    print(f"data: {len(train)} training and {len(val)} validation frames with a located hand",
+          file=sys.stderr)
+    t = Trainer(args.workdir, train, val, batch=args.batch, epochs=epochs,
+                samples_per_epoch=args.samples_per_epoch)
+    cascade = Cascade()
+    variants = args.variants.split(",")
+    if "hier_sa" in variants:
+        train_hier_sa(t, args.resume, cascade)
+    hier_params = nets.parameter_count(*[m for k, m in cascade.nets.items() if k.startswith("hier_sa")])
+    # Baselines with about Hier_SA's parameter budget: widen Holi's hidden layer to match.
+    hidden = 256
+    if hier_params:
+        base = nets.parameter_count(nets.Regressor(63, hidden=1)) - 64
+        hidden = max(256, int((hier_params - base) / (nets.MultiRes().features + 64)))
+    if "holi" in variants or "holi_sa" in variants:
+        train_holi(t, args.resume, cascade, hidden)
+    if "holi_sa" in variants:
+        train_holi_sa(t, args.resume, cascade)
+    if "holi_derot" in variants:
+        train_holi_derot(t, args.resume, cascade)
+    (args.workdir / "cascade.json").write_text(json.dumps(
+        {"b": cascade.b, "holi_hidden": hidden, "params": {k: nets.parameter_count(m) for k, m in cascade.nets.items()},
+         "train_frames": len(train), "val_frames": len(val),
+         "data": [s.__dict__ for s in train_specs + val_specs]}, indent=2, default=list) + "\n")
+    if args.export:
+        from hhpe.models.export import export_cascade
+
+        export_cascade(cascade, val, args.export, workdir=args.workdir)
+    return 0
+
+
+
+
+def torch_hier_sa(c: Cascade, x: torch.Tensor) -> torch.Tensor:
+    """The whole Hier_SA cascade in torch on crops ``x`` (N, 1, 64, 64) → (N, 21, 3) crop
+    coordinates: the reference the ONNX run time is tested against."""
+    with torch.no_grad():
+        out, lam = c.nets["hier_sa.init"](x)
+        s0 = out.view(-1, 6, 3)
+        th = in_plane_angle(s0)
+        b = c.b["hier_sa.ref0"]
+        crops, A = lambda_crops(lam, th, s0, b)
+        s0 = apply_residual(A, b, s0.reshape(-1, 3), select_heads(c.nets["hier_sa.ref0"](crops), 6)).view(-1, 6, 3)
+        joints = [s0]
+        prev = s0[:, 1:6]
+        for layer in (1, 2, 3):
+            b = c.b[f"hier_sa.l{layer}"]
+            p, A = patches(x, th, prev, b)
+            r = select_heads(c.nets[f"hier_sa.l{layer}"](p), 5)
+            prev = apply_residual(A, b, prev.reshape(-1, 3), r).view(-1, 5, 3)
+            joints.append(prev)
+        return torch.cat(joints, dim=1)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,159 @@
+"""``hhpe-eval``: run estimator variants over a source with ground truth, as the paper's Sec. 5.1.
+
+Errors are 3-D distances (mm) between predicted and true joints, with the hand centre the
+pipeline itself detected (never the ground truth's). A frame where a variant finds no hand
+counts as a failure at every threshold and is left out of the mean errors (its count is
+reported). Joints a dataset has no counterpart for are left out (NaN rows of ``joints_mm``);
+on NYU the published 14-joint subset is scored (``nyu14_error``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from hhpe.models.hand import BONES, reference_bone_lengths
+from hhpe.replay.errors import HhpeError
+
+THRESHOLDS_MM = tuple(range(10, 81, 10))
+
+
+def bone_length_error(joints: np.ndarray) -> float:
+    """Mean |predicted − model| bone length over the 20 bones, mm."""
+    parent = np.array([b[0] for b in BONES])
+    child = np.array([b[1] for b in BONES])
+    lengths = np.linalg.norm(joints[..., child, :] - joints[..., parent, :], axis=-1)
+    return float(np.nanmean(np.abs(lengths - reference_bone_lengths())))
+
+
+def metrics(pred: np.ndarray, truth: np.ndarray, found: np.ndarray, ms: np.ndarray) -> dict:
+    """``pred``/``truth`` (N, 21, 3) mm, ``found`` (N,) bool, ``ms`` (N,) per-frame time."""
+    err = np.linalg.norm(pred - truth, axis=-1)                 # (N, 21), NaN where no label/pose
+    scored = ~np.all(np.isnan(truth), axis=(0, 2))              # joints the source labels at all
+    e = err[found][:, scored]
+    worst = np.where(found, np.nanmax(np.where(np.isnan(err[:, scored]), -np.inf, err[:, scored]), axis=1), np.inf)
+    per_joint = [None if not s else float(np.nanmean(err[found, j])) for j, s in enumerate(scored)]
+    return {
+        "mean_error_mm": float(np.nanmean(e)) if e.size else None,
+        "per_joint_error_mm": per_joint,
+        "frames_within_mm": {str(d): float(np.mean(worst <= d)) for d in THRESHOLDS_MM},
+        "joints_within_mm": {str(d): float(np.mean(np.where(found[:, None], err[:, scored], np.inf) <= d))
+                             for d in THRESHOLDS_MM},
+        "bone_length_error_mm": bone_length_error(pred[found]) if found.any() else None,
+        "ms_per_frame": float(np.mean(ms)),
+        "ms_p50": float(np.median(ms)),
+        "no_hand_frames": int((~found).sum()),
+    }
+
+
+def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = None,
+             models_dir: str | None = None, progress: bool = True) -> dict:
+    from hhpe.pipeline.estimator import ModelSet, create_estimator
+    from hhpe.replay.sources import open_source
+
+    src = open_source(source_uri)
+    n = len(src) if frames is None else min(frames, len(src))
+    models = ModelSet(models_dir)
+    estimators = {v: create_estimator(v, models) for v in variants}
+    pred = {v: np.full((n, 21, 3), np.nan) for v in variants}
+    ms = {v: np.zeros(n) for v in variants}
+    truth = np.full((n, 21, 3), np.nan)
+    t0 = time.time()
+    for i in range(n):
+        f = src[i]
+        if f.joints_mm is None:
+            raise HhpeError(f"{source_uri}: frame {i} has no ground truth; hhpe-eval needs a labelled source")
+        truth[i] = f.joints_mm
+        for v, est in estimators.items():
+            t = time.perf_counter()
+            e = est(f.depth_mm, f.intrinsics)
+            ms[v][i] = (time.perf_counter() - t) * 1e3
+            if e.status != "no_hand":
+                pred[v][i] = e.joints_mm
+        if progress and (i % 50 == 0 or i == n - 1):
+            print(f"\rhhpe-eval {source_uri}: {i + 1}/{n} frames, {time.time() - t0:.0f} s", end="",
+                  file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
+    out = {"source": source_uri, "frames": n, "models": str(models.directory), "variants": {}}
+    for v in variants:
+        found = ~np.all(np.isnan(pred[v]), axis=(1, 2))
+        out["variants"][v] = metrics(pred[v], truth, found, ms[v])
+    return out
+
+
+def plot(results: list[dict], path: str | Path) -> None:
+    """Frames-within-D curves of every variant (the paper's Fig. 5), one panel per source."""
+    import cv2
+
+    colours = [(200, 80, 30), (40, 160, 40), (30, 30, 200), (160, 40, 160), (0, 150, 200), (90, 90, 90)]
+    W, H, m = 560, 420, 60
+    panels = []
+    for res in results:
+        img = np.full((H, W, 3), 255, np.uint8)
+        x0, y0, x1, y1 = m, 30, W - 20, H - m
+
+        def px(d, f, x0=x0, x1=x1, y0=y0, y1=y1):
+            return int(x0 + d / 80 * (x1 - x0)), int(y1 - f * (y1 - y0))
+
+        cv2.rectangle(img, (x0, y0), (x1, y1), (0, 0, 0), 1)
+        for d in range(0, 81, 10):
+            x, _ = px(d, 0)
+            cv2.line(img, (x, y1), (x, y1 + 4), (0, 0, 0), 1)
+            cv2.putText(img, str(d), (x - 8, y1 + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        for k in range(0, 11, 2):
+            _, y = px(0, k / 10)
+            cv2.line(img, (x0 - 4, y), (x0, y), (0, 0, 0), 1)
+            cv2.putText(img, f"{k * 10}%", (x0 - 40, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
+                        cv2.LINE_AA)
+        cv2.putText(img, "max joint error D (mm)", (x0 + 150, H - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, f"frames with every joint within D: {res['source']}", (x0, 20),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        for k, (v, r) in enumerate(res["variants"].items()):
+            c = colours[k % len(colours)]
+            pts = [px(0, 0)] + [px(int(d), f) for d, f in r["frames_within_mm"].items()]
+            cv2.polylines(img, [np.array(pts, np.int32)], False, c, 2, cv2.LINE_AA)
+            cv2.putText(img, v, (x0 + 10, y0 + 20 + 18 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.5, c, 1, cv2.LINE_AA)
+        panels.append(img)
+    if not cv2.imwrite(str(path), np.hstack(panels)):
+        raise HhpeError(f"{path}: cannot write the plot")
+
+
+def eval_main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="hhpe-eval", description="Evaluate estimator variants on sources with labels.")
+    p.add_argument("--source", action="append", required=True,
+                   help="source URI with ground truth (repeat for several, e.g. synthetic:nyu-test)")
+    p.add_argument("--variants", default="holi,holi_derot,holi_sa,hier_sa")
+    p.add_argument("--frames", type=int, default=None, help="evaluate the first N frames only")
+    p.add_argument("--models", default=None, help="model folder (default: the shipped models)")
+    p.add_argument("--json", help="write the results as JSON (one object, or a list for several sources)")
+    p.add_argument("--plot", help="write the frames-within-D curves as PNG")
+    args = p.parse_args(argv)
+    try:
+        results = [evaluate(s, args.variants.split(","), frames=args.frames, models_dir=args.models)
+                   for s in args.source]
+        for r in results:
+            print(f"{r['source']} ({r['frames']} frames)")
+            print(f"  {'variant':<12} {'mean mm':>8} {'≤20mm':>6} {'≤30mm':>6} {'≤40mm':>6} {'bones mm':>8} "
+                  f"{'ms':>6} {'no hand':>7}")
+            for v, m in r["variants"].items():
+                fw = m["frames_within_mm"]
+                mean = f"{m['mean_error_mm']:.2f}" if m["mean_error_mm"] is not None else "-"
+                bones = f"{m['bone_length_error_mm']:.2f}" if m["bone_length_error_mm"] is not None else "-"
+                print(f"  {v:<12} {mean:>8} {fw['20'] * 100:5.1f}% {fw['30'] * 100:5.1f}% {fw['40'] * 100:5.1f}% "
+                      f"{bones:>8} {m['ms_per_frame']:6.2f} {m['no_hand_frames']:7d}")
+        if args.json:
+            Path(args.json).write_text(json.dumps(results[0] if len(results) == 1 else results, indent=2) + "\n")
+        if args.plot:
+            plot(results, args.plot)
+    except HhpeError as e:
+        print(f"hhpe-eval: error: {e}", file=sys.stderr)
+        return 2
+    return 0

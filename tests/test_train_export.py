@@ -1,0 +1,84 @@
+"""A tiny training run exports, quantises and runs through the ONNX run time, which reproduces
+the torch cascade."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from hhpe.models import data as D
+from hhpe.models.export import export_cascade
+from hhpe.models.train import Cascade, Trainer, torch_hier_sa, train_hier_sa
+from hhpe.pipeline.estimator import HierSA, ModelError, ModelSet
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    work = tmp_path_factory.mktemp("train")
+    paths = [D.render_chunk(D.ChunkSpec("nyu", 7, 0, 48), work / "data"),
+             D.render_chunk(D.ChunkSpec("nyu", 8, 0, 16), work / "data")]
+    train, val = D.Dataset.load(paths[:1]), D.Dataset.load(paths[1:])
+    torch.manual_seed(0)
+    t = Trainer(work, train, val, batch=16, samples_per_epoch=32, epochs={"default": 1})
+    c = Cascade()
+    train_hier_sa(t, False, c)
+    (work / "cascade.json").write_text(json.dumps({"b": c.b, "holi_hidden": 256}))
+    out = work / "export"
+    manifest = export_cascade(c, val, out, workdir=work, keep_fp32=True)
+    return work, c, val, out, manifest
+
+
+def test_tiny_training_exports_int8_models_that_load(tiny):
+    work, _, _, out, manifest = tiny
+    assert set(manifest["models"]) == {"hier_sa.init", "hier_sa.ref0", "hier_sa.l1", "hier_sa.l2", "hier_sa.l3"}
+    for name, entry in manifest["models"].items():
+        path = out / entry["file"]
+        assert hashlib.sha256(path.read_bytes()).hexdigest() == entry["sha256"]
+        s = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        ops = {n.op_type for n in __import__("onnx").load(str(path)).graph.node}
+        assert "QuantizeLinear" in ops and "DequantizeLinear" in ops, name  # static QDQ
+        assert s.get_providers() == ["CPUExecutionProvider"]
+    assert set(manifest["b"]) == {"hier_sa.ref0", "hier_sa.l1", "hier_sa.l2", "hier_sa.l3"}
+    assert all(0 < b < 2 for b in manifest["b"].values())
+    # Checkpoints are numpy archives (no pickle) marked done.
+    assert json.loads((work / "ckpt" / "hier_sa.l3.json").read_text())["done"]
+    np.load(work / "ckpt" / "hier_sa.init.npz", allow_pickle=False).close()
+
+
+def test_onnx_run_time_reproduces_the_torch_cascade(tiny, tmp_path):
+    _, c, val, out, manifest = tiny
+    fp32 = tmp_path / "fp32"
+    fp32.mkdir()
+    m = json.loads(json.dumps(manifest))
+    for name, entry in m["models"].items():
+        src = out / f"{name}.fp32.onnx"
+        shutil.copy(src, fp32 / src.name)
+        entry["file"] = src.name
+        entry["sha256"] = hashlib.sha256(src.read_bytes()).hexdigest()
+    (fp32 / "manifest.json").write_text(json.dumps(m))
+    est = HierSA(ModelSet(fp32))
+    x = torch.from_numpy(D.decode_image(val.image[:4]))[:, None]
+    ref = torch_hier_sa(c, x).numpy()
+    for i in range(4):
+        got = est._pose(x[i:i + 1].numpy(), {})
+        np.testing.assert_allclose(got, ref[i], atol=2e-3)
+
+
+def test_tampered_model_is_refused(tiny, tmp_path):
+    _, _, _, out, manifest = tiny
+    bad = tmp_path / "bad"
+    shutil.copytree(out, bad)
+    f = bad / manifest["models"]["hier_sa.l2"]["file"]
+    data = bytearray(f.read_bytes())
+    data[-10] ^= 0xFF
+    f.write_bytes(bytes(data))
+    with pytest.raises(ModelError, match="sha256"):
+        HierSA(ModelSet(bad))
+    with pytest.raises(ModelError, match="manifest"):
+        ModelSet(tmp_path / "nowhere")

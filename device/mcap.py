@@ -14,7 +14,14 @@ Alongside ``NAME.mcap`` the writer puts ``NAME.mcap.json`` (the sidecar)::
      OAK, whose recorder may hold frames the host skipped), "created": ISO 8601 UTC}
 
 Replay (:class:`McapSource`) plays the file through a host-only pipeline with
-``dai.node.ReplayMessage`` (``setLoop(False)``; end of file is the queue's ``QueueException``).
+``dai.node.ReplayMessage``. Not simply with ``setLoop(False)``: at the end of the file
+ReplayMessage stops the pipeline right after sending the last message, which closes the output
+queue and drops the frames still in it (measured: 6 of 40 short files lost their last 1-2
+frames). The number of messages is in the MCAP file's summary (its Statistics record), so the
+replay loops (``setLoop(True)``) and stops itself after exactly that many messages: the first
+pass is the file as recorded (later passes renumber and shift timestamps). A file without
+statistics falls back to ``setLoop(False)``, where end of file is the queue's
+``QueueException`` (and the last frames may be lost; ``notice`` says so).
 Intrinsics come from each frame's transformation (depthai stores it in the .mcap; both the
 device and our writer set it); the sidecar's intrinsics are the fallback for frames without
 one. ``fps`` and ``device`` come from the sidecar when there is one. Timestamps: depthai's
@@ -28,6 +35,7 @@ from __future__ import annotations
 import json
 import math
 import queue
+import struct
 import threading
 import time
 from collections.abc import Iterator
@@ -117,21 +125,60 @@ def read_sidecar(path: str | Path) -> dict | None:
             "frames": frames if isinstance(frames, int) and not isinstance(frames, bool) else None}
 
 
-def check_mcap(path: Path) -> None:
-    """Raise ``DatasetFormatError`` unless ``path`` looks like a complete MCAP file (magic bytes at
-    both ends: depthai cannot replay a file cut short before its footer)."""
+_FOOTER_OPCODE = 0x02
+_STATISTICS_OPCODE = 0x0B
+_FOOTER_SIZE = 1 + 8 + 20          # opcode, record length, summary_start, summary_offset_start, crc
+_MAX_SUMMARY_BYTES = 64 << 20      # far above a real summary; a bigger claim is a corrupt file
+
+
+def mcap_message_count(path: str | Path) -> int | None:
+    """Number of messages of a complete MCAP file, from its summary's Statistics record (None
+    when the file has no statistics). Reads only the footer and the summary.
+
+    Raises ``DatasetFormatError`` unless ``path`` is a complete MCAP file: magic bytes at both
+    ends and a well-formed footer (depthai cannot replay a file cut short before its footer).
+    """
+    path = Path(path)
+    magic = len(MCAP_MAGIC)
     try:
         size = path.stat().st_size
         with path.open("rb") as f:
-            head = f.read(len(MCAP_MAGIC))
-            f.seek(max(size - len(MCAP_MAGIC), 0))
-            tail = f.read(len(MCAP_MAGIC))
+            head = f.read(magic)
+            if head != MCAP_MAGIC:
+                raise DatasetFormatError(path, "not an MCAP file (no MCAP magic at the start)")
+            if size < 2 * magic + _FOOTER_SIZE:
+                raise DatasetFormatError(path, "MCAP file is incomplete (no footer: the recording was cut short)")
+            f.seek(size - magic - _FOOTER_SIZE)
+            footer = f.read(_FOOTER_SIZE + magic)
+            if footer[_FOOTER_SIZE:] != MCAP_MAGIC or footer[0] != _FOOTER_OPCODE:
+                raise DatasetFormatError(path, "MCAP file is incomplete (no footer: the recording was cut short)")
+            length, summary_start, summary_offset_start = struct.unpack_from("<QQQ", footer, 1)
+            footer_at = size - magic - _FOOTER_SIZE
+            summary_end = summary_offset_start or footer_at
+            if length != 20 or not (summary_start == 0 or magic <= summary_start <= summary_end <= footer_at):
+                raise DatasetFormatError(path, "MCAP footer is corrupt")
+            if summary_start == 0 or summary_end - summary_start > _MAX_SUMMARY_BYTES:
+                return None
+            f.seek(summary_start)
+            summary = f.read(summary_end - summary_start)
     except OSError as e:
         raise DatasetFormatError(path, f"cannot read ({e.strerror or e})") from None
-    if head != MCAP_MAGIC:
-        raise DatasetFormatError(path, "not an MCAP file (no MCAP magic at the start)")
-    if size < 2 * len(MCAP_MAGIC) or tail != MCAP_MAGIC:
-        raise DatasetFormatError(path, "MCAP file is incomplete (no footer: the recording was cut short)")
+    pos = 0
+    while pos + 9 <= len(summary):
+        opcode = summary[pos]
+        (length,) = struct.unpack_from("<Q", summary, pos + 1)
+        body_at = pos + 9
+        if body_at + length > len(summary):
+            raise DatasetFormatError(path, "MCAP summary is corrupt")
+        if opcode == _STATISTICS_OPCODE and length >= 8:
+            return struct.unpack_from("<Q", summary, body_at)[0]
+        pos = body_at + length
+    return None
+
+
+def check_mcap(path: Path) -> None:
+    """Raise ``DatasetFormatError`` unless ``path`` is a complete MCAP file (see :func:`mcap_message_count`)."""
+    mcap_message_count(path)
 
 
 def compression_level(name: str) -> Any:
@@ -296,11 +343,12 @@ class McapSource(Source):
             sidecar), or a replay that stalls.
     """
 
-    notice: str | None = None
-
     def __init__(self, path: str | Path, *, paced: bool = False) -> None:
         self.path = require_file(Path(path), "depthai .mcap recording")
-        check_mcap(self.path)
+        #: Messages in the file (None: the file has no statistics).
+        self.message_count = mcap_message_count(self.path)
+        self.notice: str | None = None if self.message_count is not None else (
+            f"{self.path}: the MCAP file has no message statistics; depthai may drop the last frames")
         self.name = "replay:mcap"
         self.paced = paced
         meta = read_sidecar(self.path)
@@ -312,11 +360,14 @@ class McapSource(Source):
         self._lock = threading.Lock()
 
     def __iter__(self) -> Iterator[Frame]:
+        if self.message_count == 0:
+            return
         dai = import_depthai()
         pipeline = dai.Pipeline(False)
         replay = pipeline.create(dai.node.ReplayMessage)
         replay.setReplayFile(str(self.path))
-        replay.setLoop(False)
+        # Looping and stopping after message_count messages loses no frame at the end (module docstring).
+        replay.setLoop(self.message_count is not None)
         if not self.paced:
             replay.setFps(UNPACED_FPS)
         # Blocking: the replay waits for the reader, so no frame is lost.
@@ -326,11 +377,11 @@ class McapSource(Source):
         try:
             pipeline.start()
             index = 0
-            while True:
+            while self.message_count is None or index < self.message_count:
                 try:
                     msg = out.get(timedelta(seconds=REPLAY_STALL_S))
                 except dai.MessageQueue.QueueException:
-                    return  # end of file: ReplayMessage stopped the pipeline
+                    return  # the pipeline stopped: close(), or ReplayMessage gave up on the file
                 if msg is None:
                     if not pipeline.isRunning():
                         return

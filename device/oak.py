@@ -316,8 +316,8 @@ class OakSource(Source):
         record_mcap: also record depthai's own .mcap of the depth stream here (after a
             reconnect, session ``k`` records to ``NAME.k.mcap``).
         on_status: called with every :class:`DeviceStatus` (from the iterating thread).
-        find: lists devices (default :func:`find_devices`); a seam for tests.
-        open_session: opens a device (default :func:`open_device`); a seam for tests.
+        find: lists devices (default: this module's :func:`find_devices`); a seam for tests.
+        open_session: opens a device (default: this module's :func:`open_device`); a seam for tests.
 
     Attributes:
         status: the latest :class:`DeviceStatus`.
@@ -334,7 +334,7 @@ class OakSource(Source):
     def __init__(self, device_id: str | None = None, *, config: OakConfig = OakConfig(),
                  reconnect: ReconnectPolicy = ReconnectPolicy(), record_mcap: str | Path | None = None,
                  on_status: Callable[[DeviceStatus], None] | None = None,
-                 find: DeviceFinder = find_devices, open_session: SessionOpener = open_device) -> None:
+                 find: DeviceFinder | None = None, open_session: SessionOpener | None = None) -> None:
         self.device_id = device_id
         self.name = f"oak:{device_id}" if device_id else "oak"
         self.config = config
@@ -342,8 +342,9 @@ class OakSource(Source):
         self.policy = reconnect
         self.record_mcap = None if record_mcap is None else Path(record_mcap)
         self.on_status = on_status
-        self._find = find
-        self._open = open_session
+        # Looked up at call time, so a test can replace the module's functions for a whole CLI run.
+        self._find = find or (lambda: find_devices())
+        self._open = open_session or (lambda *args: open_device(*args))
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._sessions = 0

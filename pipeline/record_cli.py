@@ -34,7 +34,7 @@ class RecordError(HhpeError):
 
 
 class _Terminated(Exception):
-    """SIGTERM, turned into an exception so the recording is closed properly."""
+    """SIGTERM, turned into an exception so that a listener's files are closed properly."""
 
 
 def _run(main: Callable[[argparse.Namespace], int], parser: argparse.ArgumentParser,
@@ -64,6 +64,35 @@ def _sigterm_as_exception() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+class _StopRequest:
+    """Ctrl-C and SIGTERM while recording: the first asks the loop to stop after the frame it is
+    writing (and closes the source, which ends a wait for a device); a second one aborts."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self.source: Any = None
+        self._previous: dict[int, Any] = {}
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        if self.source is not None:
+            self.source.close()
+
+    def __enter__(self) -> _StopRequest:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._previous[sig] = signal.signal(sig, self._handler)
+            except ValueError:  # not the main thread: leave signals alone
+                break
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
 
 
 # -- hhpe-record ------------------------------------------------------------------------------
@@ -103,38 +132,36 @@ def _record(args: argparse.Namespace) -> int:
 
         raise McapExistsError(f"{mcap_path_for(out)}: exists; refusing to overwrite a recording")
     n = 0
-    interrupted = False
     t0 = time.monotonic()
-    with ExitStack() as stack, _sigterm_as_exception():
+    with ExitStack() as stack, _StopRequest() as stop:
         source, mcap_path, device_records = _open_for_recording(args.source, out, mcap=args.mcap)
         stack.callback(source.close)
+        stop.source = source
         writer = mcap_writer = None
         first = None
-        try:
-            for frame in source:
-                if writer is None:
-                    first = frame
-                    device = dict(getattr(source, "device_info", None) or getattr(source, "device", None) or {})
-                    device.setdefault("source", args.source)
-                    writer = stack.enter_context(RecordingWriter(out, intrinsics=frame.intrinsics, fps=source.fps,
-                                                                 device=device))
-                    if mcap_path is not None and not device_records:
-                        from hhpe.device.mcap import McapWriter
+        for frame in source:
+            if writer is None:
+                first = frame
+                device = dict(getattr(source, "device_info", None) or getattr(source, "device", None) or {})
+                device.setdefault("source", args.source)
+                writer = stack.enter_context(RecordingWriter(out, intrinsics=frame.intrinsics, fps=source.fps,
+                                                             device=device))
+                if mcap_path is not None and not device_records:
+                    from hhpe.device.mcap import McapWriter
 
-                        mcap_writer = stack.enter_context(McapWriter(mcap_path, fps=source.fps, device=device))
-                try:
-                    writer.write(frame)
-                except ValueError as e:
-                    raise RecordError(f"{args.source}: frame {frame.index}: {e}") from None
-                if mcap_writer is not None:
-                    mcap_writer.write(frame)
-                n += 1
-                if not args.quiet and n % 30 == 0:
-                    print(f"\rrecorded {n} frames", end="", file=sys.stderr, flush=True)
-                if args.frames is not None and n >= args.frames:
-                    break
-        except (KeyboardInterrupt, _Terminated):
-            interrupted = True
+                    mcap_writer = stack.enter_context(McapWriter(mcap_path, fps=source.fps, device=device))
+            try:
+                writer.write(frame)
+            except ValueError as e:
+                raise RecordError(f"{args.source}: frame {frame.index}: {e}") from None
+            if mcap_writer is not None:
+                mcap_writer.write(frame)
+            n += 1
+            if not args.quiet and n % 30 == 0:
+                print(f"\rrecorded {n} frames", end="", file=sys.stderr, flush=True)
+            if stop.requested or (args.frames is not None and n >= args.frames):
+                break
+        interrupted = stop.requested
         # Leaving the stack closes the writers, then the source (an OAK's .mcap gets its footer
         # when its pipeline stops).
     if mcap_path is not None and device_records and first is not None and mcap_path.exists():

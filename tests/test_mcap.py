@@ -8,6 +8,7 @@ exactly (timestamps to the microsecond: depthai's Python API resolution).
 from __future__ import annotations
 
 import json
+import struct
 import threading
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from hhpe.device.mcap import (
     McapWriter,
     check_mcap,
     mcap_from_spec,
+    mcap_message_count,
     open_mcap,
     read_sidecar,
     sidecar_path,
@@ -53,7 +55,9 @@ def recorded(tmp_path_factory, synthetic_frames) -> Path:
 
 def test_round_trip_values_order_timing(recorded, synthetic_frames):
     check_mcap(recorded)
+    assert mcap_message_count(recorded) == N_FRAMES
     src = open_mcap(recorded)
+    assert src.message_count == N_FRAMES and src.notice is None
     assert src.fps == 30.0 and src.device == {"kind": "synthetic", "preset": "oak"}
     assert src.expected_frames == N_FRAMES
     frames = list(src)
@@ -163,6 +167,38 @@ def test_writer_refuses_to_overwrite(recorded, tmp_path, synthetic_frames):
     w.close()
     with pytest.raises(ValueError, match="closed"):
         w.write(synthetic_frames[0])
+
+
+def test_short_files_keep_their_last_frames(tmp_path, synthetic_frames):
+    # ReplayMessage with setLoop(False) closes its queue right after the last message, dropping
+    # what the reader has not taken yet; this failed for about 1 in 7 files before the fix.
+    for trial in range(12):
+        n = 1 + trial % 3
+        path = tmp_path / f"short{trial}.mcap"
+        with McapWriter(path) as w:
+            for f in synthetic_frames[:n]:
+                w.write(f)
+        got = list(open_mcap(path))
+        assert [f.extras["sequence_num"] for f in got] == list(range(n))
+
+
+def test_a_file_without_statistics_falls_back(tmp_path, recorded, synthetic_frames):
+    data = bytearray(recorded.read_bytes())
+    # Rename the Statistics record (opcode 0x0b) in the summary to an opcode readers skip.
+    summary_start = struct.unpack_from("<Q", data, len(data) - 8 - 20)[0]
+    pos = summary_start
+    while data[pos] != 0x0B:
+        pos += 9 + struct.unpack_from("<Q", data, pos + 1)[0]
+    data[pos] = 0x80
+    path = tmp_path / "nostats.mcap"
+    path.write_bytes(bytes(data))
+    assert mcap_message_count(path) is None
+    src = open_mcap(path)
+    assert src.notice and "statistics" in src.notice
+    got = list(src)
+    assert 1 <= len(got) <= N_FRAMES       # setLoop(False) may lose the last frames
+    for g, w in zip(got, synthetic_frames, strict=False):
+        np.testing.assert_array_equal(g.depth_mm, w.depth_mm)
 
 
 def test_a_recording_without_sidecar_still_replays(tmp_path, recorded, synthetic_frames):

@@ -57,6 +57,12 @@ def _read(path: Path) -> dict[tuple[str, bool], list[pa.RecordBatch]]:
     return chunks
 
 
+def _by_frame(batches: list[pa.RecordBatch], name: str) -> list:
+    """Values of a column in ``frame`` order (chunks need not come in time order)."""
+    pairs = zip(_column(batches, "frame"), _column(batches, name), strict=True)
+    return [v for _, v in sorted(pairs, key=lambda p: p[0])]
+
+
 def _column(batches: list[pa.RecordBatch], name: str) -> list:
     """Values of a column over all batches, None for rows of batches without it (e.g. a Clear)."""
     rows = []
@@ -107,8 +113,8 @@ def test_entities_and_statics(rrd):
 def test_timelines_and_frame_count(rrd):
     chunks = _read(rrd)
     depth = chunks[("/world/camera/depth", False)]
-    assert _column(depth, "frame") == [10 + i for i in range(N)]
-    assert _column(depth, "capture_time") == [1_000_000_000 + 33_333_333 * i for i in range(N)]
+    assert sorted(_column(depth, "frame")) == [10 + i for i in range(N)]
+    assert _by_frame(depth, "capture_time") == [1_000_000_000 + 33_333_333 * i for i in range(N)]
     assert _column(depth, "DepthImage:meter") == [[1000.0]] * N
     assert len(_column(chunks[("/latency/total", False)], "Scalars:scalars")) == N
 
@@ -116,9 +122,9 @@ def test_timelines_and_frame_count(rrd):
 def test_joint_and_scalar_values(rrd):
     chunks = _read(rrd)
     joints = chunks[("/world/hand/joints", False)]
-    frames = _column(joints, "frame")
-    positions = _column(joints, "Points3D:positions")
-    keypoints = _column(joints, "Points3D:keypoint_ids")
+    frames = sorted(_column(joints, "frame"))
+    positions = _by_frame(joints, "Points3D:positions")
+    keypoints = _by_frame(joints, "Points3D:keypoint_ids")
     cleared = [f for f, p in zip(frames, positions, strict=True) if p is None]
     assert cleared == [10 + NO_HAND]                       # no hand: the skeleton is cleared
     for f, p, ids in zip(frames, positions, keypoints, strict=True):
@@ -129,14 +135,16 @@ def test_joint_and_scalar_values(rrd):
         valid = np.isfinite(want).all(axis=1) if i != 3 else np.arange(21) != 5
         assert ids == np.flatnonzero(valid).tolist()
         np.testing.assert_array_equal(np.array(p, dtype=np.float32), want[valid])
-    uv = _column(chunks[("/world/camera/joints", False)], "Points2D:positions")[0]
-    np.testing.assert_allclose(np.array(uv), K.project(_joints(0))[:, :2], rtol=1e-5)
-    assert _column(chunks[("/latency/total", False)], "Scalars:scalars") == [[2.0 + i] for i in range(N)]
+    joints_2d = chunks[("/world/camera/joints", False)]
+    uv = dict(zip(_column(joints_2d, "frame"), _column(joints_2d, "Points2D:positions"), strict=True))
+    assert uv[10 + NO_HAND] is None
+    np.testing.assert_allclose(np.array(uv[10]), K.project(_joints(0))[:, :2], rtol=1e-5)
+    assert _by_frame(chunks[("/latency/total", False)], "Scalars:scalars") == [[2.0 + i] for i in range(N)]
     assert _column(chunks[("/latency/total", True)], "SeriesLines:names") == [["total"]]
-    assert _column(chunks[("/pso/layer1", False)], "Scalars:scalars") == [[0.25 * i] for i in range(N)]
-    assert _column(chunks[("/accuracy/error_mm", False)], "Scalars:scalars") == [
+    assert _by_frame(chunks[("/pso/layer1", False)], "Scalars:scalars") == [[0.25 * i] for i in range(N)]
+    assert _by_frame(chunks[("/accuracy/error_mm", False)], "Scalars:scalars") == [
         [10.0 + i] for i in range(N) if i != NO_HAND]
-    texts = _column(chunks[("/status", False)], "TextLog:text")
+    texts = _by_frame(chunks[("/status", False)], "TextLog:text")
     assert texts == [["status: ok"], ["status: no_hand"], ["status: ok"], ["OAK lost; attempt 1 in 0.5 s"]]
 
 
@@ -147,7 +155,7 @@ def test_changed_intrinsics_replace_the_pinhole(tmp_path):
     _log(sink, 1, intrinsics=K2)
     sink.close()
     ks = _column(_read(path)[("/world/camera", True)], "Pinhole:image_from_camera")
-    assert [k[0][0] for k in ks] == [200.0, 210.0]
+    assert sorted(k[0][0] for k in ks) == [200.0, 210.0]
 
 
 def test_depth_every(tmp_path):
@@ -156,7 +164,7 @@ def test_depth_every(tmp_path):
     for i in range(N):
         _log(sink, i)
     sink.close()
-    assert _column(_read(path)[("/world/camera/depth", False)], "frame") == [10, 13]
+    assert sorted(_column(_read(path)[("/world/camera/depth", False)], "frame")) == [10, 13]
 
 
 @pytest.mark.parametrize(("spec", "target"), [

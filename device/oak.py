@@ -4,7 +4,8 @@
 ``depthai.Device.getAllAvailableDevices()`` lists it). Options: ``fps`` (default 30), ``size``
 (``640x400``), ``preset`` (StereoDepth preset, default ``DEFAULT``), ``attempts`` (reconnect
 attempts before giving up, default 30; 0 = forever), ``backoff`` (first delay, s, default 0.5),
-``max_backoff`` (s, default 5), ``timeout`` (s without a frame that counts as a lost device, default 2).
+``max_backoff`` (s, default 5), ``timeout`` (s without a frame that counts as a lost device, default 2;
+a session's first frame may take 15 s while the device boots).
 
 What a frame holds (see :func:`frame_from_imgframe`):
 
@@ -150,6 +151,7 @@ class OakConfig:
     fps: float = 30.0
     preset: str = "DEFAULT"              # dai.node.StereoDepth.PresetMode name
     frame_timeout_s: float = 2.0         # no frame for this long: the device counts as lost
+    first_frame_timeout_s: float = 15.0  # the same for a session's first frame (the device boots)
 
 
 @dataclass(frozen=True)
@@ -435,12 +437,14 @@ class OakSource(Source):
     def __iter__(self) -> Iterator[Frame]:
         """Frames until :meth:`close`; raises :class:`DeviceLostError` if the device does not come back."""
         index = 0
+        fresh: OakSession | None = None   # the last session that delivered a frame
         while not self._stop.is_set():
             session = self._session
             if session is None:
                 return
+            timeout = self.config.frame_timeout_s if session is fresh else self.config.first_frame_timeout_s
             try:
-                msg = session.get(self.config.frame_timeout_s)
+                msg = session.get(timeout)
             except DeviceGone as e:
                 if self._stop.is_set():
                     return
@@ -451,6 +455,7 @@ class OakSource(Source):
                 if not self._reconnect(str(e)):
                     return
                 continue
+            fresh = session
             yield frame_from_imgframe(msg, index=index, source=self.name)
             index += 1
 

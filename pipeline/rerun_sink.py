@@ -2,7 +2,8 @@
 
 ``--rerun`` choices (:func:`open_rerun`):
 
-- ``spawn``: start a Rerun viewer on this machine and stream to it.
+- ``spawn``: start a Rerun viewer on this machine (or use the one already listening on port
+  9876) and stream to it; an error if no viewer listens within 10 s (no display).
 - ``serve`` or ``serve:PORT``: serve the recording over gRPC on 127.0.0.1 (default port 9876);
   open it with ``rerun --connect rerun+http://127.0.0.1:PORT/proxy``.
 - ``save:PATH``: write an .rrd file (``rerun PATH`` opens it).
@@ -40,6 +41,8 @@ from __future__ import annotations
 import math
 import os
 import socket
+import subprocess
+import sys
 import time
 import warnings
 from collections.abc import Mapping
@@ -58,6 +61,8 @@ DEFAULT_GRPC_PORT = 9876
 DEFAULT_CONNECT_URL = f"rerun+http://127.0.0.1:{DEFAULT_GRPC_PORT}/proxy"
 #: How long to wait for a TCP connection to a ``connect:`` viewer before giving up on it, s.
 CONNECT_PROBE_S = 0.5
+#: How long ``spawn`` waits for the new viewer to listen, s.
+SPAWN_WAIT_S = 10.0
 #: How long close() waits for data to reach its sink, s.
 FLUSH_TIMEOUT_S = 2.0
 HAND_CLASS_ID = 0
@@ -350,10 +355,31 @@ def open_rerun(spec: str, *, app_id: str = "hhpe", recording_id: str | None = No
         elif target.kind == "connect":
             rec.connect_grpc(target.url, default_blueprint=blueprint)
         else:
-            rec.spawn(default_blueprint=blueprint)
+            _spawn_viewer(rec, blueprint, spec)
     except (RuntimeError, OSError) as e:
         raise RerunSinkError(f"--rerun {spec}: {e}") from None
     return RerunSink(rec, target=target, depth_every=depth_every)
+
+
+def _spawn_viewer(rec: Any, blueprint: Any, spec: str) -> None:
+    """Start a viewer bound to 127.0.0.1 (``rr.spawn``'s viewer listens on all interfaces) unless
+    one already listens, and connect once it does: connecting first would block for seconds, and
+    again at exit, when the viewer cannot start (no display). The viewer is the user's: it is
+    started in its own session and outlives the stream."""
+    if not _reachable(DEFAULT_CONNECT_URL, CONNECT_PROBE_S):
+        _check_port_free(DEFAULT_GRPC_PORT, spec)
+        try:
+            viewer = subprocess.Popen([sys.executable, "-m", "rerun_cli", "--bind", "127.0.0.1", "--port",
+                                       str(DEFAULT_GRPC_PORT)], stdin=subprocess.DEVNULL, start_new_session=True)
+        except OSError as e:
+            raise RerunSinkError(f"--rerun {spec}: cannot start the Rerun viewer ({e})") from None
+        deadline = time.monotonic() + SPAWN_WAIT_S
+        while not _reachable(DEFAULT_CONNECT_URL, CONNECT_PROBE_S):
+            if viewer.poll() is not None or time.monotonic() > deadline:
+                raise RerunSinkError(f"--rerun {spec}: the Rerun viewer did not start (is there a display?); "
+                                     f"use --rerun save:PATH instead")
+            time.sleep(0.1)
+    rec.connect_grpc(DEFAULT_CONNECT_URL, default_blueprint=blueprint)
 
 
 def _check_port_free(port: int, spec: str) -> None:

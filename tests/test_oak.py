@@ -191,8 +191,8 @@ def test_a_stalled_device_counts_as_lost_and_failed_opens_are_retried():
     # The first session delivers one frame and then nothing: after frame_timeout_s it counts as
     # lost. The first reopen fails (device busy), the second works.
     fake = FakeDevices([[DEV]], [[_frame(0)], [_frame(1)]], open_errors=(2,))
-    src = OakSource(None, config=OakConfig(frame_timeout_s=0.05), reconnect=FAST, find=fake.find,
-                    open_session=fake.open)
+    src = OakSource(None, config=OakConfig(frame_timeout_s=0.05, first_frame_timeout_s=60.0), reconnect=FAST,
+                    find=fake.find, open_session=fake.open)
     it = iter(src)
     assert next(it).index == 0
     second = next(it)
@@ -227,7 +227,8 @@ def test_close_from_another_thread_interrupts_the_backoff():
 
 def test_close_while_streaming_ends_the_iteration():
     fake = FakeDevices([[DEV]], [[_frame(0)]])
-    src = OakSource(None, config=OakConfig(frame_timeout_s=600.0), find=fake.find, open_session=fake.open)
+    src = OakSource(None, config=OakConfig(frame_timeout_s=600.0, first_frame_timeout_s=600.0), find=fake.find,
+                    open_session=fake.open)
     got = []
     t = threading.Thread(target=lambda: got.extend(src))
     t.start()
@@ -266,6 +267,7 @@ def test_uri_options():
     config, policy = config_from_spec(parse_uri("oak:ABC?fps=60&size=1280x800&preset=fast_density&attempts=0"
                                                 "&backoff=0.1&max_backoff=2&timeout=1.5"))
     assert config == OakConfig(size=(1280, 800), fps=60.0, preset="FAST_DENSITY", frame_timeout_s=1.5)
+    assert config.first_frame_timeout_s == OakConfig().first_frame_timeout_s
     assert policy == ReconnectPolicy(initial_delay_s=0.1, max_delay_s=2.0, max_attempts=None)
     assert config_from_spec(parse_uri("oak")) == (OakConfig(), ReconnectPolicy())
     for bad in ("oak?size=640", "oak?fps=fast", "oak?fps=0", "oak?attempts=-1", "oak?exposure=3"):

@@ -214,6 +214,16 @@ def test_unreachable_connect_goes_on_without_rerun():
         assert open_rerun(f"connect:{url}") is None
 
 
+def test_spawn_without_display_fails_fast_in_one_line():
+    from hhpe.pipeline.rerun_sink import DEFAULT_GRPC_PORT, _reachable
+
+    if has_display() or _reachable(f"rerun+http://127.0.0.1:{DEFAULT_GRPC_PORT}/proxy", 0.5):
+        pytest.skip("a display (or a viewer) is there: spawning would open a window")
+    with pytest.raises(RerunSinkError, match="did not start") as e:
+        open_rerun("spawn")
+    assert "\n" not in str(e.value)
+
+
 def _listening_addresses(port: int) -> set[str]:
     """Local addresses listening on ``port`` (Linux /proc/net/tcp*)."""
     out = set()

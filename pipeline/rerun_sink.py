@@ -2,8 +2,9 @@
 
 ``--rerun`` choices (:func:`open_rerun`):
 
-- ``spawn``: start a Rerun viewer on this machine (or use the one already listening on port
-  9876) and stream to it; an error if no viewer listens within 10 s (no display).
+- ``spawn`` or ``spawn:PORT``: start a Rerun viewer on this machine, listening on
+  127.0.0.1:PORT (default 9876), or use the one already listening there, and stream to it; an
+  error at once without a display, and within seconds if the viewer cannot start.
 - ``serve`` or ``serve:PORT``: serve the recording over gRPC on 127.0.0.1 (default port 9876);
   open it with ``rerun --connect rerun+http://127.0.0.1:PORT/proxy``.
 - ``save:PATH``: write an .rrd file (``rerun PATH`` opens it).
@@ -63,6 +64,8 @@ DEFAULT_CONNECT_URL = f"rerun+http://127.0.0.1:{DEFAULT_GRPC_PORT}/proxy"
 CONNECT_PROBE_S = 0.5
 #: How long ``spawn`` waits for the new viewer to listen, s.
 SPAWN_WAIT_S = 10.0
+#: How long a spawned viewer must stay up after it starts listening before we connect, s.
+SPAWN_GRACE_S = 0.5
 #: How long close() waits for data to reach its sink, s.
 FLUSH_TIMEOUT_S = 2.0
 HAND_CLASS_ID = 0
@@ -103,35 +106,35 @@ class RerunTarget:
         if self.kind == "connect":
             return f"Rerun: streaming to the viewer at {self.url}"
         if self.kind == "spawn":
-            return "Rerun: streaming to a new viewer"
+            return f"Rerun: streaming to the viewer on 127.0.0.1:{self.port}"
         return "Rerun: off"
 
 
 def parse_rerun_spec(spec: str) -> RerunTarget:
-    """``spawn | serve[:PORT] | save:PATH | connect[:URL] | off`` → :class:`RerunTarget`.
+    """``spawn[:PORT] | serve[:PORT] | save:PATH | connect[:URL] | off`` → :class:`RerunTarget`.
 
     Raises :class:`RerunSinkError` for anything else.
     """
     kind, sep, arg = spec.partition(":")
-    if kind in ("off", "spawn") and not sep:
+    if kind == "off" and not sep:
         return RerunTarget(kind)
     if kind == "save":
         if not arg:
             raise RerunSinkError(f"--rerun {spec}: give the file as save:PATH")
         return RerunTarget("save", path=Path(arg))
-    if kind == "serve":
+    if kind in ("serve", "spawn"):
         if not sep:
-            return RerunTarget("serve", port=DEFAULT_GRPC_PORT)
+            return RerunTarget(kind, port=DEFAULT_GRPC_PORT)
         if not arg.isdigit() or not 0 < int(arg) < 65536:
             raise RerunSinkError(f"--rerun {spec}: the port must be 1..65535")
-        return RerunTarget("serve", port=int(arg))
+        return RerunTarget(kind, port=int(arg))
     if kind == "connect":
         url = arg or DEFAULT_CONNECT_URL
         parsed = urlparse(url)
         if parsed.scheme not in ("rerun", "rerun+http", "rerun+https", "http", "https") or not parsed.hostname:
             raise RerunSinkError(f"--rerun {spec}: expected connect:rerun+http://HOST:PORT/proxy")
         return RerunTarget("connect", url=url)
-    raise RerunSinkError(f"--rerun {spec!r}: expected spawn, serve[:PORT], save:PATH, connect[:URL] or off")
+    raise RerunSinkError(f"--rerun {spec!r}: expected spawn[:PORT], serve[:PORT], save:PATH, connect[:URL] or off")
 
 
 def has_display(env: Mapping[str, str] | None = None) -> bool:
@@ -355,31 +358,39 @@ def open_rerun(spec: str, *, app_id: str = "hhpe", recording_id: str | None = No
         elif target.kind == "connect":
             rec.connect_grpc(target.url, default_blueprint=blueprint)
         else:
-            _spawn_viewer(rec, blueprint, spec)
+            _spawn_viewer(rec, blueprint, spec, target.port)
     except (RuntimeError, OSError) as e:
         raise RerunSinkError(f"--rerun {spec}: {e}") from None
     return RerunSink(rec, target=target, depth_every=depth_every)
 
 
-def _spawn_viewer(rec: Any, blueprint: Any, spec: str) -> None:
+def _spawn_viewer(rec: Any, blueprint: Any, spec: str, port: int) -> None:
     """Start a viewer bound to 127.0.0.1 (``rr.spawn``'s viewer listens on all interfaces) unless
     one already listens, and connect once it does: connecting first would block for seconds, and
     again at exit, when the viewer cannot start (no display). The viewer is the user's: it is
     started in its own session and outlives the stream."""
-    if not _reachable(DEFAULT_CONNECT_URL, CONNECT_PROBE_S):
-        _check_port_free(DEFAULT_GRPC_PORT, spec)
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    if not _reachable(url, CONNECT_PROBE_S):
+        if not has_display():
+            raise RerunSinkError(f"--rerun {spec}: no display ($DISPLAY / $WAYLAND_DISPLAY) for a viewer; "
+                                 f"use --rerun save:PATH or serve")
+        _check_port_free(port, spec)
         try:
-            viewer = subprocess.Popen([sys.executable, "-m", "rerun_cli", "--bind", "127.0.0.1", "--port",
-                                       str(DEFAULT_GRPC_PORT)], stdin=subprocess.DEVNULL, start_new_session=True)
+            viewer = subprocess.Popen([sys.executable, "-m", "rerun_cli", "--bind", "127.0.0.1", "--port", str(port)],
+                                      stdin=subprocess.DEVNULL, start_new_session=True)
         except OSError as e:
             raise RerunSinkError(f"--rerun {spec}: cannot start the Rerun viewer ({e})") from None
         deadline = time.monotonic() + SPAWN_WAIT_S
-        while not _reachable(DEFAULT_CONNECT_URL, CONNECT_PROBE_S):
+        while not _reachable(url, CONNECT_PROBE_S):
             if viewer.poll() is not None or time.monotonic() > deadline:
-                raise RerunSinkError(f"--rerun {spec}: the Rerun viewer did not start (is there a display?); "
-                                     f"use --rerun save:PATH instead")
+                break
             time.sleep(0.1)
-    rec.connect_grpc(DEFAULT_CONNECT_URL, default_blueprint=blueprint)
+        # The viewer listens before it opens its window: one that cannot open it exits right after.
+        time.sleep(SPAWN_GRACE_S)
+        if viewer.poll() is not None or not _reachable(url, CONNECT_PROBE_S):
+            raise RerunSinkError(f"--rerun {spec}: the Rerun viewer did not start (can it open a window?); "
+                                 f"use --rerun save:PATH instead")
+    rec.connect_grpc(url, default_blueprint=blueprint)
 
 
 def _check_port_free(port: int, spec: str) -> None:

@@ -169,7 +169,8 @@ def test_depth_every(tmp_path):
 
 @pytest.mark.parametrize(("spec", "target"), [
     ("off", RerunTarget("off")),
-    ("spawn", RerunTarget("spawn")),
+    ("spawn", RerunTarget("spawn", port=9876)),
+    ("spawn:9100", RerunTarget("spawn", port=9100)),
     ("save:out/x.rrd", RerunTarget("save", path=Path("out/x.rrd"))),
     ("serve", RerunTarget("serve", port=9876)),
     ("serve:9000", RerunTarget("serve", port=9000)),
@@ -181,7 +182,7 @@ def test_parse_spec(spec, target):
 
 
 @pytest.mark.parametrize("spec", ["", "on", "save", "save:", "serve:0", "serve:http", "connect:ftp://x",
-                                  "spawn:now", "off:1"])
+                                  "spawn:now", "off:1", "spawn:"])
 def test_parse_spec_rejects(spec):
     with pytest.raises(RerunSinkError):
         parse_rerun_spec(spec)
@@ -214,13 +215,11 @@ def test_unreachable_connect_goes_on_without_rerun():
         assert open_rerun(f"connect:{url}") is None
 
 
-def test_spawn_without_display_fails_fast_in_one_line():
-    from hhpe.pipeline.rerun_sink import DEFAULT_GRPC_PORT, _reachable
-
-    if has_display() or _reachable(f"rerun+http://127.0.0.1:{DEFAULT_GRPC_PORT}/proxy", 0.5):
-        pytest.skip("a display (or a viewer) is there: spawning would open a window")
-    with pytest.raises(RerunSinkError, match="did not start") as e:
-        open_rerun("spawn")
+def test_spawn_without_display_fails_at_once_in_one_line(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(RerunSinkError, match="no display") as e:
+        open_rerun(f"spawn:{_free_port()}")
     assert "\n" not in str(e.value)
 
 

@@ -32,6 +32,7 @@ from __future__ import annotations
 import datetime as _dt
 import os
 import threading
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,6 +47,8 @@ from hhpe.replay.sources import Source, SourceSpec, register_source
 
 #: Queue size of the depth output: the newest frame only (latest-frame semantics on the host).
 OUTPUT_QUEUE_SIZE = 1
+#: Statuses an OakSource keeps in ``status_history``.
+STATUS_HISTORY = 256
 
 
 class DeviceNotFoundError(SourceError):
@@ -181,7 +184,7 @@ class ReconnectPolicy:
         return min(self.initial_delay_s * self.factor ** min(attempt - 1, 64), self.max_delay_s)
 
 
-DeviceState = Literal["streaming", "reconnecting", "lost", "closed"]
+DeviceState = Literal["connecting", "streaming", "reconnecting", "lost", "closed"]
 
 
 @dataclass(frozen=True)
@@ -284,6 +287,7 @@ def open_device(device_id: str | None, config: OakConfig, record_mcap: Path | No
     except KeyError:
         raise SourceError(f"unknown StereoDepth preset {config.preset!r}; known: "
                           f"{', '.join(dai.node.StereoDepth.PresetMode.__members__)}") from None
+    device = None
     try:
         device = dai.Device(dai.DeviceInfo(device_id)) if device_id else dai.Device()
         pipeline = dai.Pipeline(device)
@@ -298,6 +302,8 @@ def open_device(device_id: str | None, config: OakConfig, record_mcap: Path | No
             stereo.depth.link(recorder.input)
         pipeline.start()
     except RuntimeError as e:
+        if device is not None:
+            device.close()
         raise SourceError(f"oak{':' + device_id if device_id else ''}: depthai could not start the device "
                           f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
     info = {"kind": "oak", "device_id": device.getDeviceId(), "name": device.getDeviceName(),
@@ -351,16 +357,16 @@ class OakSource(Source):
         self._lock = threading.Lock()
         self._sessions = 0
         self._session: OakSession | None = None
-        self._history: list[DeviceStatus] = []
+        self._history: deque[DeviceStatus] = deque(maxlen=STATUS_HISTORY)
         self.reconnects = 0
-        self.status = DeviceStatus("reconnecting", "opening", device_id)
+        self.status = DeviceStatus("connecting", f"{self._label()} opening", device_id)
         self._check_present()
         self.device_info = self._open_session().device_info
         self._set_status(DeviceStatus("streaming", f"{self._label()} streaming", self.device_id))
 
     @property
     def status_history(self) -> list[DeviceStatus]:
-        """Every status reported so far, oldest first."""
+        """The last ``STATUS_HISTORY`` statuses reported, oldest first."""
         return list(self._history)
 
     def _label(self) -> str:

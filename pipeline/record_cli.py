@@ -102,11 +102,16 @@ def _open_for_recording(uri: str, out: Path, *, mcap: bool | None) -> tuple[Any,
     from hhpe.replay.sources import open_source, parse_uri
 
     spec = parse_uri(uri)
-    if spec.scheme == "oak":
+    is_oak = spec.scheme == "oak"
+    path = mcap_path_for(out) if mcap or (is_oak and mcap is None) else None
+    if path is not None and path.exists():
+        from hhpe.device.mcap import McapExistsError
+
+        raise McapExistsError(f"{path}: exists; refusing to overwrite a recording")
+    if is_oak:
         from hhpe.device.oak import OakSource, config_from_spec
 
         config, policy = config_from_spec(spec)
-        path = None if mcap is False else mcap_path_for(out)
 
         def report(status: Any) -> None:
             if status.state in ("reconnecting", "lost"):
@@ -114,7 +119,7 @@ def _open_for_recording(uri: str, out: Path, *, mcap: bool | None) -> tuple[Any,
 
         source = OakSource(spec.path, config=config, reconnect=policy, record_mcap=path, on_status=report)
         return source, path, True
-    return open_source(uri), (mcap_path_for(out) if mcap else None), False
+    return open_source(uri), path, False
 
 
 def _record(args: argparse.Namespace) -> int:
@@ -127,10 +132,6 @@ def _record(args: argparse.Namespace) -> int:
         raise RecordingExistsError(f"{out}: exists and is not an empty directory; refusing to overwrite a recording")
     if args.frames is not None and args.frames < 1:
         raise RecordError(f"--frames must be >= 1, got {args.frames}")
-    if args.mcap is not False and mcap_path_for(out).exists():
-        from hhpe.device.mcap import McapExistsError
-
-        raise McapExistsError(f"{mcap_path_for(out)}: exists; refusing to overwrite a recording")
     n = 0
     t0 = time.monotonic()
     with ExitStack() as stack, _StopRequest() as stop:

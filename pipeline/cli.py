@@ -114,19 +114,19 @@ def bench_estimator_main(argv: Sequence[str] | None = None) -> int:
         "Per-stage inference time (segmentation, crops, each layer's ONNX calls) of estimator "
         "variants on a source, one thread, after a warm-up."))
     p.add_argument("--source", default="synthetic:nyu-test?frames=300")
-    p.add_argument("--variants", default="hier_sa,holi,holi_derot,holi_sa")
+    p.add_argument("--variants", default=None, help="comma-separated (default: every variant with models)")
     p.add_argument("--models", default=None, help="model folder (default: the shipped models)")
     p.add_argument("--json", metavar="PATH")
 
     def main(args: argparse.Namespace) -> int:
-        from hhpe.pipeline.estimator import ModelSet, create_estimator
+        from hhpe.pipeline.estimator import ModelSet, available_variants, create_estimator
         from hhpe.replay.sources import open_source
 
         src = open_source(args.source)
         frames = [src[i] for i in range(len(src))]
         models = ModelSet(args.models)
         results = {}
-        for v in args.variants.split(","):
+        for v in args.variants.split(",") if args.variants else available_variants(models):
             est = create_estimator(v, models)
             for f in frames[:10]:
                 est(f.depth_mm, f.intrinsics)

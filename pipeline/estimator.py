@@ -292,6 +292,12 @@ def register_estimator(name: str) -> Callable:
     return deco
 
 
+def available_variants(models: ModelSet | None = None) -> list[str]:
+    """The variants whose networks are all in ``models`` (default: the shipped ones)."""
+    models = models or ModelSet()
+    return [n for n, f in sorted(ESTIMATORS.items()) if all(models.has(r) for r in getattr(f, "required", ()))]
+
+
 def create_estimator(name: str, models: ModelSet | None = None, **kwargs) -> Estimator:
     """An estimator variant by name (``hier_sa``, ``holi``, ``holi_derot``, ``holi_sa``, ...)."""
     if name not in ESTIMATORS:

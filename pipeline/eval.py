@@ -130,15 +130,18 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="hhpe-eval", description="Evaluate estimator variants on sources with labels.")
     p.add_argument("--source", action="append", required=True,
                    help="source URI with ground truth (repeat for several, e.g. synthetic:nyu-test)")
-    p.add_argument("--variants", default="holi,holi_derot,holi_sa,hier_sa")
+    p.add_argument("--variants", default=None,
+                   help="comma-separated (default: every variant the model folder has, e.g. holi,holi_sa,hier_sa)")
     p.add_argument("--frames", type=int, default=None, help="evaluate the first N frames only")
     p.add_argument("--models", default=None, help="model folder (default: the shipped models)")
     p.add_argument("--json", help="write the results as JSON (one object, or a list for several sources)")
     p.add_argument("--plot", help="write the frames-within-D curves as PNG")
     args = p.parse_args(argv)
     try:
-        results = [evaluate(s, args.variants.split(","), frames=args.frames, models_dir=args.models)
-                   for s in args.source]
+        from hhpe.pipeline.estimator import ModelSet, available_variants
+
+        variants = args.variants.split(",") if args.variants else available_variants(ModelSet(args.models))
+        results = [evaluate(s, variants, frames=args.frames, models_dir=args.models) for s in args.source]
         for r in results:
             print(f"{r['source']} ({r['frames']} frames)")
             print(f"  {'variant':<12} {'mean mm':>8} {'≤20mm':>6} {'≤30mm':>6} {'≤40mm':>6} {'bones mm':>8} "

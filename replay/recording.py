@@ -37,7 +37,7 @@ from hhpe.models.hand import JOINT_NAMES, N_JOINTS
 from hhpe.replay.errors import DatasetFormatError, HhpeError, SourceError
 from hhpe.replay.frame import Frame
 from hhpe.replay.native import check_index, read_label_lines, read_png, require_dir, require_file
-from hhpe.replay.sources import IndexedSource, SourceSpec, register_source
+from hhpe.replay.sources import IndexedSource, Source, SourceSpec, register_source
 
 RECORDING_FORMAT = "hhpe-recording"
 RECORDING_VERSION = 1
@@ -283,8 +283,13 @@ class RecordingSource(IndexedSource):
 
 
 @register_source("replay")
-def open_recording(spec: SourceSpec) -> RecordingSource:
-    """``replay:PATH``: the recording directory PATH (no options)."""
+def open_recording(spec: SourceSpec) -> Source:
+    """``replay:PATH``: the recording directory PATH (no options), or ``replay:PATH.mcap``: a
+    depthai recording played through depthai's host-only ReplayMessage (hhpe.device.mcap)."""
+    if spec.path and spec.path.endswith(".mcap"):
+        from hhpe.device.mcap import mcap_from_spec
+
+        return mcap_from_spec(spec)
     spec.check_options(set())
     if not spec.path:
         raise SourceError(f"{spec.uri}: give the recording directory as replay:PATH")

@@ -6,6 +6,8 @@ URI grammar (options after ``?`` as ``key=value`` pairs joined by ``&``)::
     replay:icvl:PATH[?split=test]           ICVL
     replay:msra:PATH[?subjects=P0,P1&gestures=1,IP]   MSRA 2015
     replay:PATH                              our own recording (a directory with meta.json)
+    replay:PATH.mcap[?paced=1]               a depthai .mcap recording (host-only ReplayMessage)
+    oak[:MXID][?fps=30&size=640x400]         a Luxonis OAK camera (hhpe.device.oak)
     synthetic[:PRESET][?seed=0&frames=1000]  the synthetic renderer
 
 A module registers a factory with ``@register_source("replay:nyu")``; the factory receives the
@@ -99,6 +101,7 @@ _BUILTIN_MODULES = (
     "hhpe.replay.msra",
     "hhpe.replay.recording",
     "hhpe.replay.synthetic",
+    "hhpe.device.oak",
 )
 _builtins_loaded = False
 

@@ -158,4 +158,11 @@ def export_cascade(c: Cascade, val: Dataset, out_dir: Path, *, workdir: Path, ke
         "evaluation": {},
     }
     (out_dir / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    # The fp32 models with a manifest of their own, so hhpe-eval --models WORK/fp32 can compare.
+    fp32 = json.loads(json.dumps(manifest))
+    fp32["quantisation"] = "none (fp32)"
+    for name, entry in fp32["models"].items():
+        f = fp32_dir / f"{name}.onnx"
+        entry["file"], entry["sha256"] = f.name, sha256(f)
+    (fp32_dir / MANIFEST).write_text(json.dumps(fp32, indent=2) + "\n")
     return manifest

@@ -1,0 +1,53 @@
+"""hhpe-eval's metrics and its command line with the shipped models."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from hhpe.models.hand import DEFAULT_SHAPE, forward_kinematics
+from hhpe.pipeline.estimator import available_variants
+from hhpe.pipeline.eval import eval_main, metrics
+
+
+def test_metrics_on_known_errors():
+    pose = np.zeros(52)
+    pose[0] = 1.0
+    pose[4:7] = [0, 0, 500]
+    truth = np.broadcast_to(forward_kinematics(pose, DEFAULT_SHAPE), (3, 21, 3)).copy()
+    pred = truth.copy()
+    pred[0, :, 0] += 5.0       # every joint 5 mm off
+    pred[1, :, 0] += 25.0      # every joint 25 mm off
+    pred[2] = np.nan           # no hand found
+    found = np.array([True, True, False])
+    m = metrics(pred, truth, found, np.array([1.0, 2.0, 3.0]))
+    assert m["mean_error_mm"] == 15.0
+    assert m["frames_within_mm"]["10"] == 1 / 3 and m["frames_within_mm"]["30"] == 2 / 3
+    assert m["joints_within_mm"]["20"] == 1 / 3
+    assert len(m["per_joint_error_mm"]) == 21 and m["per_joint_error_mm"][0] == 15.0
+    assert m["bone_length_error_mm"] < 1e-9  # translated skeletons keep their bones
+    assert m["no_hand_frames"] == 1 and m["ms_per_frame"] == 2.0
+    # Joints a dataset does not label are not scored.
+    truth[:, 12] = np.nan
+    m = metrics(pred, truth, found, np.ones(3))
+    assert m["per_joint_error_mm"][12] is None and m["mean_error_mm"] == 15.0
+
+
+def test_eval_command_with_the_shipped_models(tmp_path):
+    out, png = tmp_path / "r.json", tmp_path / "r.png"
+    variants = available_variants()
+    rc = eval_main(["--source", "synthetic:nyu-test?frames=12", "--variants", ",".join(variants),
+                    "--json", str(out), "--plot", str(png)])
+    assert rc == 0
+    r = json.loads(out.read_text())
+    assert r["source"] == "synthetic:nyu-test?frames=12" and r["frames"] == 12
+    for name in variants:
+        v = r["variants"][name]
+        assert set(v) >= {"mean_error_mm", "per_joint_error_mm", "frames_within_mm", "joints_within_mm",
+                          "bone_length_error_mm", "ms_per_frame"}
+        assert len(v["per_joint_error_mm"]) == 21
+        assert list(v["frames_within_mm"]) == [str(d) for d in range(10, 81, 10)]
+        assert 0 < v["mean_error_mm"] < 100
+    assert png.stat().st_size > 1000
+    assert eval_main(["--source", "replay:nyu?split=train"]) == 2  # the bundled clip has no train split

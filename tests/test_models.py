@@ -1,0 +1,49 @@
+"""The shipped models: they load, match their manifest, and give a sane pose on rendered frames."""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+from hhpe.models.hand import bone_lengths, reference_bone_lengths
+from hhpe.pipeline.estimator import ModelSet, available_variants, create_estimator
+from hhpe.replay.sources import open_source
+
+
+def test_shipped_models_match_their_manifest():
+    ms = ModelSet()
+    m = ms.manifest
+    assert m["format"] == "hhpe-models" and m["opset"] >= 17
+    total = 0
+    for name, entry in m["models"].items():
+        path = ms.directory / entry["file"]
+        assert hashlib.sha256(path.read_bytes()).hexdigest() == entry["sha256"], name
+        s = ms.session(name)
+        assert [i.name for i in s.get_inputs()] == ["input"]
+        if name.startswith("hier_sa"):
+            total += entry["fp32_bytes"]
+    assert total <= 20 * 1024 * 1024  # Hier_SA's networks together: at most 20 MB of fp32 weights
+    assert m["evaluation"], "the manifest records the evaluation the models reached"
+
+
+def test_shipped_models_give_a_sane_pose_on_rendered_frames():
+    src = open_source("synthetic:nyu-test?frames=20")
+    variants = available_variants()
+    assert {"hier_sa", "holi"} <= set(variants)
+    for variant in variants:
+        est = create_estimator(variant)
+        errors, bones = [], []
+        for i in range(len(src)):
+            f = src[i]
+            e = est(f.depth_mm, f.intrinsics)
+            assert e.status in ("ok", "no_hand")
+            if e.status == "ok":
+                assert e.joints_mm.shape == (21, 3) and e.joints_mm.dtype == np.float32
+                assert np.all(np.isfinite(e.joints_mm))
+                errors.append(np.linalg.norm(e.joints_mm - f.joints_mm, axis=1).mean())
+                bones.append(np.median(bone_lengths(e.joints_mm)))
+        assert len(errors) >= 18, variant
+        assert np.median(errors) < 40.0, (variant, np.median(errors))
+        # A hand-sized skeleton (raw CNN outputs do not keep bone lengths exactly).
+        assert abs(np.median(bones) - np.median(reference_bone_lengths())) < 10, variant

@@ -25,8 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hhpe.models.camera import Intrinsics
-from hhpe.pipeline.segment import DEFAULT_LOCATE, HandLocator, camera_to_crop, crop_to_camera
+from hhpe.pipeline.segment import DEFAULT_LOCATE, HandLocator
 
 CROP_SIZE = 64
 FIELDS = ("image", "centre", "camera", "joints", "joints_mm", "located")
@@ -142,17 +141,5 @@ class Dataset:
     def __len__(self) -> int:
         return len(self.image)
 
-    def intrinsics(self, i: int) -> Intrinsics:
-        fx, fy, cx, cy = (float(v) for v in self.camera[i])
-        return Intrinsics(fx, fy, cx, cy, 640, 480)
 
-    def crop_to_mm(self, crop_xyz: np.ndarray, cube_mm: float = DEFAULT_LOCATE.cube_mm) -> np.ndarray:
-        """(N, J, 3) crop coordinates of every frame → mm, camera frame."""
-        out = np.empty(crop_xyz.shape, dtype=np.float64)
-        for i in range(len(self)):
-            out[i] = crop_to_camera(crop_xyz[i], self.centre[i], cube_mm, self.intrinsics(i))
-        return out
-
-
-__all__ = ["CROP_SIZE", "ChunkSpec", "Dataset", "camera_to_crop", "crop_to_camera", "decode_image",
-           "encode_image", "render_chunk", "render_chunks"]
+__all__ = ["CROP_SIZE", "ChunkSpec", "Dataset", "decode_image", "encode_image", "render_chunk", "render_chunks"]

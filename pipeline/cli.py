@@ -13,8 +13,9 @@ import numpy as np
 from hhpe.replay.errors import HhpeError
 
 
-def _run(main: Callable[[argparse.Namespace], int], parser: argparse.ArgumentParser,
-         argv: Sequence[str] | None) -> int:
+def run_cli(main: Callable[[argparse.Namespace], int], parser: argparse.ArgumentParser,
+            argv: Sequence[str] | None) -> int:
+    """Parse ``argv``, run ``main``; an HhpeError is reported once, in one line (exit code 2)."""
     args = parser.parse_args(argv)
     try:
         return main(args)
@@ -72,7 +73,7 @@ def replay_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=None, help="stop after N frames")
     p.add_argument("--every", type=int, default=30, help="print one line every K frames (0: none)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
-    return _run(_replay, p, argv)
+    return run_cli(_replay, p, argv)
 
 
 # -- hhpe-bench-sources -----------------------------------------------------------------------
@@ -103,7 +104,7 @@ def bench_sources_main(argv: Sequence[str] | None = None) -> int:
                 json.dump(results, f, indent=2)
         return 0
 
-    return _run(main, p, argv)
+    return run_cli(main, p, argv)
 
 
 # -- hhpe-bench-estimator ---------------------------------------------------------------------
@@ -144,4 +145,4 @@ def bench_estimator_main(argv: Sequence[str] | None = None) -> int:
                 json.dump({"source": args.source, "results": results}, fh, indent=2)
         return 0
 
-    return _run(main, p, argv)
+    return run_cli(main, p, argv)

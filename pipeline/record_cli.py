@@ -16,11 +16,12 @@ import json
 import signal
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any, TextIO
 
+from hhpe.pipeline.cli import run_cli as _run
 from hhpe.replay.errors import HhpeError
 
 
@@ -35,18 +36,6 @@ class RecordError(HhpeError):
 
 class _Terminated(Exception):
     """SIGTERM, turned into an exception so that a listener's files are closed properly."""
-
-
-def _run(main: Callable[[argparse.Namespace], int], parser: argparse.ArgumentParser,
-         argv: Sequence[str] | None) -> int:
-    args = parser.parse_args(argv)
-    try:
-        return main(args)
-    except HhpeError as e:
-        print(f"{parser.prog}: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        return 130
 
 
 @contextmanager

@@ -12,6 +12,7 @@ import math
 import numpy as np
 
 from hhpe.models._numba import kernel
+from hhpe.models.hand_kernels import _quat_matrix
 
 # Row layout of the primitive table: ax, ay, az, ra, bx, by, bz, rb.
 PRIM_COLS = 8
@@ -189,19 +190,8 @@ def hand_cones(pose, joints, palm_hand, radii, forearm_hand, scale, forearm_r0, 
     per layer (scaled); ``forearm_hand``: unit forearm direction in the hand frame. Fingertip
     labels are the end of the finger, so the last sphere sits one radius back from the tip.
     """
-    w, x, y, z = pose[0], pose[1], pose[2], pose[3]
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w / n, x / n, y / n, z / n
     R = np.empty((3, 3))
-    R[0, 0] = 1 - 2 * (y * y + z * z)
-    R[0, 1] = 2 * (x * y - w * z)
-    R[0, 2] = 2 * (x * z + w * y)
-    R[1, 0] = 2 * (x * y + w * z)
-    R[1, 1] = 1 - 2 * (x * x + z * z)
-    R[1, 2] = 2 * (y * z - w * x)
-    R[2, 0] = 2 * (x * z - w * y)
-    R[2, 1] = 2 * (y * z + w * x)
-    R[2, 2] = 1 - 2 * (x * x + y * y)
+    _quat_matrix(pose[0], pose[1], pose[2], pose[3], R)
     P = palm_hand.shape[0]
     for p in range(P):
         for e in range(2):

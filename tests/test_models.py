@@ -7,7 +7,7 @@ import hashlib
 import numpy as np
 
 from hhpe.models.hand import bone_lengths, reference_bone_lengths
-from hhpe.pipeline.estimator import ModelSet, available_variants, create_estimator
+from hhpe.pipeline.estimator import ESTIMATORS, ModelSet, available_variants, create_estimator
 from hhpe.replay.sources import open_source
 
 
@@ -30,7 +30,7 @@ def test_shipped_models_match_their_manifest():
 def test_shipped_models_give_a_sane_pose_on_rendered_frames():
     src = open_source("synthetic:nyu-test?frames=20")
     variants = available_variants()
-    assert {"hier_sa", "holi"} <= set(variants)
+    assert set(variants) == set(ESTIMATORS)  # every variant ships
     for variant in variants:
         est = create_estimator(variant)
         errors, bones = [], []

@@ -230,6 +230,14 @@ class RecordingSource(IndexedSource):
         self.intrinsics, self.fps, self.device = _read_meta(self.directory / META_FILE)
         frames_path = self.directory / FRAMES_FILE
         lines = read_label_lines(frames_path, "recording frames.jsonl")
+        notices = []
+        if lines and not frames_path.read_bytes().endswith(b"\n"):
+            # A recording cut short while writing its last line: that frame is incomplete.
+            try:
+                _parse_frame_line(lines[-1], len(lines) - 1)
+            except ValueError:
+                lines.pop()
+                notices.append(f"the last line of {frames_path.name} is incomplete")
         self._files: list[Path] = []
         self._capture_ns: list[int] = []
         self._joints: list[np.ndarray | None] = []
@@ -241,11 +249,16 @@ class RecordingSource(IndexedSource):
             self._files.append(self.directory / file)
             self._capture_ns.append(capture_ns)
             self._joints.append(joints)
-        self._check_pngs(frames_path)
+        notices += self._check_pngs(frames_path)
+        if notices:
+            self.notice = (f"{self.directory}: a recording cut short ({'; '.join(notices)}): playing its "
+                           f"{len(self._files)} complete frames")
         if lines:
             self.read(0)
 
-    def _check_pngs(self, frames_path: Path) -> None:
+    def _check_pngs(self, frames_path: Path) -> list[str]:
+        """Every listed PNG exists once; unlisted PNGs are an error, except the one of the next
+        frame (written before its line when the recording was cut short): returns that notice."""
         depth_dir = require_dir(self.directory / DEPTH_DIR, "recording depth directory")
         present = {e.name for e in os.scandir(depth_dir) if e.name.endswith(".png")}
         listed: set[str] = set()
@@ -256,10 +269,14 @@ class RecordingSource(IndexedSource):
             if f.name in listed:
                 raise DatasetFormatError(frames_path, f"line {k + 1}: {f} is listed twice")
             listed.add(f.name)
-        if present != listed:
+        unlisted = present - listed
+        next_png = Path(depth_file(len(self._files))).name
+        if unlisted == {next_png}:
+            return [f"{DEPTH_DIR}/{next_png} has no line"]
+        if unlisted:
             raise DatasetFormatError(frames_path, f"lists {len(listed)} frames but {depth_dir} holds "
-                                                  f"{len(present)} PNGs (not listed: "
-                                                  f"{min(present - listed)})")
+                                                  f"{len(present)} PNGs (not listed: {min(unlisted)})")
+        return []
 
     def __len__(self) -> int:
         return len(self._files)

@@ -195,13 +195,30 @@ def test_bad_frame_lines(recording, edit, words):
 
 def test_pngs_must_match_the_frames(recording):
     directory, frames = recording
-    write_png(directory / "depth" / "000003.png", frames[0].depth_mm)
-    with expect_error(DatasetFormatError, directory / "frames.jsonl", "3 frames", "4 PNGs", "000003.png"):
+    write_png(directory / "depth" / "000007.png", frames[0].depth_mm)
+    with expect_error(DatasetFormatError, directory / "frames.jsonl", "3 frames", "4 PNGs", "000007.png"):
         RecordingSource(directory)
-    (directory / "depth" / "000003.png").unlink()
+    (directory / "depth" / "000007.png").unlink()
     (directory / "depth" / "000002.png").unlink()
     with expect_error(DatasetFormatError, directory / "frames.jsonl", "line 3", "does not exist"):
         RecordingSource(directory)
+
+
+def test_a_recording_cut_short_plays_its_complete_frames(recording):
+    directory, frames = recording
+    assert RecordingSource(directory).notice is None
+    # Killed after writing the next frame's PNG, before its line...
+    write_png(directory / "depth" / "000003.png", frames[0].depth_mm)
+    src = RecordingSource(directory)
+    assert len(src) == 3 and "cut short" in src.notice and "000003.png has no line" in src.notice
+    # ...or in the middle of writing its line.
+    path = directory / "frames.jsonl"
+    line = json.loads(path.read_text().splitlines()[-1])
+    line.update(index=3, file="depth/000003.png")
+    path.write_text(path.read_text() + json.dumps(line)[:25])
+    src = RecordingSource(directory)
+    assert len(src) == 3 and "incomplete" in src.notice
+    np.testing.assert_array_equal(src[2].depth_mm, frames[2].depth_mm)
 
 
 @pytest.mark.parametrize("damage, words", [

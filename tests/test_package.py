@@ -31,3 +31,11 @@ def test_plain_install_puts_only_hhpe_in_site_packages(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     assert p.stdout.splitlines()[0].startswith(str(target))
+
+
+def test_run_time_never_imports_torch():
+    code = ("import sys; import hhpe.pipeline.estimator, hhpe.pipeline.eval, hhpe.pipeline.segment, "
+            "hhpe.pipeline.attention, hhpe.replay.synthetic; e = hhpe.pipeline.estimator.create_estimator('hier_sa'); "
+            "assert 'torch' not in sys.modules, 'torch imported'")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr

@@ -18,7 +18,7 @@ from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantTy
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
 from hhpe.models import nets
-from hhpe.models.data import Dataset
+from hhpe.models.data import Dataset, decode_image
 from hhpe.models.train import Cascade, in_plane_angle, lambda_crops, load_state, patches
 
 OPSET = 17
@@ -29,23 +29,12 @@ def load_cascade(workdir: Path) -> Cascade:
     """The trained nets of ``workdir`` (checkpoints marked done) with their Φ scales."""
     meta = json.loads((workdir / "cascade.json").read_text())
     hidden = int(meta["holi_hidden"])
-    make = {
-        "hier_sa.init": lambda: nets.Regressor(18),
-        "hier_sa.ref0": lambda: nets.HeadsNet(48, nets.LAMBDA_CROP, 6),
-        "hier_sa.l1": lambda: nets.HeadsNet(3, nets.PATCH, 5),
-        "hier_sa.l2": lambda: nets.HeadsNet(3, nets.PATCH, 5),
-        "hier_sa.l3": lambda: nets.HeadsNet(3, nets.PATCH, 5),
-        "holi": lambda: nets.Regressor(63, hidden=hidden),
-        "holi_sa.ref": lambda: nets.HeadsNet(48, nets.LAMBDA_CROP, 21),
-        "holi_derot.rot": lambda: nets.Regressor(2),
-        "holi_derot.pose": lambda: nets.Regressor(63),
-    }
     c = Cascade(b=dict(meta["b"]))
-    for name, fn in make.items():
+    for name in nets.STAGES:
         ckpt = workdir / "ckpt" / name
         js = Path(f"{ckpt}.json")
         if js.is_file() and json.loads(js.read_text()).get("done"):
-            m = fn()
+            m = nets.build(name, holi_hidden=hidden)
             load_state(ckpt, m, None)
             c.nets[name] = m.eval()
     return c
@@ -54,7 +43,7 @@ def load_cascade(workdir: Path) -> Cascade:
 def stage_inputs(c: Cascade, val: Dataset, n: int = 256) -> dict[str, np.ndarray]:
     """Representative inputs of every network, made by running the torch cascade on ``n`` frames."""
     idx = np.arange(min(n, len(val)))
-    x = torch.from_numpy(val.image[idx]).float()[:, None] * (2.0 / 255.0) - 1.0
+    x = torch.from_numpy(decode_image(val.image[idx]))[:, None]
     out: dict[str, np.ndarray] = {}
     with torch.no_grad():
         for name, m in c.nets.items():

@@ -8,6 +8,8 @@ holistic nets) or offsets/residuals in the attended space of Φ (refinement and 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import nn
 
@@ -83,3 +85,22 @@ class HeadsNet(nn.Module):
 
 def parameter_count(*modules: nn.Module) -> int:
     return sum(p.numel() for m in modules for p in m.parameters())
+
+
+#: The stage networks by name (``holi`` takes its hidden width, sized to Hier_SA's budget).
+STAGES: dict[str, Callable[[int], nn.Module]] = {
+    "hier_sa.init": lambda h: Regressor(18),
+    "hier_sa.ref0": lambda h: HeadsNet(MultiRes().lambda_channels, LAMBDA_CROP, 6),
+    "hier_sa.l1": lambda h: HeadsNet(3, PATCH, 5),
+    "hier_sa.l2": lambda h: HeadsNet(3, PATCH, 5),
+    "hier_sa.l3": lambda h: HeadsNet(3, PATCH, 5),
+    "holi": lambda h: Regressor(63, hidden=h),
+    "holi_sa.ref": lambda h: HeadsNet(MultiRes().lambda_channels, LAMBDA_CROP, 21),
+    "holi_derot.rot": lambda h: Regressor(2),
+    "holi_derot.pose": lambda h: Regressor(63),
+}
+
+
+def build(name: str, holi_hidden: int = 256) -> nn.Module:
+    """A fresh network of stage ``name`` (one definition for training and export)."""
+    return STAGES[name](holi_hidden)

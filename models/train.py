@@ -35,7 +35,7 @@ from torch import nn
 
 from hhpe.models import nets
 from hhpe.models import torch_attention as TA
-from hhpe.models.data import ChunkSpec, Dataset, render_chunks
+from hhpe.models.data import ChunkSpec, Dataset, decode_image, render_chunks
 from hhpe.models.hand import LAYER_JOINTS
 
 WRIST, MIDDLE_MCP = 0, 3
@@ -164,8 +164,7 @@ class Trainer:
     seed: int = 0
 
     def images(self, d: Dataset, idx: np.ndarray) -> torch.Tensor:
-        x = torch.from_numpy(d.image[idx]).float() * (2.0 / 255.0) - 1.0
-        return x[:, None]
+        return torch.from_numpy(decode_image(d.image[idx]))[:, None]
 
     def fit(self, name: str, model: nn.Module, step: Callable[[Dataset, np.ndarray], torch.Tensor],
             resume: bool) -> nn.Module:
@@ -235,7 +234,7 @@ def _scale_from_offsets(offsets_xy: torch.Tensor, floor: float) -> float:
 
 
 def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade) -> None:
-    init = nets.Regressor(18)
+    init = nets.build("hier_sa.init")
 
     def step_init(d, idx):
         out, _ = init(t.images(d, idx))
@@ -254,7 +253,7 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade) -> None:
     res = TA.to_attention(A1, torch.from_numpy(t.val.joints[:, :6]).reshape(-1, 1, 3))[:, 0, :2]
     b_ref = _scale_from_offsets(res, nets.LAMBDA_CROP / nets.LAMBDA)
     cascade.b["hier_sa.ref0"] = b_ref
-    ref = nets.HeadsNet(init.body.lambda_channels, nets.LAMBDA_CROP, 6)
+    ref = nets.build("hier_sa.ref0")
 
     def refine0(d, idx, with_grad=True):
         with torch.no_grad():
@@ -291,7 +290,7 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade) -> None:
         off = TA.to_attention(A1, torch.from_numpy(t.val.joints[:, joints]).reshape(-1, 1, 3))[:, 0, :2]
         b_l = _scale_from_offsets(off, 2.0 / nets.IMAGE * 4)
         cascade.b[name] = b_l
-        model = nets.HeadsNet(3, nets.PATCH, 5)
+        model = nets.build(name)
 
         def forward(d, idx, model=model, b_l=b_l):
             s = split_of[id(d)]
@@ -314,7 +313,7 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade) -> None:
 
 
 def train_holi(t: Trainer, resume: bool, cascade: Cascade, hidden: int) -> None:
-    holi = nets.Regressor(63, hidden=hidden)
+    holi = nets.build("holi", holi_hidden=hidden)
 
     def step(d, idx):
         out, _ = holi(t.images(d, idx))
@@ -332,7 +331,7 @@ def train_holi_sa(t: Trainer, resume: bool, cascade: Cascade) -> None:
     res = TA.to_attention(A1, torch.from_numpy(t.val.joints).reshape(-1, 1, 3))[:, 0, :2]
     b_ref = _scale_from_offsets(res, nets.LAMBDA_CROP / nets.LAMBDA)
     cascade.b["holi_sa.ref"] = b_ref
-    ref = nets.HeadsNet(holi.body.lambda_channels, nets.LAMBDA_CROP, 21)
+    ref = nets.build("holi_sa.ref")
 
     def step(d, idx):
         with torch.no_grad():
@@ -348,7 +347,7 @@ def train_holi_sa(t: Trainer, resume: bool, cascade: Cascade) -> None:
 
 
 def train_holi_derot(t: Trainer, resume: bool, cascade: Cascade) -> None:
-    rot = nets.Regressor(2)
+    rot = nets.build("holi_derot.rot")
 
     def true_theta(d, idx):
         return in_plane_angle(torch.from_numpy(d.joints[idx]))
@@ -360,7 +359,7 @@ def train_holi_derot(t: Trainer, resume: bool, cascade: Cascade) -> None:
 
     t.fit("holi_derot.rot", rot, step_rot, resume)
     cascade.nets["holi_derot.rot"] = rot
-    pose = nets.Regressor(63)
+    pose = nets.build("holi_derot.pose")
 
     def step_pose(d, idx):
         x = t.images(d, idx)

@@ -194,37 +194,25 @@ class HandCrop:
         return crop_to_camera(crop_xyz, self.centre_mm, self.cube_mm, self.intrinsics)
 
 
-def _scales(centre_mm: np.ndarray, cube_mm: float, K: Intrinsics):
-    r = cube_mm / 2.0
-    zc = centre_mm[..., 2]
-    return r, zc, K.fx * r / zc, K.fy * r / zc
+def _crop_box(centre_mm: np.ndarray, cube_mm: float, K: Intrinsics) -> tuple[float, float, float, float, float, float]:
+    """Pixel centre (u_c, v_c), pixel half-sizes (s_u, s_v), depth z_c and half-side r of the cube."""
+    c = np.asarray(centre_mm, dtype=np.float64)
+    r, zc = cube_mm / 2.0, float(c[2])
+    return K.fx * c[0] / zc + K.cx, K.fy * c[1] / zc + K.cy, K.fx * r / zc, K.fy * r / zc, zc, r
 
 
 def camera_to_crop(points_mm: np.ndarray, centre_mm: np.ndarray, cube_mm: float, K: Intrinsics) -> np.ndarray:
-    """Camera-frame points (..., 3) mm → crop coordinates (x_n, y_n, z_n)."""
-    p = np.asarray(points_mm, dtype=np.float64)
-    c = np.asarray(centre_mm, dtype=np.float64)
-    r, zc, su, sv = _scales(c, cube_mm, K)
-    uvd = K.project(p)
-    cu = K.fx * c[..., 0] / zc + K.cx
-    cv = K.fy * c[..., 1] / zc + K.cy
-    return np.stack([(uvd[..., 0] - cu[..., None]) / su[..., None],
-                     (uvd[..., 1] - cv[..., None]) / sv[..., None],
-                     (uvd[..., 2] - zc[..., None]) / r], axis=-1) if c.ndim > 1 else np.stack(
-        [(uvd[..., 0] - cu) / su, (uvd[..., 1] - cv) / sv, (uvd[..., 2] - zc) / r], axis=-1)
+    """Camera-frame points (..., 3) mm → crop coordinates (x_n, y_n, z_n) of the cube at ``centre_mm`` (3,)."""
+    cu, cv, su, sv, zc, r = _crop_box(centre_mm, cube_mm, K)
+    uvd = K.project(points_mm)
+    return np.stack([(uvd[..., 0] - cu) / su, (uvd[..., 1] - cv) / sv, (uvd[..., 2] - zc) / r], axis=-1)
 
 
 def crop_to_camera(crop_xyz: np.ndarray, centre_mm: np.ndarray, cube_mm: float, K: Intrinsics) -> np.ndarray:
     """Crop coordinates (..., 3) → camera-frame points, mm (exact inverse of camera_to_crop)."""
     q = np.asarray(crop_xyz, dtype=np.float64)
-    c = np.asarray(centre_mm, dtype=np.float64)
-    r, zc, su, sv = _scales(c, cube_mm, K)
-    cu = K.fx * c[..., 0] / zc + K.cx
-    cv = K.fy * c[..., 1] / zc + K.cy
-    if c.ndim > 1:
-        cu, cv, su, sv, zc = (a[..., None] for a in (cu, cv, su, sv, zc))
-    uvd = np.stack([cu + su * q[..., 0], cv + sv * q[..., 1], zc + r * q[..., 2]], axis=-1)
-    return K.backproject(uvd)
+    cu, cv, su, sv, zc, r = _crop_box(centre_mm, cube_mm, K)
+    return K.backproject(np.stack([cu + su * q[..., 0], cv + sv * q[..., 1], zc + r * q[..., 2]], axis=-1))
 
 
 class HandLocator:

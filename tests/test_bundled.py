@@ -25,7 +25,7 @@ def test_bundled_clip_plays_through_the_nyu_reader_with_its_labels():
         assert np.array_equal(f.depth_mm, t.depth_mm)           # the G/B packing round-trips
         np.testing.assert_allclose(f.joints_mm, t.joints_mm, atol=1e-3)  # through y-up xyz and back
         assert f.native_joints_mm.shape == (36, 3) and f.native_layout == "nyu36"
-        assert f.capture_ns == round(i * 1e9 / 30, -3) or abs(f.capture_ns - i * 33_333_333) < 1000
+        assert f.capture_ns == i * 33_333_333  # NYU's nominal 30 fps
     # It moves and articulates.
     j = np.stack([src[i].joints_mm for i in range(0, CLIP_FRAMES, 10)])
     assert np.ptp(j[:, 0], axis=0).max() > 50

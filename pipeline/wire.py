@@ -10,7 +10,8 @@ A joints message is a ZeroMQ multipart message of three frames (four with raw jo
                         unsmoothed estimate; frame 2 then holds the smoothed joints
 
 Joints are millimetres in the camera frame of the depth image (x right, y down, z forward).
-Joints without an estimate (``"status": "no_hand"``) are NaN.
+Joints without an estimate (``"status": "no_hand"``: no hand found; ``"no_pose"``: a hand was found
+but the estimator found no valid pose for it) are NaN.
 
 Header keys (all required unless marked optional; clients must ignore keys they do not know):
 
@@ -20,7 +21,7 @@ Header keys (all required unless marked optional; clients must ignore keys they 
     "frame_index"  int >= 0    the frame's index in its source
     "capture_ns"   int         the frame's capture time, ns, in the source's clock
     "publish_ns"   int         Unix time (CLOCK_REALTIME) of publishing, ns
-    "status"       "ok" | "degraded" | "no_hand"
+    "status"       "ok" | "degraded" | "no_hand" | "no_pose"   (no_hand and no_pose: NaN joints)
     "source"       str         the source URI
     "variant"      str         the estimator variant
     "latency_ms"   {str: number >= 0}   per-stage latency in ms, always with "total"
@@ -64,7 +65,7 @@ SHAPE = (N_JOINTS, 3)
 JOINTS_NBYTES = N_JOINTS * 3 * 4
 #: Largest header (or status) JSON accepted, bytes: a real header is well under 2 KiB.
 MAX_HEADER_BYTES = 65536
-STATUSES = ("ok", "degraded", "no_hand")
+STATUSES = ("ok", "degraded", "no_hand", "no_pose")
 UNITS = "mm"
 
 #: Keys that :func:`encode` fills in itself; a caller may not pass them.

@@ -71,10 +71,11 @@ def test_raw_joints_travel_as_a_fourth_frame():
         decode(encode(FIELDS, smooth) + [frames[3]])  # a 4th frame nobody announced
 
 
-def test_no_hand_is_nan_and_publish_ns_defaults_to_now():
+@pytest.mark.parametrize("status", ["no_hand", "no_pose"])
+def test_no_hand_and_no_pose_are_nan_and_publish_ns_defaults_to_now(status):
     fields = {k: v for k, v in FIELDS.items() if k != "publish_ns"}
-    msg = decode(encode({**fields, "status": "no_hand"}, np.full((21, 3), np.nan)))
-    assert msg.status == "no_hand" and np.isnan(msg.joints).all()
+    msg = decode(encode({**fields, "status": status}, np.full((21, 3), np.nan)))
+    assert msg.status == status and np.isnan(msg.joints).all()
     assert isinstance(msg.publish_ns, int) and msg.publish_ns > 1_600_000_000 * 10**9
 
 

@@ -1,0 +1,798 @@
+"""The stream: source → producer thread → latest-frame hand-off → estimator thread → ZeroMQ and Rerun.
+
+Threads (each owns its loop; the caller's thread only waits, shows the status line and handles
+signals):
+
+- **producer**: reads the source. Replays are paced at their recorded rate (each frame is handed
+  over at its recorded time, from ``capture_ns``; a wrap of ``--loop`` restarts the clock), a live
+  camera paces itself. ``fast`` hands replays over as fast as the estimator takes them.
+- **hand-off** (:class:`LatestFrameSlot`): room for one frame. In real time (paced replays and
+  cameras) a new frame replaces one the estimator has not taken yet, which is dropped as
+  ``superseded``: a slow estimator makes the stream drop frames, never queue them, so latency
+  stays bounded. With ``fast`` the producer waits for the slot instead (nothing is dropped).
+- **estimator** thread: takes the newest frame, estimates, smooths, publishes on ZeroMQ, logs
+  to Rerun. ZeroMQ and Rerun belong to this thread.
+
+Every frame read is accounted for: ``frames_in = published + sum(dropped.values())``. Drop reasons:
+
+    superseded   a newer frame arrived before the estimator took this one (real time only)
+    stale        it had waited longer than the whole end-to-end budget when the estimator
+                 became free (real time only): it could not be published in time
+    unreadable   the source could not read it (a corrupt or missing file: a typed error, counted)
+    estimator    the estimator refused it with a typed error
+    sink_full    ZeroMQ refused the message (a transport pushing back)
+    shutdown     still in the hand-off when Ctrl-C or SIGTERM stopped the stream
+
+Latency (ms, ``time.perf_counter``): ``wait`` (in the hand-off), the estimator's own stages,
+``estimate`` (the estimator's total), ``mirror`` and ``smooth`` when used, and ``total``: from the
+frame's hand-over by the producer to the message handed to ZeroMQ. ``read`` (the producer's
+time to get the frame from the source), ``publish`` (encoding and sending) and ``rerun`` are
+measured too (summary only: they happen outside a message's own total).
+
+Budgets (:class:`Budgets`): the end-to-end budget defaults to one frame period of the source;
+each stage has a share of it (``STAGE_SHARES``) unless given in ms. Degradation policy, in order:
+
+1. the hand-off drops what real time cannot use (``superseded``, ``stale``);
+2. the estimator gets a deadline (``time.perf_counter()`` seconds) = hand-over + the end-to-end
+   budget − the budgets of ``smooth`` and ``publish``, when it takes one (``deadline=``); it
+   degrades itself (fewer PSO generations, skipped refinement layers that fall back to the last
+   good pose) and says what it did in ``Estimate.degraded``, with status ``degraded``;
+3. a message whose ``total`` is over the end-to-end budget gets ``"over_budget"`` in
+   ``degraded`` and status ``degraded`` (if it was ``ok``);
+4. while a newer frame already waits in the hand-off, Rerun skips the depth image and the point
+   cloud of this frame (joints and scalars are still logged);
+5. every stage over its own budget is counted (``budget_misses``) per stage.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import inspect
+import math
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from hhpe.models.camera import Intrinsics
+from hhpe.pipeline.smooth import OneEuroFilter, OneEuroParams
+from hhpe.replay.errors import DatasetFormatError, DatasetNotFoundError, HhpeError
+from hhpe.replay.frame import Frame
+
+#: The default variant: Hier_SA with partial PSO (the paper's Hybr_Hier_SA).
+DEFAULT_VARIANT = "hybr_hier_sa"
+#: What the CLI uses while ``DEFAULT_VARIANT`` has no models.
+FALLBACK_VARIANT = "hier_sa"
+#: Frame rate assumed for a source that does not say (for the default budget and pacing).
+FALLBACK_FPS = 30.0
+HANDS = ("right", "left")
+DROP_REASONS = ("superseded", "stale", "unreadable", "estimator", "sink_full", "shutdown")
+#: Statuses a message can have (hhpe.pipeline.wire.STATUSES).
+STATUS_NAMES = ("ok", "degraded", "no_hand", "no_pose")
+
+#: Each stage's share of the end-to-end budget (first matching pattern wins; fnmatch patterns
+#: on the stage names of ``latency_ms``). Generous: a miss means something is wrong, not jitter.
+STAGE_SHARES: tuple[tuple[str, float], ...] = (
+    ("total", 1.0),
+    ("wait", 0.25),
+    ("read", 1.0),
+    ("estimate", 0.8),
+    ("segment", 0.15),
+    ("crops", 0.05),
+    ("layer*", 0.15),
+    ("pso*", 0.4),
+    ("mirror", 0.02),
+    ("smooth", 0.02),
+    ("publish", 0.05),
+    ("rerun", 0.25),
+    ("*", 0.25),
+)
+#: Stages that come after the estimator within a message's total (reserved from its deadline).
+_AFTER_ESTIMATE = ("smooth", "publish")
+
+
+class StreamError(HhpeError):
+    """A stream option that cannot work (bad budget, hand, frame count)."""
+
+
+# -- budgets ----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Budgets:
+    """The end-to-end budget and each stage's, ms.
+
+    Attributes:
+        total_ms: end-to-end budget (frame hand-over to ZeroMQ).
+        overrides: stage name or fnmatch pattern → ms, before ``STAGE_SHARES``.
+    """
+
+    total_ms: float
+    overrides: Mapping[str, float] = field(default_factory=dict)
+    _cache: dict[str, float] = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        for name, ms in {"total": self.total_ms, **self.overrides}.items():
+            if not (isinstance(ms, int | float) and math.isfinite(ms) and ms > 0):
+                raise StreamError(f"budget for {name!r} must be a positive number of ms, got {ms!r}")
+
+    def for_stage(self, stage: str) -> float:
+        """The budget of ``stage``, ms: an override, else its share of the total (looked up once)."""
+        ms = self._cache.get(stage)
+        if ms is None:
+            ms = next((float(v) for p, v in self.overrides.items() if fnmatch.fnmatchcase(stage, p)), None)
+            if ms is None:
+                ms = self.total_ms * next(share for p, share in STAGE_SHARES if fnmatch.fnmatchcase(stage, p))
+            self._cache[stage] = ms
+        return ms
+
+    def deadline_s(self, handed_over_s: float) -> float:
+        """The estimator's deadline (``time.perf_counter`` s) for a frame handed over at ``handed_over_s``."""
+        reserve = sum(self.for_stage(s) for s in _AFTER_ESTIMATE)
+        return handed_over_s + max(self.total_ms - reserve, 0.0) / 1e3
+
+
+# -- the hand -------------------------------------------------------------------------------
+
+class HandMirror:
+    """A left hand in, a right hand for the models, its joints back out.
+
+    Flipping the image horizontally (column u → W−1−u) and setting ``cx' = W−1−cx`` gives exactly
+    the image of the scene mirrored in the camera's x (x → −x): a left hand becomes a right one.
+    The joints the estimator finds in that mirrored camera are mirrored back with x → −x.
+    Owns one depth buffer (reused while the image size stays the same).
+    """
+
+    def __init__(self) -> None:
+        self._buf: np.ndarray | None = None
+        self._k: tuple[Intrinsics, Intrinsics] | None = None
+
+    @staticmethod
+    def intrinsics(k: Intrinsics) -> Intrinsics:
+        return Intrinsics(fx=k.fx, fy=k.fy, cx=k.width - 1 - k.cx, cy=k.cy, width=k.width, height=k.height)
+
+    def depth_in(self, depth_mm: np.ndarray, k: Intrinsics) -> tuple[np.ndarray, Intrinsics]:
+        """The mirrored depth image (a buffer owned by this object) and its intrinsics."""
+        if self._buf is None or self._buf.shape != depth_mm.shape:
+            self._buf = np.empty_like(depth_mm)
+        cv2.flip(depth_mm, 1, dst=self._buf)
+        if self._k is None or self._k[0] != k:
+            self._k = (k, self.intrinsics(k))
+        return self._buf, self._k[1]
+
+    @staticmethod
+    def points_out(points_mm: np.ndarray) -> np.ndarray:
+        """(..., 3) points of the mirrored camera → the real camera (x → −x), float32."""
+        out = np.array(points_mm, dtype=np.float32, copy=True)
+        out[..., 0] *= -1.0
+        return out
+
+
+def mean_joint_error(joints_mm: np.ndarray, truth_mm: np.ndarray) -> float | None:
+    """Mean 3-D distance over the joints both have, mm; None when there is none."""
+    d = np.linalg.norm(np.asarray(joints_mm, dtype=np.float64) - truth_mm, axis=1)
+    d = d[np.isfinite(d)]
+    return float(d.mean()) if d.size else None
+
+
+def hand_points(depth_mm: np.ndarray, k: Intrinsics, centre_mm: np.ndarray, cube_mm: float,
+                step: int = 2) -> np.ndarray:
+    """The hand's point cloud: valid pixels inside the cube around ``centre_mm`` (every ``step``-th
+    row and column), back-projected; (N, 3) float32, mm, camera frame."""
+    from hhpe.pipeline.segment import _crop_box
+
+    cu, cv, su, sv, zc, r = _crop_box(centre_mm, cube_mm, k)
+    u0, u1 = max(int(cu - su), 0), min(int(cu + su) + 1, k.width)
+    v0, v1 = max(int(cv - sv), 0), min(int(cv + sv) + 1, k.height)
+    if u0 >= u1 or v0 >= v1:
+        return np.empty((0, 3), dtype=np.float32)
+    win = depth_mm[v0:v1:step, u0:u1:step]
+    vv, uu = np.nonzero((win > 0) & (np.abs(win.astype(np.float32) - zc) <= r))
+    z = win[vv, uu].astype(np.float32)
+    u = (uu * step + u0).astype(np.float32)
+    v = (vv * step + v0).astype(np.float32)
+    return np.column_stack([(u - k.cx) * z / k.fx, (v - k.cy) * z / k.fy, z])
+
+
+# -- the hand-off ---------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Arrival:
+    """A frame as the producer hands it over: ``handed_over_s`` (perf_counter), ``read_ms``."""
+
+    frame: Frame
+    handed_over_s: float
+    read_ms: float
+
+
+class LatestFrameSlot:
+    """Room for one frame between the producer and the estimator thread.
+
+    ``lossless=False`` (real time): :meth:`put` replaces a frame not yet taken and returns it
+    (the caller counts it as dropped). ``lossless=True`` (``--fast``): :meth:`put` waits until the
+    slot is free. ``max_waiting`` stays 1: nothing ever queues up.
+    """
+
+    def __init__(self, *, lossless: bool) -> None:
+        self.lossless = lossless
+        self._cond = threading.Condition()
+        self._item: Arrival | None = None
+        self._closed = False
+        self.max_waiting = 0
+
+    def put(self, item: Arrival, stop: threading.Event) -> Arrival | None:
+        """Hand over ``item``; returns the frame it replaced (real time), else None.
+        With ``lossless``, returns ``item`` itself if ``stop`` was set while waiting."""
+        with self._cond:
+            if self.lossless:
+                while self._item is not None:
+                    if stop.is_set():
+                        return item
+                    self._cond.wait(0.05)
+            old, self._item = self._item, item
+            self.max_waiting = max(self.max_waiting, 1)
+            self._cond.notify_all()
+            return old
+
+    def take(self, timeout_s: float) -> Arrival | None:
+        """The frame waiting, or None after ``timeout_s`` (or once closed and empty)."""
+        with self._cond:
+            if self._item is None and not self._closed:
+                self._cond.wait(timeout_s)
+            item, self._item = self._item, None
+            self._cond.notify_all()
+            return item
+
+    @property
+    def waiting(self) -> bool:
+        return self._item is not None
+
+    def close(self) -> None:
+        """No more frames will come."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    @property
+    def drained(self) -> bool:
+        with self._cond:
+            return self._closed and self._item is None
+
+
+# -- statistics ---------------------------------------------------------------------------------
+
+class _Series:
+    """A growable float64 array (amortised doubling): no per-frame allocation."""
+
+    def __init__(self) -> None:
+        self.values = np.empty(256)
+        self.n = 0
+
+    def add(self, v: float) -> None:
+        if self.n == len(self.values):
+            self.values = np.concatenate([self.values, np.empty_like(self.values)])
+        self.values[self.n] = v
+        self.n += 1
+
+    def data(self) -> np.ndarray:
+        return self.values[:self.n]
+
+
+def _percentiles(x: np.ndarray) -> dict[str, float]:
+    p50, p90, p99 = np.percentile(x, [50, 90, 99])
+    return {"p50": round(float(p50), 3), "p90": round(float(p90), 3), "p99": round(float(p99), 3),
+            "max": round(float(x.max()), 3), "mean": round(float(x.mean()), 3)}
+
+
+class StreamStats:
+    """Counters and latencies of one run; shared by the threads (a lock guards every update)."""
+
+    def __init__(self, budgets: Budgets) -> None:
+        self.budgets = budgets
+        self._lock = threading.Lock()
+        self.frames_in = 0
+        self.published = 0
+        self.dropped: Counter[str] = Counter()
+        self.statuses: Counter[str] = Counter()
+        self.degraded: Counter[str] = Counter()
+        self.misses: Counter[str] = Counter()
+        self.latency: dict[str, _Series] = {}
+        self.errors = _Series()
+        self.raw_errors = _Series()
+        self.publish_s = _Series()      # perf_counter of each publish, for fps
+        self.first_in_s: float | None = None
+        self.warnings: Counter[str] = Counter()
+
+    def frame_in(self) -> None:
+        with self._lock:
+            self.frames_in += 1
+            if self.first_in_s is None:
+                self.first_in_s = time.perf_counter()
+
+    def drop(self, reason: str) -> None:
+        with self._lock:
+            self.dropped[reason] += 1
+
+    def add_latency(self, lat: Mapping[str, float]) -> None:
+        """Record stage latencies (ms) and count each stage over its budget."""
+        with self._lock:
+            for stage, ms in lat.items():
+                series = self.latency.get(stage)
+                if series is None:
+                    series = self.latency[stage] = _Series()
+                series.add(ms)
+                if ms > self.budgets.for_stage(stage):
+                    self.misses[stage] += 1
+
+    def published_one(self, status: str, degraded: list[str], error_mm: float | None,
+                      raw_error_mm: float | None) -> None:
+        with self._lock:
+            self.published += 1
+            self.publish_s.add(time.perf_counter())
+            self.statuses[status] += 1
+            self.degraded.update(degraded)
+            if error_mm is not None:
+                self.errors.add(error_mm)
+            if raw_error_mm is not None:
+                self.raw_errors.add(raw_error_mm)
+
+    def live(self, window: int = 120) -> dict[str, Any]:
+        """Numbers for the status line: fps and total latency over the last ``window`` messages."""
+        with self._lock:
+            t = self.publish_s.data()[-window:]
+            total = self.latency["total"].data()[-window:] if "total" in self.latency else np.empty(0)
+            fps = (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 and t[-1] > t[0] else 0.0
+            p50, p99 = (np.percentile(total, [50, 99]) if total.size else (math.nan, math.nan))
+            return {"frames_in": self.frames_in, "published": self.published, "fps": fps, "p50": p50, "p99": p99,
+                    "dropped": sum(self.dropped.values()), "misses": self.misses.get("total", 0)}
+
+    def summary(self) -> dict[str, Any]:
+        with self._lock:
+            t = self.publish_s.data()
+            wall = (t[-1] - self.first_in_s) if len(t) and self.first_in_s is not None else 0.0
+            out: dict[str, Any] = {
+                "frames_in": self.frames_in,
+                "published": self.published,
+                "dropped": {r: self.dropped.get(r, 0) for r in DROP_REASONS},
+                "statuses": {s: self.statuses.get(s, 0) for s in STATUS_NAMES},
+                "degraded": dict(self.degraded),
+                "latency_ms": {s: _percentiles(v.data()) for s, v in self.latency.items() if v.n},
+                "budget_ms": {s: round(self.budgets.for_stage(s), 3) for s in self.latency},
+                "budget_misses": {s: self.misses.get(s, 0) for s in self.latency},
+                "fps": round((len(t) - 1) / (t[-1] - t[0]), 2) if len(t) > 1 and t[-1] > t[0] else None,
+                "seconds": round(wall, 3),
+            }
+            if self.errors.n:
+                out["mean_error_mm"] = round(float(self.errors.data().mean()), 3)
+                out["error_frames"] = self.errors.n
+            if self.raw_errors.n:
+                out["mean_error_raw_mm"] = round(float(self.raw_errors.data().mean()), 3)
+            return out
+
+
+# -- configuration --------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class StreamConfig:
+    """What ``hhpe-stream`` runs. Times in ms unless named otherwise.
+
+    Attributes:
+        source: source URI (``hhpe.replay.sources``).
+        variant: estimator variant (``hhpe.pipeline.estimator``).
+        models: model folder (None: the shipped models).
+        fast: replays as fast as the estimator takes them (no pacing, nothing dropped).
+        loop: replays start again at the end.
+        frames: stop after this many frames read (None: end of source).
+        budget_ms: end-to-end budget (None: one frame period of the source).
+        stage_budget_ms: per-stage budgets, stage name or fnmatch pattern → ms.
+        hand: ``right`` or ``left`` (mirrored in, joints mirrored back out).
+        smooth: One-Euro parameters, or None for no smoothing.
+        zmq_bind: ZeroMQ endpoint; ``zmq_insecure`` allows a non-loopback one.
+        wait_subscriber_s: wait up to this long for a subscriber before starting, s.
+        rerun: ``--rerun`` value (``hhpe.pipeline.rerun_sink``); ``off`` for none.
+        rerun_depth_every: log the depth image every N-th frame.
+    """
+
+    source: str = "replay:nyu"
+    variant: str = DEFAULT_VARIANT
+    models: str | None = None
+    fast: bool = False
+    loop: bool = False
+    frames: int | None = None
+    budget_ms: float | None = None
+    stage_budget_ms: Mapping[str, float] = field(default_factory=dict)
+    hand: str = "right"
+    smooth: OneEuroParams | None = None
+    zmq_bind: str = "tcp://127.0.0.1:5556"
+    zmq_insecure: bool = False
+    wait_subscriber_s: float = 0.0
+    rerun: str = "off"
+    rerun_depth_every: int = 1
+
+    def __post_init__(self) -> None:
+        if self.hand not in HANDS:
+            raise StreamError(f"--hand must be right or left, got {self.hand!r}")
+        if self.frames is not None and self.frames < 1:
+            raise StreamError(f"--frames must be >= 1, got {self.frames}")
+        if self.budget_ms is not None and not (math.isfinite(self.budget_ms) and self.budget_ms > 0):
+            raise StreamError(f"--budget-ms must be > 0, got {self.budget_ms}")
+        if not (math.isfinite(self.wait_subscriber_s) and self.wait_subscriber_s >= 0):
+            raise StreamError(f"--wait-subscriber must be >= 0 s, got {self.wait_subscriber_s}")
+        if self.rerun_depth_every < 1:
+            raise StreamError(f"--rerun-depth-every must be >= 1, got {self.rerun_depth_every}")
+
+
+@dataclass
+class _Unreadable:
+    """A frame the source could not read (counted as dropped, reason ``unreadable``)."""
+
+    index: int
+    error: str
+
+
+# -- the runtime ------------------------------------------------------------------------------
+
+class Stream:
+    """One run of the stream (see the module docstring). Build it, then :meth:`run` it.
+
+    Opening happens in the constructor, in this order so that a missing camera fails first and
+    fast: the source, the estimator (models verified and loaded), ZeroMQ, Rerun.
+
+    Args:
+        config: what to run.
+        notify: called with one-line notices for the user (source notices, Rerun target, ...).
+
+    Raises:
+        HhpeError (and subclasses: SourceError, DeviceNotFoundError, ModelError, ZmqSinkError,
+        RerunSinkError, StreamError): anything that cannot be opened; nothing is left open.
+    """
+
+    def __init__(self, config: StreamConfig, *, notify: Callable[[str], None] = lambda s: None) -> None:
+        from hhpe.pipeline.estimator import ModelSet, create_estimator
+        from hhpe.pipeline.rerun_sink import open_rerun
+        from hhpe.pipeline.zmq_sink import ZmqPublisher
+        from hhpe.replay.sources import IndexedSource, open_source, parse_uri
+
+        self.config = config
+        self.notify = notify
+        self._closers: list[Callable[[], None]] = []
+        self.stop_event = threading.Event()
+        self._status_lock = threading.Lock()
+        self._status_messages: list[tuple[str, str]] = []
+        self._error: BaseException | None = None
+        self.end_reason = "end_of_source"
+        try:
+            live = parse_uri(config.source).scheme == "oak"
+            self.source = open_source(config.source)
+            self._closers.append(self.source.close)
+            if getattr(self.source, "notice", None):
+                notify(self.source.notice)
+            self.indexed = isinstance(self.source, IndexedSource)
+            self.fps = self.source.fps or FALLBACK_FPS
+            if not self.source.fps:
+                notify(f"{config.source}: no recorded frame rate; assuming {FALLBACK_FPS:g} fps")
+            # Pace replays ourselves, unless the source already keeps its recorded timing.
+            self.paced = not (config.fast or live or getattr(self.source, "paced", False))
+            self.realtime = not config.fast or live
+            self.budgets = Budgets(config.budget_ms or 1e3 / self.fps, dict(config.stage_budget_ms))
+            if hasattr(self.source, "on_status"):   # a camera: its reconnects go on the stream
+                self.source.on_status = self._on_device_status
+                self._on_device_status(self.source.status)
+            self.estimator = create_estimator(config.variant, ModelSet(config.models))
+            self.takes_deadline = "deadline" in inspect.signature(self.estimator).parameters
+            self.publisher = ZmqPublisher(config.zmq_bind, insecure=config.zmq_insecure)
+            self._closers.append(self.publisher.close)
+            self.rerun = open_rerun(config.rerun, depth_every=config.rerun_depth_every)
+            if self.rerun is not None:
+                self._closers.append(self.rerun.close)
+                notify(self.rerun.describe())
+        except BaseException:
+            self.close()
+            raise
+        self.stats = StreamStats(self.budgets)
+        self.slot = LatestFrameSlot(lossless=not self.realtime)
+        self.mirror = HandMirror() if config.hand == "left" else None
+        self.smoother = OneEuroFilter(config.smooth) if config.smooth is not None else None
+        locator = getattr(self.estimator, "locator", None)
+        self._cube_mm = locator.config.cube_mm if locator is not None else 300.0
+        self._producer = threading.Thread(target=self._guard, args=(self._produce,), name="hhpe-producer",
+                                          daemon=True)
+        self._consumer = threading.Thread(target=self._guard, args=(self._consume,), name="hhpe-estimator",
+                                          daemon=True)
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def close(self) -> None:
+        """Close the sinks and the source (ZeroMQ lingers at most 200 ms, Rerun flushes at most 2 s).
+        Idempotent."""
+        while self._closers:
+            self._closers.pop()()
+
+    def request_stop(self) -> None:
+        """Stop soon (Ctrl-C, SIGTERM): the frame being estimated is published, the one waiting
+        is dropped (``shutdown``), a camera wait ends. Safe from a signal handler."""
+        if not self.stop_event.is_set():
+            self.end_reason = "interrupted"
+            self.stop_event.set()
+
+    @property
+    def error(self) -> BaseException | None:
+        """What ended the run early (a source that failed mid-way, a bug), else None."""
+        return self._error
+
+    def start(self) -> None:
+        """Warm up the estimator, wait for a subscriber if asked, start both threads."""
+        self._warm_up()
+        if self.config.wait_subscriber_s > 0:
+            if not self.publisher.wait_for_subscriber(self.config.wait_subscriber_s):
+                self.notify(f"no subscriber within {self.config.wait_subscriber_s:g} s; streaming anyway")
+        self._consumer.start()
+        self._producer.start()
+
+    def wait(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for the run to finish; True when it has (or never started)."""
+        end = time.monotonic() + timeout_s
+        for thread in (self._consumer, self._producer):
+            if thread.ident is not None:
+                thread.join(max(end - time.monotonic(), 0.0))
+        return not (self._consumer.is_alive() or self._producer.is_alive())
+
+    def finish(self, timeout_s: float = 5.0) -> None:
+        """Stop the threads (bounded), close everything, publish the end on ZeroMQ."""
+        if self.stop_event.is_set():
+            try:  # a thread waiting inside a camera's queue returns once the source closes
+                self.source.close()
+            except HhpeError:
+                pass
+        self.wait(timeout_s)
+        if not self.publisher.closed and not self._consumer.is_alive():
+            self.publisher.publish_status(state="ended", message=f"hhpe-stream: {self.end_reason.replace('_', ' ')}")
+        self.close()
+
+    def summary(self) -> dict[str, Any]:
+        s = self.stats.summary()
+        c = self.config
+        return {"source": c.source, "variant": c.variant, "hand": c.hand, "fast": c.fast, "loop": c.loop,
+                "smooth": None if c.smooth is None else c.smooth.__dict__, "end": self.end_reason,
+                "zmq_endpoint": self.publisher.endpoint,
+                "rerun": None if self.rerun is None else {"target": self.rerun.describe(),
+                                                          "frames_logged": self.rerun.frames_logged},
+                "source_fps": self.fps, "budget_total_ms": round(self.budgets.total_ms, 3),
+                "handoff_max_waiting": self.slot.max_waiting, **s}
+
+    # -- threads --------------------------------------------------------------------------------
+    def _guard(self, loop: Callable[[], None]) -> None:
+        try:
+            loop()
+        except BaseException as e:   # reported by the caller's thread, once
+            if self._error is None:
+                self._error = e
+                self.end_reason = "error"
+            self.stop_event.set()
+            self.slot.close()
+
+    def _warm_up(self) -> None:
+        """One untimed estimate before the clock starts (numba kernels and ONNX sessions load on
+        first use: about half a second), on the first frame of a replay or a blank frame."""
+        if self.indexed and len(self.source):
+            try:
+                f = self.source[0]
+            except (DatasetFormatError, DatasetNotFoundError):
+                return
+            depth, k = f.depth_mm, f.intrinsics
+        else:
+            k = Intrinsics(fx=500.0, fy=500.0, cx=319.5, cy=199.5, width=640, height=400)
+            depth = np.zeros(k.shape, dtype=np.uint16)
+        if self.mirror is not None:
+            depth, k = self.mirror.depth_in(depth, k)
+        self.estimator(depth, k)
+
+    def _frames(self) -> Iterator[Frame | _Unreadable]:
+        """Frames of the source, again and again with ``loop``; unreadable ones as markers."""
+        while True:
+            n = 0
+            if self.indexed:
+                for i in range(len(self.source)):
+                    try:
+                        frame = self.source.read(i)
+                    except (DatasetFormatError, DatasetNotFoundError) as e:
+                        yield _Unreadable(i, str(e))
+                    else:
+                        yield frame
+                    n += 1
+            else:
+                for frame in self.source:
+                    yield frame
+                    n += 1
+            if not self.config.loop or n == 0 or self.stop_event.is_set():
+                return
+
+    def _produce(self) -> None:
+        stop = self.stop_event
+        limit = self.config.frames
+        period_s = 1.0 / self.fps
+        t_ref = c_ref = last_c = None   # pacing: perf_counter and capture_ns of the clock's reference
+        t_target = 0.0
+        read_s = 0.0                     # moving average of the time a read takes
+        count = 0
+        frames = self._frames()
+        try:
+            while not stop.is_set():
+                if self.paced and t_ref is not None:
+                    # Read just in time for the next frame's turn, as a camera would deliver it:
+                    # reading early would compete with the estimator for the CPU (and the GIL).
+                    lead = t_target + period_s - 1.5 * read_s - 1e-3 - time.perf_counter()
+                    if lead > 0 and stop.wait(lead):
+                        break
+                t_read = time.perf_counter()
+                item = next(frames, None)
+                if item is None or stop.is_set():
+                    break
+                read_s = 0.9 * read_s + 0.1 * (time.perf_counter() - t_read) if count else time.perf_counter() - t_read
+                read_ms = (time.perf_counter() - t_read) * 1e3
+                self.stats.frame_in()
+                count += 1
+                if isinstance(item, _Unreadable):
+                    self.stats.drop("unreadable")
+                    if self.stats.warnings["unreadable"] < 3:
+                        self.notify(f"dropped unreadable frame {item.index}: {item.error}")
+                    self.stats.warnings["unreadable"] += 1
+                else:
+                    if self.paced:
+                        c = item.capture_ns
+                        if t_ref is None or last_c is None or c <= last_c:   # start, or a loop wrap
+                            t_ref = time.perf_counter() if t_ref is None else t_target + period_s
+                            c_ref = c
+                        t_target = t_ref + (c - c_ref) / 1e9
+                        last_c = c
+                        delay = t_target - time.perf_counter()
+                        if delay > 0 and stop.wait(delay):
+                            self.stats.drop("shutdown")
+                            break
+                    arrival = Arrival(item, time.perf_counter(), read_ms)
+                    old = self.slot.put(arrival, stop)
+                    if old is arrival:
+                        self.stats.drop("shutdown")
+                    elif old is not None:
+                        self.stats.drop("superseded")
+                if limit is not None and count >= limit:
+                    self.end_reason = "frame_limit"
+                    break
+        finally:
+            self.slot.close()
+
+    def _on_device_status(self, status: Any) -> None:
+        """From the producer thread (a camera's reconnects): published by the estimator thread."""
+        with self._status_lock:
+            self._status_messages.append((status.state, status.message))
+
+    def _flush_status(self) -> None:
+        with self._status_lock:
+            pending, self._status_messages = self._status_messages, []
+        for state, message in pending:
+            self.publisher.publish_status(state=state, message=message)
+            if self.rerun is not None:
+                self.rerun.log_message(message, level="INFO" if state == "streaming" else "WARN")
+
+    def _consume(self) -> None:
+        stop = self.stop_event
+        while True:
+            self._flush_status()
+            arrival = self.slot.take(0.1)
+            if arrival is None:
+                if self.slot.drained:
+                    break
+                continue
+            if stop.is_set() and self.end_reason == "interrupted":
+                self.stats.drop("shutdown")
+                continue
+            self._process(arrival)
+        self._flush_status()
+
+    def _estimate(self, depth: np.ndarray, k: Intrinsics, arrival: Arrival) -> Any:
+        if self.takes_deadline:
+            return self.estimator(depth, k, deadline=self.budgets.deadline_s(arrival.handed_over_s))
+        return self.estimator(depth, k)
+
+    def _process(self, arrival: Arrival) -> None:
+        t0 = time.perf_counter()
+        frame = arrival.frame
+        budget = self.budgets.total_ms
+        wait_ms = (t0 - arrival.handed_over_s) * 1e3
+        if self.realtime and wait_ms > budget:
+            self.stats.drop("stale")
+            return
+        lat: dict[str, float] = {"wait": wait_ms}
+        depth, k = frame.depth_mm, frame.intrinsics
+        if self.mirror is not None:
+            depth, k = self.mirror.depth_in(depth, k)
+            lat["mirror"] = (time.perf_counter() - t0) * 1e3
+        try:
+            est = self._estimate(depth, k, arrival)
+        except HhpeError as e:
+            self.stats.drop("estimator")
+            if self.stats.warnings["estimator"] < 3:
+                self.notify(f"frame {frame.index}: the estimator refused it ({e})")
+            self.stats.warnings["estimator"] += 1
+            return
+        for stage, ms in est.latency_ms.items():
+            lat["estimate" if stage == "total" else stage] = ms
+        status = est.status
+        has_joints = status in ("ok", "degraded")
+        joints = est.joints_mm
+        centre = est.centre_mm
+        if self.mirror is not None and has_joints:
+            joints = self.mirror.points_out(joints)
+            centre = None if centre is None else self.mirror.points_out(centre)
+        raw = None
+        if self.smoother is not None:
+            t = time.perf_counter()
+            if has_joints:
+                raw = joints
+                joints = self.smoother(joints, frame.capture_ns / 1e9)
+            else:
+                self.smoother.reset()
+            lat["smooth"] = (time.perf_counter() - t) * 1e3
+        truth = frame.joints_mm
+        error = mean_joint_error(joints, truth) if truth is not None and has_joints else None
+        raw_error = mean_joint_error(raw, truth) if truth is not None and raw is not None else None
+        degraded = list(est.degraded)
+        energy = tuple(getattr(est, "pso_energy", ()) or ())
+        lat["total"] = (time.perf_counter() - arrival.handed_over_s) * 1e3
+        if lat["total"] > budget:
+            degraded.append("over_budget")
+            if status == "ok":
+                status = "degraded"
+        header: dict[str, Any] = {
+            "frame_index": int(frame.index), "capture_ns": int(frame.capture_ns), "status": status,
+            "source": self.config.source, "variant": est.variant or self.config.variant, "hand": self.config.hand,
+            "latency_ms": {s: round(ms, 4) for s, ms in lat.items()},
+        }
+        if error is not None:
+            header["error_mm"] = round(error, 3)
+        if degraded:
+            header["degraded"] = degraded
+        if energy:
+            header["pso_energy"] = {f"layer{i}": float(e) for i, e in enumerate(energy)}
+        t = time.perf_counter()
+        sent = self.publisher.publish(header, joints, raw_joints_mm=raw)
+        lat["publish"] = (time.perf_counter() - t) * 1e3
+        lat["read"] = arrival.read_ms
+        if not sent:
+            self.stats.drop("sink_full")
+        if self.rerun is not None:
+            t = time.perf_counter()
+            behind = self.realtime and self.slot.waiting   # with --fast a waiting frame is the normal case
+            points = (hand_points(frame.depth_mm, frame.intrinsics, centre, self._cube_mm)
+                      if centre is not None and has_joints and not behind else None)
+            self.rerun.log_frame(frame_index=frame.index, capture_ns=frame.capture_ns,
+                                 depth_mm=None if behind else frame.depth_mm, intrinsics=frame.intrinsics,
+                                 joints_mm=joints if has_joints else None, status=status,
+                                 latency_ms=header["latency_ms"], points_mm=points,
+                                 pso_energy=header.get("pso_energy"), error_mm=error)
+            lat["rerun"] = (time.perf_counter() - t) * 1e3
+        self.stats.add_latency(lat)
+        if sent:
+            self.stats.published_one(status, degraded, error, raw_error)
+
+
+def run_stream(stream: Stream, *, on_tick: Callable[[StreamStats], None] | None = None,
+               tick_s: float = 0.5) -> dict[str, Any]:
+    """Start ``stream``, wait for its end (end of source, ``frames``, :meth:`Stream.request_stop`),
+    calling ``on_tick`` every ``tick_s``; finish it and return the summary. What ended a run early
+    is ``stream.error`` (not raised here); a KeyboardInterrupt while waiting stops the run cleanly
+    and is raised again."""
+    try:
+        stream.start()
+        while not stream.wait(tick_s):
+            if on_tick is not None:
+                on_tick(stream.stats)
+    except BaseException:
+        stream.request_stop()
+        raise
+    finally:
+        stream.finish()
+    return stream.summary()

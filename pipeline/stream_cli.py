@@ -1,0 +1,297 @@
+"""``hhpe-stream`` and ``hhpe-bench-stream``. Typed errors are reported once, in one line, exit code 2.
+
+    hhpe-stream --source replay:nyu                    # paced replay → ZeroMQ + Rerun, then a summary
+    hhpe-stream --source oak --smooth                  # a camera, One-Euro smoothing
+    hhpe-stream --source replay:nyu --fast --frames 240 --rerun off --summary-json s.json
+    hhpe-bench-stream                                  # the benchmark: the line above, printed as a table
+
+Exit codes: 0 at the end of the source (or ``--frames``), 130 after Ctrl-C or SIGTERM (the
+summary is still printed and written), 2 for an error (one line; the summary too when the
+stream had started), 1 when the benchmark published nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import signal
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, TextIO
+
+from hhpe.pipeline.cli import run_cli
+from hhpe.pipeline.smooth import OneEuroParams
+from hhpe.pipeline.stream import (
+    DEFAULT_VARIANT,
+    FALLBACK_VARIANT,
+    HANDS,
+    Stream,
+    StreamConfig,
+    StreamError,
+    StreamStats,
+    run_stream,
+)
+from hhpe.replay.errors import HhpeError
+
+EXIT_INTERRUPTED = 130
+_END_WORDS = {"end_of_source": "end of source", "frame_limit": "--frames reached",
+              "interrupted": "interrupted (Ctrl-C or SIGTERM)", "error": "stopped by an error"}
+
+
+@contextmanager
+def _stop_on_signals(stop: Callable[[], None]) -> Iterator[None]:
+    """Ctrl-C and SIGTERM: the first calls ``stop`` (the stream ends cleanly after the frame in
+    hand), a second raises KeyboardInterrupt (the stream still closes, with bounded waits)."""
+    state = {"n": 0}
+
+    def handler(signum: int, frame: Any) -> None:
+        state["n"] += 1
+        if state["n"] > 1:
+            raise KeyboardInterrupt
+        stop()
+
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            previous[sig] = signal.signal(sig, handler)
+        except ValueError:  # not the main thread
+            break
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+def choose_variant(requested: str | None, models: str | None = None) -> tuple[str, str | None]:
+    """(variant, notice): ``requested``, or the default variant, or its fallback (with a notice)
+    while the default has no models."""
+    if requested is not None:
+        return requested, None
+    from hhpe.pipeline.estimator import ModelSet, available_variants
+
+    if DEFAULT_VARIANT in available_variants(ModelSet(models)):
+        return DEFAULT_VARIANT, None
+    return FALLBACK_VARIANT, f"variant {DEFAULT_VARIANT} is not available (no models for it); using {FALLBACK_VARIANT}"
+
+
+def _stage_budget(text: str) -> tuple[str, float]:
+    name, eq, ms = text.partition("=")
+    try:
+        value = float(ms)
+    except ValueError:
+        value = math.nan
+    if not eq or not name or not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected STAGE=MS with MS > 0, got {text!r}")
+    return name, value
+
+
+class StatusLine:
+    """The one-line live status on stderr: rewritten in place on a terminal, else a line every tick."""
+
+    def __init__(self, out: TextIO, *, every_s: float) -> None:
+        self.out = out
+        self.every_s = every_s
+        self.tty = out.isatty()
+        self._shown = False
+        self._next = time.monotonic() + every_s
+
+    def tick(self, stats: StreamStats) -> None:
+        if self.every_s <= 0 or time.monotonic() < self._next:
+            return
+        self._next = time.monotonic() + self.every_s
+        live = stats.live()
+        text = (f"hhpe-stream: {live['frames_in']} in, {live['published']} out  {live['fps']:5.1f} fps  "
+                f"total p50 {live['p50']:.2f} ms p99 {live['p99']:.2f} ms  dropped {live['dropped']}  "
+                f"budget misses {live['misses']}")
+        if self.tty:
+            self.out.write("\r\x1b[2K" + text)
+            self._shown = True
+        else:
+            self.out.write(text + "\n")
+        self.out.flush()
+
+    def clear(self) -> None:
+        if self._shown:
+            self.out.write("\r\x1b[2K")
+            self.out.flush()
+            self._shown = False
+
+
+def summary_text(s: dict[str, Any]) -> str:
+    """The final summary, for people."""
+    dropped = {k: v for k, v in s["dropped"].items() if v}
+    lines = [
+        f"hhpe-stream: {s['source']} with {s['variant']} ({s['hand']} hand): {_END_WORDS.get(s['end'], s['end'])}, "
+        f"{s['seconds']:.2f} s",
+        f"  frames in {s['frames_in']} = published {s['published']} + dropped {sum(dropped.values())}"
+        + (f" ({', '.join(f'{k} {v}' for k, v in dropped.items())})" if dropped else ""),
+        "  statuses: " + ", ".join(f"{k} {v}" for k, v in s["statuses"].items())
+        + (f"; degraded because: {', '.join(f'{k} {v}' for k, v in s['degraded'].items())}" if s["degraded"] else ""),
+        f"  sustained {s['fps']:.1f} fps (published)" if s["fps"] else "  sustained fps: n/a",
+        f"  {'latency ms':<16}{'p50':>8}{'p90':>8}{'p99':>8}{'max':>8}   budget (misses)",
+    ]
+    for stage, p in sorted(s["latency_ms"].items(), key=lambda kv: (kv[0] != "total", kv[0])):
+        lines.append(f"    {stage:<14}{p['p50']:8.2f}{p['p90']:8.2f}{p['p99']:8.2f}{p['max']:8.2f}   "
+                     f"{s['budget_ms'][stage]:.2f} ({s['budget_misses'][stage]})")
+    if "mean_error_mm" in s:
+        raw = f" (raw, before smoothing: {s['mean_error_raw_mm']:.2f} mm)" if "mean_error_raw_mm" in s else ""
+        lines.append(f"  mean joint error {s['mean_error_mm']:.2f} mm over {s['error_frames']} frames{raw}")
+    if s.get("rerun"):
+        lines.append(f"  {s['rerun']['target']}: {s['rerun']['frames_logged']} frames")
+    return "\n".join(lines)
+
+
+def _config(args: argparse.Namespace, variant: str, rerun: str) -> StreamConfig:
+    smooth = None
+    if args.smooth:
+        try:
+            smooth = OneEuroParams(min_cutoff=args.smooth_min_cutoff, beta=args.smooth_beta,
+                                   d_cutoff=args.smooth_d_cutoff)
+        except ValueError as e:
+            raise StreamError(str(e)) from None
+    return StreamConfig(source=args.source, variant=variant, models=args.models, fast=args.fast, loop=args.loop,
+                        frames=args.frames, budget_ms=args.budget_ms, stage_budget_ms=dict(args.stage_budget or ()),
+                        hand=args.hand, smooth=smooth, zmq_bind=args.zmq_bind, zmq_insecure=args.zmq_insecure,
+                        wait_subscriber_s=args.wait_subscriber, rerun=rerun, rerun_depth_every=args.rerun_depth_every)
+
+
+def _check_writable(path: str | None) -> None:
+    if path is not None and not Path(path).resolve().parent.is_dir():
+        raise StreamError(f"--summary-json {path}: directory {Path(path).resolve().parent} does not exist")
+
+
+def _write_json(path: str, data: dict) -> None:
+    try:
+        Path(path).write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
+    except OSError as e:
+        raise StreamError(f"{path}: cannot write the summary ({e.strerror})") from None
+
+
+def run_and_report(args: argparse.Namespace, *, prog: str, rerun: str, status_every_s: float,
+                   print_summary: bool) -> tuple[int, dict[str, Any] | None]:
+    """Open, run and summarise a stream for a CLI: (exit code, summary)."""
+    def notify(text: str) -> None:
+        status.clear()
+        print(f"{prog}: {text}", file=sys.stderr, flush=True)
+
+    status = StatusLine(sys.stderr, every_s=status_every_s)
+    _check_writable(args.summary_json)
+    variant, notice = choose_variant(args.variant, args.models)
+    holder: dict[str, Stream] = {}
+    with _stop_on_signals(lambda: holder["stream"].request_stop() if "stream" in holder else None):
+        stream = holder["stream"] = Stream(_config(args, variant, rerun), notify=notify)
+        if notice:  # after the source opened: a missing camera stays a one-line error
+            notify(notice)
+        try:
+            summary = run_stream(stream, on_tick=status.tick, tick_s=0.1)
+        except KeyboardInterrupt:
+            summary = stream.summary()
+        finally:
+            status.clear()
+    if print_summary:
+        print(summary_text(summary), flush=True)
+    if args.summary_json:
+        _write_json(args.summary_json, summary)
+    error = stream.error
+    if error is not None:
+        if isinstance(error, HhpeError):
+            print(f"{prog}: error: {error}", file=sys.stderr)
+            return 2, summary
+        raise error
+    return (EXIT_INTERRUPTED if summary["end"] == "interrupted" else 0), summary
+
+
+def _add_stream_options(p: argparse.ArgumentParser, *, bench: bool) -> None:
+    from hhpe.pipeline.zmq_sink import DEFAULT_ENDPOINT
+
+    p.add_argument("--source", default="replay:nyu", help="source URI (default: replay:nyu)")
+    p.add_argument("--variant", default=None,
+                   help=f"estimator variant (default {DEFAULT_VARIANT}; {FALLBACK_VARIANT} while it has no models)")
+    p.add_argument("--models", default=None, help="model folder (default: the shipped models)")
+    p.add_argument("--frames", type=int, default=None, help="stop after N frames read")
+    p.add_argument("--loop", action="store_true", help="play replays again from the start at their end")
+    p.add_argument("--budget-ms", type=float, default=None,
+                   help="end-to-end latency budget (default: one frame period of the source)")
+    p.add_argument("--stage-budget", type=_stage_budget, action="append", metavar="STAGE=MS",
+                   help="a stage's budget (name or pattern such as 'layer*'; default: its share of --budget-ms)")
+    p.add_argument("--hand", choices=HANDS, default="right",
+                   help="the hand in view; a left hand is mirrored in and its joints mirrored back out")
+    p.add_argument("--smooth", action="store_true",
+                   help="One-Euro smoothing of the published joints (raw joints stay in the message)")
+    defaults = OneEuroParams()
+    p.add_argument("--smooth-min-cutoff", type=float, default=defaults.min_cutoff,
+                   help=f"One-Euro cutoff of a still joint, Hz (default {defaults.min_cutoff:g})")
+    p.add_argument("--smooth-beta", type=float, default=defaults.beta,
+                   help=f"One-Euro cutoff increase per mm/s of joint speed, Hz (default {defaults.beta:g})")
+    p.add_argument("--smooth-d-cutoff", type=float, default=defaults.d_cutoff,
+                   help=f"One-Euro cutoff of the speed estimate, Hz (default {defaults.d_cutoff:g})")
+    p.add_argument("--zmq-bind", default="tcp://127.0.0.1:*" if bench else DEFAULT_ENDPOINT,
+                   help="ZeroMQ endpoint to publish on" + ("" if bench else f" (default {DEFAULT_ENDPOINT})"))
+    p.add_argument("--zmq-insecure", action="store_true",
+                   help="allow a non-loopback address (no authentication or encryption in wire format v1)")
+    p.add_argument("--wait-subscriber", type=float, default=0.0, metavar="S",
+                   help="wait up to S seconds for a subscriber before starting (default 0)")
+    p.add_argument("--summary-json", metavar="PATH", help="also write the summary as JSON")
+
+
+def stream_main(argv: Sequence[str] | None = None) -> int:
+    """``hhpe-stream``: estimate hand poses from a source and publish them (ZeroMQ, Rerun)."""
+    p = argparse.ArgumentParser(prog="hhpe-stream", description=(
+        "Estimate 3D hand poses from a depth source and publish them on ZeroMQ (wire format v1) and to "
+        "Rerun, within a latency budget; prints a live status line and a final summary."))
+    _add_stream_options(p, bench=False)
+    p.add_argument("--fast", action="store_true",
+                   help="replays as fast as the estimator takes them (no pacing; nothing dropped)")
+    p.add_argument("--rerun", default=None,
+                   help="spawn[:PORT] | serve[:PORT] | save:PATH | connect[:URL] | off "
+                        "(default: spawn with a display, else save:./hhpe-DATE-TIME.rrd)")
+    p.add_argument("--rerun-depth-every", type=int, default=1, metavar="N",
+                   help="log the depth image every N-th frame (default 1)")
+    p.add_argument("--status-every", type=float, default=None, metavar="S",
+                   help="status line period, s (default 0.5 on a terminal, 5 otherwise; 0: none)")
+
+    def main(args: argparse.Namespace) -> int:
+        from hhpe.pipeline.rerun_sink import default_rerun_spec
+
+        every = args.status_every if args.status_every is not None else (0.5 if sys.stderr.isatty() else 5.0)
+        code, _ = run_and_report(args, prog=p.prog, rerun=args.rerun or default_rerun_spec(),
+                                 status_every_s=every, print_summary=True)
+        return code
+
+    return run_cli(main, p, argv)
+
+
+def bench_stream_main(argv: Sequence[str] | None = None) -> int:
+    """``hhpe-bench-stream``: end-to-end latency and sustained fps of the stream on a replay with --fast."""
+    p = argparse.ArgumentParser(prog="hhpe-bench-stream", description=(
+        "The stream benchmark: runs hhpe-stream --fast --rerun off on a replay (publishing on ZeroMQ, "
+        "loopback, any free port) and reports end-to-end latency percentiles and the sustained fps."))
+    _add_stream_options(p, bench=True)
+
+    def main(args: argparse.Namespace) -> int:
+        args.fast = True
+        args.rerun_depth_every = 1
+        code, s = run_and_report(args, prog=p.prog, rerun="off", status_every_s=0.0, print_summary=False)
+        if s is None or not s["published"]:
+            print(f"{p.prog}: nothing was published", file=sys.stderr)
+            return code or 1
+        t = s["latency_ms"]["total"]
+        e = s["latency_ms"].get("estimate")
+        print(f"{s['source']}, {s['variant']}, --fast: {s['published']} of {s['frames_in']} frames published "
+              f"in {s['seconds']:.2f} s")
+        print(f"  sustained {s['fps']:.1f} fps")
+        print(f"  end-to-end ms  p50 {t['p50']:.2f}  p90 {t['p90']:.2f}  p99 {t['p99']:.2f}  max {t['max']:.2f}")
+        if e:
+            print(f"  estimator ms   p50 {e['p50']:.2f}  p90 {e['p90']:.2f}  p99 {e['p99']:.2f}  max {e['max']:.2f}")
+        if "mean_error_mm" in s:
+            print(f"  mean joint error {s['mean_error_mm']:.2f} mm")
+        print(f"  machine: {platform.machine()}, {platform.system()}, Python {platform.python_version()}")
+        return code
+
+    return run_cli(main, p, argv)

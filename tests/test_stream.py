@@ -1,0 +1,494 @@
+"""The stream: real processes, sockets and files.
+
+End to end, hhpe-stream runs as a subprocess on the labelled bundled clip while hhpe-listen
+subscribes in another process; the .rrd it writes is read back. In-process runs (the same
+runtime, real ZeroMQ sockets) cover overload, budgets, the hand, smoothing and bad frames.
+No timing assertions: waits are bounded by generous timeouts and readiness is signalled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import typing
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hhpe.models.hand import mirror_x
+from hhpe.pipeline.client import subscribe
+from hhpe.pipeline.estimator import Estimate, HierSA, register_estimator
+from hhpe.pipeline.smooth import OneEuroParams
+from hhpe.pipeline.stream import (
+    DEFAULT_VARIANT,
+    Arrival,
+    Budgets,
+    HandMirror,
+    LatestFrameSlot,
+    Stream,
+    StreamConfig,
+    StreamError,
+    run_stream,
+)
+from hhpe.pipeline.wire import STATUSES
+from hhpe.replay.frame import Frame
+from hhpe.replay.recording import RecordingWriter
+from hhpe.replay.sources import open_source
+
+TIMEOUT_S = 120.0   # generous: only reached when something is broken
+STREAM = "import sys; from hhpe.pipeline.stream_cli import stream_main; sys.exit(stream_main(sys.argv[1:]))"
+LISTEN = "import sys; from hhpe.pipeline.record_cli import listen_main; sys.exit(listen_main(sys.argv[1:]))"
+E2E_FRAMES = 24
+
+
+def _ipc() -> tuple[str, Path]:
+    d = Path(tempfile.mkdtemp(prefix="hhpe-", dir="/tmp"))   # ipc paths: at most 107 characters
+    return f"ipc://{d / 's'}", d
+
+
+@pytest.fixture
+def endpoint():
+    ep, d = _ipc()
+    yield ep
+    for p in d.iterdir():
+        p.unlink()
+    d.rmdir()
+
+
+def _env() -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    return {**env, "PYTHONUNBUFFERED": "1", "DEPTHAI_LEVEL": "error"}
+
+
+def _finish(proc: subprocess.Popen, timeout_s: float = TIMEOUT_S) -> tuple[int, str, str]:
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    return proc.returncode, out, err
+
+
+def _config(source: str, endpoint: str, **kw) -> StreamConfig:
+    return StreamConfig(source=source, variant=kw.pop("variant", "hier_sa"), zmq_bind=endpoint, rerun="off", **kw)
+
+
+def _accounted(s: dict) -> None:
+    assert s["frames_in"] == s["published"] + sum(s["dropped"].values()), s
+
+
+# -- end to end: hhpe-stream and hhpe-listen in two processes -----------------------------------
+
+@pytest.fixture(scope="module")
+def e2e(tmp_path_factory):
+    """hhpe-stream on the labelled bundled clip (--fast), hhpe-listen recording what it receives."""
+    tmp = tmp_path_factory.mktemp("e2e")
+    ep, d = _ipc()
+    listener = subprocess.Popen([sys.executable, "-c", LISTEN, "--endpoint", ep, "--count", str(E2E_FRAMES),
+                                 "--out", str(tmp / "got.jsonl"), "--timeout", str(TIMEOUT_S), "--quiet"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+    stream = subprocess.Popen([sys.executable, "-c", STREAM, "--source", "replay:nyu", "--variant", "hier_sa",
+                               "--frames", str(E2E_FRAMES), "--fast", "--rerun", f"save:{tmp / 'run.rrd'}",
+                               "--summary-json", str(tmp / "summary.json"), "--zmq-bind", ep,
+                               "--wait-subscriber", str(TIMEOUT_S)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=tmp)
+    s_rc, s_out, s_err = _finish(stream)
+    l_rc, _, l_err = _finish(listener)
+    for p in d.iterdir():
+        p.unlink()
+    d.rmdir()
+    assert s_rc == 0, s_err
+    assert l_rc == 0, l_err
+    records = [json.loads(line) for line in (tmp / "got.jsonl").read_text().splitlines()]
+    return {"records": records, "summary": json.loads((tmp / "summary.json").read_text()), "stdout": s_out,
+            "stderr": s_err, "rrd": tmp / "run.rrd"}
+
+
+def test_subscriber_receives_every_frame_with_seq_status_shapes_and_errors(e2e):
+    records = e2e["records"]
+    assert len(records) == E2E_FRAMES
+    headers = [r["header"] for r in records]
+    assert [h["seq"] for h in headers] == list(range(E2E_FRAMES))           # --fast: nothing dropped
+    assert [h["frame_index"] for h in headers] == list(range(E2E_FRAMES))
+    assert all(h["source"] == "replay:nyu" and h["variant"] == "hier_sa" for h in headers)
+    assert {h["status"] for h in headers} <= set(STATUSES)
+    assert sum(h["status"] in ("ok", "degraded") for h in headers) >= E2E_FRAMES // 2
+    for r in records:
+        h = r["header"]
+        assert h["dtype"] == "<f4" and h["shape"] == [21, 3] and h["units"] == "mm"
+        assert len(r["joints_mm"]) == 21
+        assert {"total", "wait", "estimate", "segment"} <= set(h["latency_ms"])
+        if h["status"] in ("ok", "degraded"):
+            assert all(len(j) == 3 for j in r["joints_mm"])
+            assert 0.0 < h["error_mm"] < 60.0        # Hier_SA: about 11 mm on this clip
+        else:
+            assert all(j is None for j in r["joints_mm"]) and h.get("error_mm") is None
+        assert h["latency_ms"]["total"] >= h["latency_ms"]["estimate"]
+
+
+def test_summary_accounts_for_every_frame(e2e):
+    s, headers = e2e["summary"], [r["header"] for r in e2e["records"]]
+    assert s["frames_in"] == s["published"] == E2E_FRAMES
+    _accounted(s)
+    assert s["end"] == "frame_limit" and s["variant"] == "hier_sa"
+    assert sum(s["statuses"].values()) == s["published"]
+    assert s["statuses"]["no_hand"] == sum(h["status"] == "no_hand" for h in headers)
+    for stage in ("total", "wait", "estimate", "segment", "publish", "read", "rerun"):
+        assert set(s["latency_ms"][stage]) >= {"p50", "p90", "p99"}
+        assert s["latency_ms"][stage]["p50"] <= s["latency_ms"][stage]["p99"]
+    assert set(s["budget_misses"]) == set(s["latency_ms"]) and "total" in s["budget_misses"]
+    errors = [h["error_mm"] for h in headers if h.get("error_mm") is not None]
+    assert s["mean_error_mm"] == pytest.approx(np.mean(errors), abs=0.01)
+    assert s["error_frames"] == len(errors)
+    assert f"frames in {E2E_FRAMES} = published {E2E_FRAMES}" in e2e["stdout"]
+    assert "mean joint error" in e2e["stdout"]
+
+
+def test_rrd_holds_what_the_stream_logged(e2e):
+    import pyarrow as pa
+    import rerun.chunk as rc
+
+    by_entity: dict[str, list] = {}
+    for chunk in rc.RrdReader(e2e["rrd"]).stream().to_chunks():
+        if not chunk.is_static:
+            by_entity.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
+
+    def frames(entity: str) -> list[int]:
+        return sorted(v for b in by_entity[entity] for v in b.column("frame").cast(pa.int64()).to_pylist())
+
+    headers = [r["header"] for r in e2e["records"]]
+    with_hand = [h["frame_index"] for h in headers if h["status"] in ("ok", "degraded")]
+    with_error = [h["frame_index"] for h in headers if h.get("error_mm") is not None]
+    assert frames("/latency/total") == list(range(E2E_FRAMES))
+    assert frames("/latency/estimate") == list(range(E2E_FRAMES))
+    assert frames("/accuracy/error_mm") == with_error
+    # Every frame logs the depth image, unless a newer frame was already waiting (never with --fast,
+    # where the producer waits for the estimator).
+    assert frames("/world/camera/depth") == list(range(E2E_FRAMES))
+    assert set(with_hand) <= set(frames("/world/hand/joints"))
+    assert set(with_hand) <= set(frames("/world/hand/points"))
+    assert e2e["summary"]["rerun"]["frames_logged"] == E2E_FRAMES
+    # The logged skeleton is the published one.
+    logged = {}
+    for b in by_entity["/world/hand/joints"]:
+        if "Points3D:positions" in b.schema.names:
+            rows = zip(b.column("frame").cast(pa.int64()).to_pylist(), b.column("Points3D:positions").to_pylist(),
+                       strict=True)
+            logged.update({f: p for f, p in rows if p is not None})
+    for k in with_hand:
+        np.testing.assert_allclose(np.array(logged[k], dtype=np.float32),
+                                   np.array(e2e["records"][k]["joints_mm"], dtype=np.float32), atol=0.01)
+
+
+# -- the README's first command ----------------------------------------------------------------
+
+def test_first_command_default_variant_no_display_ends_with_a_summary(tmp_path, endpoint):
+    """`hhpe-stream --source replay:nyu` (here cut to 12 frames): paced, the default variant (or the
+    notice of its fallback), an .rrd in the working directory without a display, a summary."""
+    from hhpe.pipeline.estimator import available_variants
+
+    proc = subprocess.Popen([sys.executable, "-c", STREAM, "--source", "replay:nyu", "--frames", "12",
+                             "--zmq-bind", endpoint], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=_env(), cwd=tmp_path)
+    rc, out, err = _finish(proc)
+    assert rc == 0, err
+    variant = DEFAULT_VARIANT if DEFAULT_VARIANT in available_variants() else "hier_sa"
+    assert f"replay:nyu with {variant} (right hand): --frames reached" in out
+    if variant != DEFAULT_VARIANT:
+        assert f"variant {DEFAULT_VARIANT} is not available" in err
+    assert "frames in 12 = published" in out and "latency ms" in out
+    rrd = list(tmp_path.glob("hhpe-*.rrd"))
+    assert len(rrd) == 1 and f"Rerun: writing {rrd[0].name}" in err
+
+
+# -- shutdown, missing camera --------------------------------------------------------------------
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = Path(f"/proc/{entry}/stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rpartition(")")[2].split()[1]) == pid:
+                out.append(int(entry))
+    return out
+
+
+def test_sigterm_mid_stream_exits_cleanly_with_the_summary(tmp_path, endpoint):
+    summary = tmp_path / "s.json"
+    proc = subprocess.Popen([sys.executable, "-c", STREAM, "--source", "replay:nyu", "--variant", "hier_sa",
+                             "--loop", "--rerun", f"save:{tmp_path / 'x.rrd'}", "--summary-json", str(summary),
+                             "--zmq-bind", endpoint, "--status-every", "0.2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+    try:
+        with subscribe(endpoint, timeout_s=TIMEOUT_S) as messages:
+            got = [next(messages) for _ in range(30)]     # a second: the status line has ticked
+        assert [m.seq for m in got] == sorted(m.seq for m in got)
+        assert _children(proc.pid) == []          # nothing to orphan
+        proc.send_signal(signal.SIGTERM)
+        rc, out, err = _finish(proc, timeout_s=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert rc == 130, err
+    assert "Traceback" not in err
+    assert "in," in err and "fps" in err and "budget misses" in err       # the status line
+    s = json.loads(summary.read_text())
+    assert s["end"] == "interrupted" and s["published"] >= 30
+    _accounted(s)
+    assert "interrupted" in out and "frames in" in out
+    import rerun.chunk as rc_
+
+    assert any(c.entity_path == "/latency/total" for c in rc_.RrdReader(tmp_path / "x.rrd").stream().to_chunks())
+
+
+def test_missing_camera_is_one_line_and_nonzero(endpoint):
+    proc = subprocess.Popen([sys.executable, "-c", STREAM, "--source", "oak", "--rerun", "off", "--zmq-bind",
+                             endpoint], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+    rc, _, err = _finish(proc, timeout_s=60)
+    assert rc == 2
+    assert "Traceback" not in err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("hhpe-stream: error: oak: no OAK device found"), err
+
+
+def test_bad_options_are_typed_errors(tmp_path, endpoint, capsys):
+    from hhpe.pipeline.stream_cli import stream_main
+
+    assert stream_main(["--source", "replay:/nonexistent", "--rerun", "off", "--zmq-bind", endpoint]) == 2
+    assert stream_main(["--frames", "0", "--rerun", "off", "--zmq-bind", endpoint]) == 2
+    assert stream_main(["--summary-json", str(tmp_path / "no" / "s.json"), "--zmq-bind", endpoint]) == 2
+    assert stream_main(["--zmq-bind", "tcp://0.0.0.0:5599", "--rerun", "off", "--frames", "1"]) == 2
+    lines = capsys.readouterr().err.splitlines()
+    err = [line for line in lines if line.startswith("hhpe-stream: error: ")]
+    assert len(err) == 4 and "Traceback" not in "".join(lines), lines
+    assert "/nonexistent" in err[0] and "--frames" in err[1] and "does not exist" in err[2] and "non-loopback" in err[3]
+
+
+# -- overload, budgets, stalled subscribers ------------------------------------------------------
+
+def _write_recording(path: Path, frames: list[Frame], *, fps: float, mirror: bool = False) -> str:
+    """An hhpe recording of ``frames`` captured at ``fps``; with ``mirror``, the mirrored scene."""
+    k = HandMirror.intrinsics(frames[0].intrinsics) if mirror else frames[0].intrinsics
+    with RecordingWriter(path, intrinsics=k, fps=fps) as w:
+        for i, f in enumerate(frames):
+            depth = np.ascontiguousarray(f.depth_mm[:, ::-1]) if mirror else f.depth_mm
+            joints = None if f.joints_mm is None else (mirror_x(f.joints_mm).astype(np.float32) if mirror
+                                                       else f.joints_mm)
+            w.write(dataclasses.replace(f, depth_mm=depth, intrinsics=k, joints_mm=joints,
+                                        capture_ns=round(i * 1e9 / fps)))
+    return f"replay:{path}"
+
+
+@pytest.fixture(scope="module")
+def clip() -> list[Frame]:
+    src = open_source("replay:nyu")
+    return [src[i] for i in range(12)]
+
+
+def _crop_around_hand(frames: list[Frame], width: int = 320, height: int = 240) -> list[Frame]:
+    """The same frames cut to a window around the hand (intrinsics shifted): the same work for the
+    estimator, a quarter of the PNG to decode for the source."""
+    k = frames[0].intrinsics
+    u, v, _ = np.nanmean(np.concatenate([k.project(f.joints_mm) for f in frames]), axis=0)
+    u0, v0 = int(np.clip(u - width / 2, 0, k.width - width)), int(np.clip(v - height / 2, 0, k.height - height))
+    kc = dataclasses.replace(k, cx=k.cx - u0, cy=k.cy - v0, width=width, height=height)
+    return [dataclasses.replace(f, depth_mm=np.ascontiguousarray(f.depth_mm[v0:v0 + height, u0:u0 + width]),
+                                intrinsics=kc) for f in frames]
+
+
+def test_overload_drops_frames_instead_of_queueing(tmp_path, clip, endpoint):
+    """A replay recorded at 2000 fps, paced: far faster than the estimator. Frames are dropped,
+    never queued: the hand-off never holds more than one, and every frame is accounted for."""
+    uri = _write_recording(tmp_path / "fast", _crop_around_hand(clip) * 4, fps=2000.0)
+    s = run_stream(Stream(_config(uri, endpoint)))
+    assert s["budget_total_ms"] == pytest.approx(0.5)      # one frame period at 2000 fps
+    _accounted(s)
+    assert s["frames_in"] == 48
+    assert s["dropped"]["superseded"] + s["dropped"]["stale"] > 0 and 0 < s["published"] < s["frames_in"]
+    assert s["handoff_max_waiting"] == 1
+    # With a budget of 30 fps the estimator is not asked to hurry, and frames still go, not queue.
+    s = run_stream(Stream(_config(uri, endpoint, budget_ms=1e3 / 30)))
+    _accounted(s)
+    assert s["dropped"]["superseded"] > 0
+
+
+def test_over_budget_frames_are_marked_degraded(clip, endpoint):
+    stream = Stream(_config("replay:nyu", endpoint, fast=True, frames=8, budget_ms=0.01, wait_subscriber_s=TIMEOUT_S))
+    with subscribe(endpoint, timeout_s=TIMEOUT_S) as messages:
+        s = run_stream(stream)
+        got = [next(messages) for _ in range(8)]
+    _accounted(s)
+    assert s["published"] == 8 and s["budget_misses"]["total"] == 8
+    assert s["degraded"]["over_budget"] == 8
+    for m in got:
+        assert "over_budget" in m.header["degraded"]
+        assert m.status in ("degraded", "no_hand")
+    assert s["statuses"]["ok"] == 0
+
+
+def test_a_stalled_subscriber_never_blocks(endpoint):
+    stalled = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time, zmq; s = zmq.Context().socket(zmq.SUB); s.setsockopt(zmq.RCVHWM, 1); "
+        "s.setsockopt(zmq.SUBSCRIBE, b''); s.connect(sys.argv[1]); print('ready', flush=True); time.sleep(600)"),
+        endpoint], stdout=subprocess.PIPE, text=True)
+    try:
+        assert stalled.stdout.readline().strip() == "ready"
+        s = run_stream(Stream(_config("replay:nyu", endpoint, fast=True, frames=120, wait_subscriber_s=TIMEOUT_S)))
+    finally:
+        stalled.kill()
+        stalled.communicate()
+    assert s["published"] == 120 and s["dropped"]["sink_full"] == 0
+    _accounted(s)
+
+
+# -- frames that cannot be read -------------------------------------------------------------------
+
+def test_unreadable_frame_is_dropped_with_its_reason(tmp_path, clip, endpoint):
+    rec = tmp_path / "rec"
+    uri = _write_recording(rec, clip[:6], fps=30.0)
+    (rec / "depth" / "000003.png").write_bytes(b"\x89PNG not really")
+    notices: list[str] = []
+    s = run_stream(Stream(_config(uri, endpoint, fast=True), notify=notices.append))
+    assert s["frames_in"] == 6 and s["dropped"]["unreadable"] == 1 and s["published"] == 5
+    _accounted(s)
+    assert any("000003.png" in n for n in notices)
+
+
+# -- the hand -----------------------------------------------------------------------------------
+
+def test_mirroring_a_rendered_frame_is_the_mirrored_scene(clip):
+    """Flipping the image with cx' = W-1-cx is the scene mirrored in x: a mirrored joint projects
+    onto the flipped pixel, and mirroring twice gives back the frame exactly."""
+    f = clip[0]
+    k = f.intrinsics
+    kl = HandMirror.intrinsics(k)
+    uv = k.project(f.joints_mm)
+    uv_left = kl.project(mirror_x(f.joints_mm))
+    np.testing.assert_allclose(uv_left[:, 0], k.width - 1 - uv[:, 0], atol=1e-6)
+    np.testing.assert_allclose(uv_left[:, 1:], uv[:, 1:], atol=1e-6)
+    left = np.ascontiguousarray(f.depth_mm[:, ::-1])
+    m = HandMirror()
+    back, k2 = m.depth_in(left, kl)
+    np.testing.assert_array_equal(back, f.depth_mm)
+    assert k2 == k
+    np.testing.assert_array_equal(m.points_out(f.joints_mm), mirror_x(f.joints_mm).astype(np.float32))
+
+
+def test_left_hand_is_mirrored_in_and_its_joints_mirrored_back_out(tmp_path, clip, endpoint):
+    left = _write_recording(tmp_path / "left", clip[:8], fps=30.0, mirror=True)
+    right = _write_recording(tmp_path / "right", clip[:8], fps=30.0)
+    runs = {}
+    for name, uri, hand in (("right", right, "right"), ("left", left, "left"), ("left_as_right", left, "right")):
+        runs[name] = run_stream(Stream(_config(uri, endpoint, fast=True, hand=hand)))
+        _accounted(runs[name])
+    # The models see exactly the right hand's image: the same joints, mirrored, the same error.
+    assert runs["left"]["mean_error_mm"] == pytest.approx(runs["right"]["mean_error_mm"], abs=1e-3)
+    assert runs["left"]["statuses"] == runs["right"]["statuses"]
+    # Without --hand left, a left hand is estimated as if it were a right one: far worse.
+    assert runs["left_as_right"]["mean_error_mm"] > runs["left"]["mean_error_mm"] + 5.0
+
+
+# -- smoothing and the estimator's deadline ------------------------------------------------------
+
+def test_smoothing_keeps_the_raw_joints_in_the_message(endpoint):
+    stream = Stream(_config("replay:nyu", endpoint, fast=True, frames=10, wait_subscriber_s=TIMEOUT_S,
+                            smooth=OneEuroParams()))
+    with subscribe(endpoint, timeout_s=TIMEOUT_S) as messages:
+        s = run_stream(stream)
+        got = [next(messages) for _ in range(10)]
+    assert "mean_error_raw_mm" in s and "smooth" in s["latency_ms"]
+    with_hand = [m for m in got if m.status in ("ok", "degraded")]
+    assert all(m.raw_joints is not None and m.raw_joints.dtype == np.float32 for m in with_hand)
+    np.testing.assert_array_equal(with_hand[0].joints, with_hand[0].raw_joints)   # the first passes through
+    assert any(not np.allclose(m.joints, m.raw_joints) for m in with_hand[1:])
+
+
+@dataclasses.dataclass(frozen=True)
+class _EstimateWithEnergy(Estimate):
+    pso_energy: tuple[float, ...] = ()
+
+
+@register_estimator("test_hier_sa_deadline")
+class _DeadlineHierSA(HierSA):
+    """Hier_SA with the coming ``deadline=`` interface: reports a degradation when the deadline has
+    passed by the time it is done, and per-layer energies (to test what the stream does with them)."""
+
+    deadlines: typing.ClassVar[list[float]] = []
+
+    def __call__(self, depth_mm, intrinsics, deadline=None):
+        est = super().__call__(depth_mm, intrinsics)
+        if deadline is None:
+            return est
+        type(self).deadlines.append(deadline - time.perf_counter())
+        late = time.perf_counter() > deadline
+        return _EstimateWithEnergy(**{**est.__dict__, "status": "degraded" if late and est.status == "ok"
+                                      else est.status, "degraded": ("pso_generations",) if late else (),
+                                      "pso_energy": (1.5, 2.5)})
+
+
+def test_the_estimator_gets_a_deadline_and_its_degradation_is_published(endpoint):
+    _DeadlineHierSA.deadlines.clear()
+    stream = Stream(_config("replay:nyu", endpoint, variant="test_hier_sa_deadline", fast=True, frames=6,
+                            budget_ms=0.01, wait_subscriber_s=TIMEOUT_S))
+    assert stream.takes_deadline
+    with subscribe(endpoint, timeout_s=TIMEOUT_S) as messages:
+        s = run_stream(stream)
+        got = [next(messages) for _ in range(6)]
+    assert len(_DeadlineHierSA.deadlines) == 6
+    assert all(-5.0 < d < 0.0 for d in _DeadlineHierSA.deadlines)   # a perf_counter time, already passed
+    for m in got:
+        if m.status != "no_hand":
+            assert m.header["degraded"] == ["pso_generations", "over_budget"]
+            assert m.header["pso_energy"] == {"layer0": 1.5, "layer1": 2.5}
+    assert s["degraded"]["over_budget"] == 6
+
+
+# -- pieces ---------------------------------------------------------------------------------------
+
+def test_budgets_shares_and_overrides():
+    b = Budgets(30.0, {"layer*": 2.0, "segment": 1.0})
+    assert b.for_stage("total") == 30.0
+    assert b.for_stage("layer1.onnx") == 2.0 and b.for_stage("segment") == 1.0
+    assert b.for_stage("wait") == pytest.approx(7.5) and b.for_stage("unknown.stage") == pytest.approx(7.5)
+    assert b.deadline_s(100.0) == pytest.approx(100.0 + (30.0 - 0.6 - 1.5) / 1e3)
+    with pytest.raises(StreamError):
+        Budgets(0.0)
+    with pytest.raises(StreamError):
+        Budgets(10.0, {"segment": -1.0})
+
+
+def test_latest_frame_slot_replaces_and_never_queues(clip):
+    import threading
+
+    stop = threading.Event()
+    slot = LatestFrameSlot(lossless=False)
+    a, b = (Arrival(f, 0.0, 0.0) for f in clip[:2])
+    assert slot.put(a, stop) is None
+    assert slot.put(b, stop) is a            # a was superseded
+    assert slot.take(0.0) is b and slot.take(0.0) is None
+    slot.close()
+    assert slot.drained
+    lossless = LatestFrameSlot(lossless=True)
+    assert lossless.put(a, stop) is None
+    stop.set()
+    assert lossless.put(b, stop) is b        # full and stopping: handed back, not queued
+
+
+def test_the_stream_never_imports_torch(endpoint):
+    code = ("import sys; from hhpe.pipeline.stream import Stream, StreamConfig, run_stream; "
+            "import hhpe.pipeline.stream_cli; "
+            f"run_stream(Stream(StreamConfig(variant='hier_sa', frames=2, fast=True, zmq_bind={endpoint!r}))); "
+            "assert 'torch' not in sys.modules, 'torch imported'")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=TIMEOUT_S, env=_env())
+    assert p.returncode == 0, p.stderr

@@ -177,10 +177,14 @@ class Trainer:
         if resume and _files(ckpt)[1].is_file():
             meta = load_state(ckpt, model, opt)
             start, history = meta["epoch"] + 1, meta["history"]
-            if meta.get("done"):
-                print(f"{name}: trained ({epochs} epochs), loaded", file=sys.stderr)
+            if meta.get("done") and start >= epochs:
+                print(f"{name}: trained ({start} epochs), loaded", file=sys.stderr)
                 model.eval()
                 return model
+            if meta.get("done"):
+                # More epochs asked of a finished stage: continue it, the cosine schedule now
+                # spanning the new total (a warm restart at that point of the curve).
+                print(f"{name}: trained {start} epochs, continuing to {epochs}", file=sys.stderr)
         n_batches = self.samples_per_epoch // self.batch
         total_steps = epochs * n_batches
         for epoch in range(start, epochs):

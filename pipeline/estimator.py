@@ -9,9 +9,28 @@ Variants (a registry, so ``--variant hier_sa`` is a lookup):
 - ``holi_derot``  a CNN for the in-plane rotation, then a CNN on the de-rotated crop.
 - ``holi_sa``     Holi's pose refined joint by joint with spatial attention on its Λ.
 
-Every variant returns an :class:`Estimate` in the camera frame (mm, y down), or status
-``no_hand`` when the localiser finds none. Model files are checked against the manifest's
-sha256 before they are loaded.
+- ``hybr_hier_sa`` the paper's Hybr_Hier_SA: Hier_SA with the partial PSO of
+                  :mod:`hhpe.pipeline.pso` after every layer; the next layer crops around the
+                  PSO's joints, and the output is a real hand (the model's bone lengths, every
+                  angle within its limits).
+
+Every variant returns an :class:`Estimate` in the camera frame (mm, y down): status ``ok``,
+``degraded`` (a deadline cut work short; ``degraded`` says what), ``no_hand`` (the localiser
+found none) or ``no_pose`` (the PSO found the CNN's palm unusable; ``reason`` says why). Model
+files are checked against the manifest's sha256 before they are loaded.
+
+Deadlines (``est(depth, K, deadline=t)``, ``t`` in ``time.perf_counter()`` seconds), the
+degradation policy, checked before each stage of the hierarchy:
+
+1. Hybr_Hier_SA runs as many PSO generations as the time left allows (measured per
+   generation), down to none (the kinematic projection of the CNN's joints):
+   ``"pso_generations:L=G"`` for layer L.
+2. When the deadline has passed before a layer's CNN, that layer and the ones after it are
+   not run: Hybr_Hier_SA holds them at the last good frame's joint angles
+   (``"layers_from_last_pose:L-3"``; straight fingers before any good frame,
+   ``"layers_neutral:L-3"``); Hier_SA keeps the last good frame's bone vectors
+   (``"layers_from_last_pose:L-3"``), or runs them when it has no last frame.
+3. The holistic variants are one network: nothing to cut.
 """
 
 from __future__ import annotations
@@ -27,8 +46,10 @@ from pathlib import Path
 import numpy as np
 
 from hhpe.models.camera import Intrinsics
+from hhpe.models.hand import DEFAULT_SHAPE
 from hhpe.pipeline.attention import attention_matrix, from_attention, in_plane_angle, warp
-from hhpe.pipeline.segment import DEFAULT_LOCATE, HandLocator, LocateConfig
+from hhpe.pipeline.pso import DEFAULT_PSO, NoValidPose, PartialPSO, PSOConfig, palm_scale
+from hhpe.pipeline.segment import DEFAULT_LOCATE, HandCrop, HandLocator, LocateConfig
 from hhpe.replay.errors import HhpeError
 
 MANIFEST = "manifest.json"
@@ -101,7 +122,9 @@ class ModelSet:
 
 @dataclass(frozen=True)
 class Estimate:
-    """One frame's result. ``joints_mm`` (21, 3) float32 camera frame, NaN when ``no_hand``."""
+    """One frame's result. ``joints_mm`` (21, 3) float32 camera frame, NaN when ``no_hand`` or
+    ``no_pose``. The PSO variants also give ``pose`` (52,) φ, ``pso_energy`` (E = P·Q of each
+    layer's optimum) and the ``hand_scale`` their hand model used."""
 
     status: str
     joints_mm: np.ndarray
@@ -109,6 +132,10 @@ class Estimate:
     latency_ms: dict[str, float] = field(default_factory=dict)
     centre_mm: np.ndarray | None = None
     degraded: tuple[str, ...] = ()
+    pso_energy: tuple[float, ...] = ()
+    pose: np.ndarray | None = None
+    hand_scale: float | None = None
+    reason: str | None = None
 
 
 NO_JOINTS = np.full((21, 3), np.nan, dtype=np.float32)
@@ -145,7 +172,9 @@ class Estimator:
             self.models.session(name)  # verify and load up front: errors at start, not mid-stream
         self._img = np.empty((self.size, self.size), dtype=np.float32)
 
-    def __call__(self, depth_mm: np.ndarray, intrinsics: Intrinsics) -> Estimate:
+    def __call__(self, depth_mm: np.ndarray, intrinsics: Intrinsics, deadline: float | None = None) -> Estimate:
+        """The hand pose in ``depth_mm``; ``deadline`` (``time.perf_counter()`` s) applies the
+        degradation policy of the module docstring."""
         lat: dict[str, float] = {}
         t0 = t = time.perf_counter()
         centre = self.locator.locate(depth_mm, intrinsics)
@@ -156,18 +185,35 @@ class Estimator:
             return Estimate("no_hand", NO_JOINTS, self.name, lat)
         t = now
         crop = self.locator.crop(depth_mm, intrinsics, centre, out=self._img)
-        x = crop.image[None, None]
         now = time.perf_counter()
         lat["crops"] = (now - t) * 1e3
-        joints_crop = self._pose(x, lat)
-        joints = crop.to_camera(joints_crop).astype(np.float32)
+        degraded: list[str] = []
+        try:
+            joints = self._estimate(crop, lat, deadline, degraded).astype(np.float32)
+        except NoValidPose as e:
+            lat["total"] = (time.perf_counter() - t0) * 1e3
+            return Estimate("no_pose", NO_JOINTS, self.name, lat, centre, reason=str(e), **self._extras(False))
         lat["total"] = (time.perf_counter() - t0) * 1e3
-        return Estimate("ok", joints, self.name, lat, centre)
+        return Estimate("degraded" if degraded else "ok", joints, self.name, lat, centre, tuple(degraded),
+                        **self._extras(True))
+
+    def reset(self) -> None:
+        """Forget what earlier frames taught (a new stream)."""
+
+    def _extras(self, posed: bool) -> dict:
+        """Variant-specific fields of the Estimate (``posed``: the frame has joints)."""
+        return {}
+
+    def _estimate(self, crop: HandCrop, lat: dict[str, float], deadline: float | None,
+                  degraded: list[str]) -> np.ndarray:
+        """Camera-frame joints (21, 3) mm of the hand in ``crop``."""
+        return crop.to_camera(self._pose(crop.image[None, None], lat))
 
     def _run(self, name: str, x: np.ndarray) -> list[np.ndarray]:
         return self.models.session(name).run(None, {"input": np.ascontiguousarray(x, dtype=np.float32)})
 
     def _pose(self, x: np.ndarray, lat: dict[str, float]) -> np.ndarray:
+        """Joints (21, 3) in crop coordinates of crop image ``x`` (1, 1, S, S)."""
         raise NotImplementedError
 
 
@@ -186,6 +232,7 @@ class HierSA(Estimator):
         m = self.models.manifest
         self._lam = np.empty((6, 48, m["lambda_crop"], m["lambda_crop"]), dtype=np.float32)
         self._patch = np.empty((3, 5, 1, m["patch"], m["patch"]), dtype=np.float32)
+        self._last: np.ndarray | None = None
 
     def _layer0(self, x: np.ndarray, lat: dict[str, float]) -> tuple[np.ndarray, float]:
         t = time.perf_counter()
@@ -202,8 +249,19 @@ class HierSA(Estimator):
         s0 = _apply(A, b, s0, res)
         return s0, theta
 
+    def _estimate(self, crop: HandCrop, lat: dict[str, float], deadline: float | None,
+                  degraded: list[str]) -> np.ndarray:
+        out = self._layers(crop.image[None, None], lat, crop, deadline, degraded)
+        return self._finish(out, crop, any(d.startswith("layers_") for d in degraded))
+
     def _pose(self, x: np.ndarray, lat: dict[str, float]) -> np.ndarray:
+        """The raw cascade on crop image ``x``, crop coordinates (what the torch reference gives)."""
+        return self._layers(x, lat, None, None, [])
+
+    def _layers(self, x: np.ndarray, lat: dict[str, float], crop: HandCrop | None, deadline: float | None,
+                degraded: list[str]) -> np.ndarray:
         s0, theta = self._layer0(x, lat)
+        s0 = self._constrain(0, s0, crop, lat, deadline, degraded)
         out = np.empty((21, 3))
         out[:6] = s0
         levels = [x, x.reshape(1, 1, 32, 2, 32, 2).mean(axis=(3, 5)),
@@ -211,6 +269,8 @@ class HierSA(Estimator):
         prev = s0[1:6]
         zeros = np.zeros(5, dtype=np.int64)
         for layer in (1, 2, 3):
+            if deadline is not None and time.perf_counter() > deadline and self._cut(layer, out, crop, degraded):
+                break
             t = time.perf_counter()
             b = self.models.b[f"hier_sa.l{layer}"]
             for level, src in enumerate(levels):
@@ -221,9 +281,36 @@ class HierSA(Estimator):
             t = _timed(lat, f"layer{layer}.crops", t)
             res = _diag(self._run(f"hier_sa.l{layer}", p)[0])
             t = _timed(lat, f"layer{layer}.onnx", t)
-            prev = _apply(A, b, prev, res)
+            prev = self._constrain(layer, _apply(A, b, prev, res), crop, lat, deadline, degraded)
             out[5 * layer + 1: 5 * layer + 6] = prev
         return out
+
+    def _constrain(self, layer: int, joints_crop: np.ndarray, crop: HandCrop, lat: dict[str, float],
+                   deadline: float | None, degraded: list[str]) -> np.ndarray:
+        """What passes a layer's joints (crop coordinates) on to the next layer: Hier_SA as is."""
+        return joints_crop
+
+    def _cut(self, layer: int, out: np.ndarray, crop: HandCrop, degraded: list[str]) -> bool:
+        """Over the deadline before ``layer``: fill layers ``layer``..3 of ``out`` (crop
+        coordinates) from the last good frame's bone vectors; False (run on) without one."""
+        if self._last is None:
+            return False
+        cam = crop.to_camera(out)
+        for j in range(5 * layer + 1, 21):
+            cam[j] = cam[j - 5] + (self._last[j] - self._last[j - 5])
+        out[:] = crop.to_crop(cam)
+        degraded.append(f"layers_from_last_pose:{layer}-3")
+        return True
+
+    def _finish(self, out_crop: np.ndarray, crop: HandCrop, cut: bool) -> np.ndarray:
+        """Camera-frame joints of the estimate; a frame not cut short becomes the last good one."""
+        joints = crop.to_camera(out_crop)
+        if not cut:
+            self._last = joints
+        return joints
+
+    def reset(self) -> None:
+        self._last = None
 
 
 class Holi(Estimator):
@@ -280,8 +367,92 @@ class HoliDerot(Estimator):
         return out
 
 
+class HybrHierSA(HierSA):
+    """Hier_SA with the partial PSO between the layers (the paper's Hybr_Hier_SA, Sec. 6).
+
+    ``hand_scale``: a number fixes the hand model's global scale (1.0, the model hand, by
+    default); ``"auto"`` estimates it over the first ``scale_frames`` frames with a pose (the
+    median of the Umeyama scale of the CNN's palm joints against the model's) and then holds it.
+    """
+
+    name = "hybr_hier_sa"
+
+    def __init__(self, models: ModelSet | None = None, locate: LocateConfig = DEFAULT_LOCATE, *,
+                 pso: PSOConfig = DEFAULT_PSO, hand_scale: float | str = 1.0, scale_frames: int = 30) -> None:
+        super().__init__(models, locate)
+        if not (hand_scale == "auto" or (isinstance(hand_scale, (int, float)) and 0.5 <= hand_scale <= 2.0)):
+            raise HhpeError(f"hand_scale must be 'auto' or a number in [0.5, 2], got {hand_scale!r}")
+        self.pso = PartialPSO(pso)
+        self._auto_scale = hand_scale == "auto"
+        self._scale_frames = int(scale_frames)
+        self._fixed_scale = 1.0 if self._auto_scale else float(hand_scale)
+        self._gen_ms = np.full(4, 0.02)  # measured time per PSO generation, per layer
+        self.reset()
+
+    def reset(self) -> None:
+        super().reset()
+        self._last_pose: np.ndarray | None = None
+        self._scales: list[float] = []
+        self.hand_scale = self._fixed_scale
+        self.pso.set_shape(DEFAULT_SHAPE.scaled(self.hand_scale))
+
+    def _extras(self, posed: bool) -> dict:
+        if not posed:
+            return {"hand_scale": self.hand_scale}
+        return {"pso_energy": tuple(float(e) for e in self.pso.energy), "pose": self.pso.pose.copy(),
+                "hand_scale": self.hand_scale}
+
+    def _constrain(self, layer: int, joints_crop: np.ndarray, crop: HandCrop, lat: dict[str, float],
+                   deadline: float | None, degraded: list[str]) -> np.ndarray:
+        t = time.perf_counter()
+        if layer == 0:
+            self.pso.observe(crop)
+            lat["pso.observe"] = (time.perf_counter() - t) * 1e3
+            t = time.perf_counter()
+        g = self.pso.config.generations
+        if deadline is not None:
+            left_ms = (deadline - t) * 1e3
+            fit = int(max(left_ms, 0.0) // self._gen_ms[layer])
+            if fit < g:
+                g = fit
+                degraded.append(f"pso_generations:{layer}={g}")
+        if layer == 0 and self._auto_scale and len(self._scales) < self._scale_frames:
+            self._observe_scale(crop.to_camera(joints_crop))
+        out = self.pso.layer_crop(layer, joints_crop, generations=g)
+        took = (time.perf_counter() - t) * 1e3
+        lat[f"pso.layer{layer}"] = took
+        lat["pso"] = lat.get("pso", 0.0) + took + lat.get("pso.observe", 0.0) * (layer == 0)
+        if g > 0:
+            self._gen_ms[layer] = 0.9 * self._gen_ms[layer] + 0.1 * took / g
+        return out
+
+    def _observe_scale(self, palm_cnn: np.ndarray) -> None:
+        if not np.all(np.isfinite(palm_cnn)):
+            return
+        self._scales.append(palm_scale(DEFAULT_SHAPE.palm, palm_cnn))
+        if len(self._scales) == self._scale_frames:
+            self.hand_scale = float(np.clip(np.median(self._scales), 0.7, 1.4))
+            self.pso.set_shape(DEFAULT_SHAPE.scaled(self.hand_scale))
+
+    def _cut(self, layer: int, out: np.ndarray, crop: HandCrop, degraded: list[str]) -> bool:
+        for l in range(layer, 4):
+            if self._last_pose is not None:
+                self.pso.hold(l, self._last_pose[7 + 15 * (l - 1): 7 + 15 * l].reshape(5, 3)[:, :2].reshape(10))
+            else:
+                self.pso.hold(l, np.zeros(10))
+        degraded.append(f"layers_{'from_last_pose' if self._last_pose is not None else 'neutral'}:{layer}-3")
+        return True
+
+    def _finish(self, out_crop: np.ndarray, crop: HandCrop, cut: bool) -> np.ndarray:
+        joints = self.pso.joints.copy()
+        if not cut:
+            self._last = joints
+            self._last_pose = self.pso.pose.copy()
+        return joints
+
+
 ESTIMATORS: dict[str, Callable[..., Estimator]] = {
-    "hier_sa": HierSA, "holi": Holi, "holi_sa": HoliSA, "holi_derot": HoliDerot,
+    "hier_sa": HierSA, "holi": Holi, "holi_sa": HoliSA, "holi_derot": HoliDerot, "hybr_hier_sa": HybrHierSA,
 }
 
 
@@ -298,8 +469,44 @@ def available_variants(models: ModelSet | None = None) -> list[str]:
     return [n for n, f in sorted(ESTIMATORS.items()) if all(models.has(r) for r in getattr(f, "required", ()))]
 
 
-def create_estimator(name: str, models: ModelSet | None = None, **kwargs) -> Estimator:
-    """An estimator variant by name (``hier_sa``, ``holi``, ``holi_derot``, ``holi_sa``, ...)."""
+#: Options a variant spec may carry (``hybr_hier_sa?hand_scale=auto&generations=3``), parsed.
+VARIANT_OPTIONS: dict[str, Callable[[str], object]] = {
+    "hand_scale": lambda v: v if v == "auto" else float(v),
+    "particles": int, "generations": int, "seed": int,
+}
+
+
+def parse_variant(spec: str) -> tuple[str, dict]:
+    """``name?key=value&...`` → (name, keyword arguments of its factory). Raises HhpeError."""
+    name, _, query = spec.partition("?")
     if name not in ESTIMATORS:
         raise HhpeError(f"unknown variant {name!r}; known: {', '.join(sorted(ESTIMATORS))}")
-    return ESTIMATORS[name](models, **kwargs)
+    kwargs: dict = {}
+    pso: dict = {}
+    for item in filter(None, query.split("&")):
+        key, eq, value = item.partition("=")
+        if not eq or key not in VARIANT_OPTIONS:
+            raise HhpeError(f"variant {spec!r}: unknown option {item!r}; known: {', '.join(VARIANT_OPTIONS)}")
+        if name != "hybr_hier_sa":
+            raise HhpeError(f"variant {spec!r}: {name} takes no options")
+        try:
+            parsed = VARIANT_OPTIONS[key](value)
+        except ValueError:
+            raise HhpeError(f"variant {spec!r}: {key}={value!r} is not valid") from None
+        (kwargs if key == "hand_scale" else pso)[key] = parsed
+    if pso:
+        try:
+            kwargs["pso"] = PSOConfig(**pso)
+        except ValueError as e:
+            raise HhpeError(f"variant {spec!r}: {e}") from None
+    return name, kwargs
+
+
+def create_estimator(name: str, models: ModelSet | None = None, **kwargs) -> Estimator:
+    """An estimator variant by name (``hier_sa``, ``holi``, ``holi_derot``, ``holi_sa``,
+    ``hybr_hier_sa``), optionally with options (``hybr_hier_sa?hand_scale=auto``)."""
+    base, options = parse_variant(name)
+    est = ESTIMATORS[base](models, **{**options, **kwargs})
+    if options:
+        est.name = name
+    return est

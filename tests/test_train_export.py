@@ -82,3 +82,27 @@ def test_tampered_model_is_refused(tiny, tmp_path):
         HierSA(ModelSet(bad))
     with pytest.raises(ModelError, match="manifest"):
         ModelSet(tmp_path / "nowhere")
+
+
+def test_a_finished_stage_asked_for_more_epochs_continues(tiny, tmp_path):
+    work, _, val, _, _ = tiny
+    from hhpe.models import nets
+
+    shutil.copytree(work / "ckpt", tmp_path / "ckpt")
+    calls = []
+
+    def step(d, idx, model):
+        calls.append(len(idx))
+        out, _ = model(torch.from_numpy(D.decode_image(d.image[idx]))[:, None])
+        return (out.view(-1, 6, 3) - torch.from_numpy(d.joints[idx, :6])).square().mean()
+
+    for epochs, trains in ((1, False), (2, True)):
+        calls.clear()
+        t = Trainer(tmp_path, val, val, batch=8, samples_per_epoch=16, epochs={"default": epochs})
+        model = nets.build("hier_sa.init")
+        t.fit("hier_sa.init", model, lambda d, i, m=model: step(d, i, m), resume=True)
+        meta = json.loads((tmp_path / "ckpt" / "hier_sa.init.json").read_text())
+        assert meta["done"] and meta["epoch"] == epochs - 1
+        assert len(meta["history"]) == epochs
+        # Loaded as trained for 1 epoch; asked for 2, it trains one more (2 batches + validation).
+        assert (len([c for c in calls if c == 8]) == 2) == trains

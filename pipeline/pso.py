@@ -1,0 +1,676 @@
+"""The partial PSO of the paper (Sec. 6): between the layers of Hier_SA, a particle swarm over
+that layer's pose parameters φl enforces the hand's kinematics and passes its optimum on.
+
+Per layer l, from the CNN's joints of that layer:
+
+- φl is inferred. Layer 0: the rigid palm model Kabsch-fitted to the six CNN joints (quaternion
+  and wrist xyz). Layers 1-3: each finger's bone rotation (flexion, abduction; twist is fixed at
+  0) from the CNN joint of layer l, the PSO joint of layer l-1 and the bone frame of l-2 → l-1.
+- N particles are drawn from N(φl, Σ) (particle 0 is φl itself) and moved for G generations
+  by the inertia-weight PSO of Shi and Eberhart (1998): ``v ← w v + c1 r1 (p_best - x) +
+  c2 r2 (g_best - x)``, w falling linearly from ``inertia[0]`` to ``inertia[1]``, |v| ≤ 2σ.
+  Angles are clipped to the anatomical limits; the palm rotation is a rotation vector ω about
+  the fitted one (``R = R_fit · exp(ω)``), so the quaternion stays unit by construction.
+- Energy ``E = P · Q`` (maximised; evaluated as log P + log Q):
+
+  * P, the Gaussian prior ``exp(-½ Σ ((φ - φl)/σ)²)``, diagonal Σ: angles σ = range/6 (±3σ
+    spans each valid range), palm rotation ``sigma_rot_rad``, wrist ``sigma_xyz_mm``.
+  * Q = 1/(2J) Σ_j [B(S_lj) + D(S_lj)] over the layer's J joints placed by forward kinematics:
+
+    - B, inside the hand silhouette, soft: ``exp(-½ (d/τ)²)`` with d the distance (mm at the
+      hand's depth) from the joint's projection to the nearest silhouette pixel, a distance
+      transform of the crop's in-cube pixels, sampled bilinearly.
+    - D, inside the depth range of the hand's main point cloud (its 2nd-98th percentile in
+      the crop, widened by ``depth_margin_mm``), with a smooth Gaussian fall-off
+      (``depth_sigma_mm``) outside; times a soft "not in front of the observed surface" term:
+      a joint more than ``front_margin_mm`` in front of the depth at its pixel falls off with
+      ``front_sigma_mm``.
+
+The optimum φl* replaces the layer's joints (forward kinematics with the hand model's bone
+lengths, optionally scaled), and layer l+1 crops around them. Bad CNN output (NaN, collapsed,
+far outliers) still gives a valid pose: a finger whose CNN joint is unusable starts from its
+neutral angles; a palm that cannot be fitted raises :class:`NoValidPose`.
+
+Everything per particle runs in numba (``nogil``), with buffers owned by :class:`PartialPSO`
+(one per thread); the random numbers come from a 48-bit LCG seeded from ``seed`` and the layer,
+so a frame's result depends only on its input and the seed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from hhpe.models._numba import kernel
+from hhpe.models.hand import DEFAULT_SHAPE, POSE_DIM, POSE_LIMITS, HandShape
+from hhpe.models.hand_kernels import _local_rotation, _quat_matrix, shape_arrays
+from hhpe.models.rotation import kabsch
+from hhpe.pipeline.segment import HandCrop
+from hhpe.replay.errors import HhpeError
+
+
+class NoValidPose(HhpeError):
+    """The CNN's palm joints admit no hand pose (non-finite, collapsed, or outside the crop)."""
+
+
+@dataclass(frozen=True)
+class PSOConfig:
+    """Settings of the partial PSO (defaults: the paper's N = 100, G = 5)."""
+
+    particles: int = 100
+    generations: int = 5
+    sigma_rot_rad: float = 0.15
+    sigma_xyz_mm: float = 10.0
+    sigma_range_fraction: float = 1.0 / 6.0
+    inertia: tuple[float, float] = (0.9, 0.4)
+    c1: float = 2.0
+    c2: float = 2.0
+    silhouette_tau_mm: float = 6.0
+    depth_margin_mm: float = 10.0
+    depth_sigma_mm: float = 10.0
+    front_margin_mm: float = 6.0
+    front_sigma_mm: float = 8.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.particles < 1 or self.generations < 1:
+            raise ValueError(f"PSO needs at least 1 particle and 1 generation, got N = {self.particles}, "
+                             f"G = {self.generations}")
+        for name in ("sigma_rot_rad", "sigma_xyz_mm", "sigma_range_fraction", "silhouette_tau_mm",
+                     "depth_sigma_mm", "front_sigma_mm"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"PSOConfig.{name} must be positive, got {getattr(self, name)}")
+
+
+DEFAULT_PSO = PSOConfig()
+
+# Observation parameters passed to the kernels, one float64 array:
+# 0-3 ax, bx, ay, by (camera → crop pixel), 4 zc, 5 r, 6-7 z_lo, z_hi (widened), 8 1/τ (px),
+# 9 depth margin, 10 1/depth σ, 11 front margin, 12 1/front σ, 13 pixel mm,
+# 14-21 fx, fy, cx, cy, cu, cv, su, sv (crop coordinates ↔ camera)
+_OBS = 22
+
+
+# -- small numba helpers ------------------------------------------------------------------------
+
+@kernel(inline="always")
+def _hash_uniform(c):
+    """A counter-based uniform in [0, 1): the lowbias32 integer hash of ``c`` (branch free, so
+    the swarm update vectorises; the same counter always gives the same number)."""
+    x = c & 0xFFFFFFFF
+    x ^= x >> 16
+    x = (x * 0x7FEB352D) & 0xFFFFFFFF
+    x ^= x >> 15
+    x = (x * 0x846CA68B) & 0xFFFFFFFF
+    x ^= x >> 16
+    return x * 2.3283064365386963e-10
+
+
+@kernel(inline="always")
+def _rodrigues(wx, wy, wz, M):
+    th = math.sqrt(wx * wx + wy * wy + wz * wz)
+    if th < 1e-12:
+        M[0, 0], M[0, 1], M[0, 2] = 1.0, -wz, wy
+        M[1, 0], M[1, 1], M[1, 2] = wz, 1.0, -wx
+        M[2, 0], M[2, 1], M[2, 2] = -wy, wx, 1.0
+        return
+    kx, ky, kz = wx / th, wy / th, wz / th
+    c, s = math.cos(th), math.sin(th)
+    v = 1.0 - c
+    M[0, 0], M[0, 1], M[0, 2] = c + kx * kx * v, kx * ky * v - kz * s, kx * kz * v + ky * s
+    M[1, 0], M[1, 1], M[1, 2] = ky * kx * v + kz * s, c + ky * ky * v, ky * kz * v - kx * s
+    M[2, 0], M[2, 1], M[2, 2] = kz * kx * v - ky * s, kz * ky * v + kx * s, c + kz * kz * v
+
+
+@kernel(inline="always")
+def _soft(e):
+    """A Gaussian-like fall-off, ``(1 + e²/16)^-8`` ≈ ``exp(-e²/2)``: no exp per joint."""
+    y = 1.0 + e * e * 0.0625
+    y *= y
+    y *= y
+    y *= y
+    return 1.0 / y
+
+
+@kernel(inline="always")
+def _joint_score(x, y, z, bmap, front, obs, S):
+    """B + D of one joint (each in [0, 1]), the maps (flattened S×S) sampled at the nearest crop
+    pixel. ``bmap``: B per pixel; ``front``: per pixel, the depth (mm) a joint may not be in
+    front of (-inf off the hand). Branch free, so the loop over particles vectorises."""
+    ok = z > 1.0
+    zz = max(z, 1.0)
+    iz = 1.0 / zz
+    px = obs[0] * x * iz + obs[1]
+    py = obs[2] * y * iz + obs[3]
+    cx = min(max(px, 0.0), S - 1.0)
+    cy = min(max(py, 0.0), S - 1.0)
+    idx = int(cy + 0.5) * S + int(cx + 0.5)
+    # Outside the crop, B falls off further with the distance to it.
+    out = abs(px - cx) + abs(py - cy)
+    B = bmap[idx] * _soft(out * obs[8])
+    D = _soft(max(obs[6] - zz, 0.0, zz - obs[7]) * obs[10]) * _soft(max(front[idx] - zz, 0.0) * obs[12])
+    return (B + D) if ok else 0.0
+
+
+@kernel(inline="always")
+def _sin(x):
+    """sin for |x| ≤ 2 to 3e-8 (Taylor to x^13, branch free): only the energy uses it; the
+    committed pose uses exact trigonometry. Every angle limit lies inside ±2 rad."""
+    x2 = x * x
+    return x * (1.0 + x2 * (-1.0 / 6 + x2 * (1.0 / 120 + x2 * (-1.0 / 5040 + x2 * (
+        1.0 / 362880 + x2 * (-1.0 / 39916800 + x2 * (1.0 / 6227020800)))))))
+
+
+@kernel(inline="always")
+def _cos(x):
+    """cos for |x| ≤ 2 to 2e-7 (Taylor to x^12)."""
+    x2 = x * x
+    return 1.0 + x2 * (-0.5 + x2 * (1.0 / 24 + x2 * (-1.0 / 720 + x2 * (1.0 / 40320 + x2 * (
+        -1.0 / 3628800 + x2 * (1.0 / 479001600))))))
+
+
+@kernel(inline="always")
+def _evaluate(layer, X, n, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, Q, E):
+    """log E = log P + log Q of particles ``X[:, :n]`` (parameter-major) into ``E[:n]``.
+
+    Layer 0: the palm rotated by ``R0 · exp(ω)`` (Rodrigues with series coefficients, exact to
+    1e-9 for |ω| < 1) and moved by Δt; layers 1-3: each finger's bone from its parent joint
+    ``P`` in its parent frame ``F``. Loops run over particles innermost (vectorised)."""
+    S = int(math.sqrt(bmap.shape[0]) + 0.5)
+    for s in range(n):
+        Q[s] = 0.0
+    if layer == 0:
+        for s in range(n):
+            wx, wy, wz = X[0, s], X[1, s], X[2, s]
+            t2 = wx * wx + wy * wy + wz * wz
+            A = 1.0 + t2 * (-1.0 / 6 + t2 * (1.0 / 120 + t2 * (-1.0 / 5040 + t2 * (1.0 / 362880))))
+            Bc = 0.5 + t2 * (-1.0 / 24 + t2 * (1.0 / 720 + t2 * (-1.0 / 40320 + t2 * (1.0 / 3628800))))
+            d = 1.0 - Bc * t2
+            # M = exp([ω]×) = (1 - Bc θ²) I + A [ω]× + Bc ω ωᵀ
+            m00, m01, m02 = d + Bc * wx * wx, -A * wz + Bc * wx * wy, A * wy + Bc * wx * wz
+            m10, m11, m12 = A * wz + Bc * wy * wx, d + Bc * wy * wy, -A * wx + Bc * wy * wz
+            m20, m21, m22 = -A * wy + Bc * wz * wx, A * wx + Bc * wz * wy, d + Bc * wz * wz
+            t00 = R0[0, 0] * m00 + R0[0, 1] * m10 + R0[0, 2] * m20
+            t01 = R0[0, 0] * m01 + R0[0, 1] * m11 + R0[0, 2] * m21
+            t02 = R0[0, 0] * m02 + R0[0, 1] * m12 + R0[0, 2] * m22
+            t10 = R0[1, 0] * m00 + R0[1, 1] * m10 + R0[1, 2] * m20
+            t11 = R0[1, 0] * m01 + R0[1, 1] * m11 + R0[1, 2] * m21
+            t12 = R0[1, 0] * m02 + R0[1, 1] * m12 + R0[1, 2] * m22
+            t20 = R0[2, 0] * m00 + R0[2, 1] * m10 + R0[2, 2] * m20
+            t21 = R0[2, 0] * m01 + R0[2, 1] * m11 + R0[2, 2] * m21
+            t22 = R0[2, 0] * m02 + R0[2, 1] * m12 + R0[2, 2] * m22
+            ox, oy, oz = t0[0] + X[3, s], t0[1] + X[4, s], t0[2] + X[5, s]
+            q = 0.0
+            for p in range(6):
+                a0, a1, a2 = palm[p, 0], palm[p, 1], palm[p, 2]
+                q += _joint_score(t00 * a0 + t01 * a1 + t02 * a2 + ox, t10 * a0 + t11 * a1 + t12 * a2 + oy,
+                                  t20 * a0 + t21 * a1 + t22 * a2 + oz, bmap, front, obs, S)
+            Q[s] = q * (1.0 / 12.0)
+    else:
+        for f in range(5):
+            b = bones[layer - 1, f]
+            f00, f01, f02 = F[f, 0, 0] * b, F[f, 0, 1] * b, F[f, 0, 2] * b
+            f10, f11, f12 = F[f, 1, 0] * b, F[f, 1, 1] * b, F[f, 1, 2] * b
+            f20, f21, f22 = F[f, 2, 0] * b, F[f, 2, 1] * b, F[f, 2, 2] * b
+            p0, p1, p2 = P[f, 0], P[f, 1], P[f, 2]
+            for s in range(n):
+                fl, ab = X[2 * f, s], X[2 * f + 1, s]
+                ca, sa, cf, sf = _cos(ab), _sin(ab), _cos(fl), _sin(fl)
+                # Column 1 of Rx(-flex) @ Rz(abd): the bone's direction in its parent frame.
+                d0, d1, d2 = -sa, cf * ca, -sf * ca
+                Q[s] += 0.1 * _joint_score(p0 + f00 * d0 + f01 * d1 + f02 * d2, p1 + f10 * d0 + f11 * d1 + f12 * d2,
+                                           p2 + f20 * d0 + f21 * d1 + f22 * d2, bmap, front, obs, S)
+    for s in range(n):
+        E[s] = 0.0
+    for k in range(mu.shape[0]):
+        m, w = mu[k], inv_sigma[k]
+        for s in range(n):
+            e = (X[k, s] - m) * w
+            E[s] -= 0.5 * e * e
+    for s in range(n):
+        E[s] += math.log(max(Q[s], 1e-300))
+
+
+@kernel(inline="always")
+def _swarm(layer, mu, sigma, inv_sigma, lo, hi, generations, cfg, Z, R0, t0, F, P, palm, bones, bmap,
+           front, obs, X, V, PB, PBE, E, Q, best):
+    """Maximise E = P·Q over φ_layer (``mu.shape[0]`` parameters) with N = ``X.shape[1]``
+    particles; the optimum goes to ``best``; returns log E of it. ``cfg``: seed, w0, w1, c1, c2;
+    ``Z`` (10, N) standard normal draws (fixed per seed and layer) place the first generation."""
+    D = mu.shape[0]
+    N = X.shape[1]
+    w0, w1, c1, c2 = cfg[1], cfg[2], cfg[3], cfg[4]
+    key = (int(cfg[0]) * 0x2545F491 + layer * 0x9E3779B9) & 0xFFFFFFFF
+    for k in range(D):
+        m, sg, a, b = mu[k], sigma[k], lo[k], hi[k]
+        for s in range(N):
+            X[k, s] = min(max(m + sg * Z[k, s], a), b)
+            V[k, s] = 0.0
+        X[k, 0] = m  # particle 0 is the CNN's φl itself
+    _evaluate(layer, X, N, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, Q, E)
+    g_best, g_idx = -np.inf, 0
+    for s in range(N):
+        PBE[s] = E[s]
+        if E[s] > g_best:
+            g_best, g_idx = E[s], s
+    for k in range(D):
+        for s in range(N):
+            PB[k, s] = X[k, s]
+        best[k] = X[k, g_idx]
+    for g in range(1, generations):
+        w = w0 + (w1 - w0) * (g - 1) / max(generations - 2, 1)
+        for k in range(D):
+            vmax, a, b, bk = 2.0 * sigma[k], lo[k], hi[k], best[k]
+            k1 = (key ^ ((g * 64 + 2 * k) * 0x01000193)) * 0x10000
+            k2 = (key ^ ((g * 64 + 2 * k + 1) * 0x01000193)) * 0x10000
+            for s in range(N):
+                x = X[k, s]
+                v = (w * V[k, s] + c1 * _hash_uniform(k1 + s) * (PB[k, s] - x)
+                     + c2 * _hash_uniform(k2 + s) * (bk - x))
+                v = min(max(v, -vmax), vmax)
+                xn = x + v
+                hit = (xn < a) | (xn > b)
+                X[k, s] = min(max(xn, a), b)
+                V[k, s] = 0.0 if hit else v
+        _evaluate(layer, X, N, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, Q, E)
+        for s in range(N):
+            if E[s] > PBE[s]:
+                PBE[s] = E[s]
+                for k in range(D):
+                    PB[k, s] = X[k, s]
+                if E[s] > g_best:
+                    g_best, g_idx = E[s], s
+        for k in range(D):
+            best[k] = PB[k, g_idx]
+    return g_best
+
+
+@kernel(inline="always")
+def _finger_prior(layer, joints, F, P, lo, hi, mu):
+    """φ_layer (10,) from the CNN's five joints of ``layer``; a finger whose joint is unusable
+    (non-finite or on top of its parent) gets 0 clipped into its range (a straight finger)."""
+    for f in range(5):
+        dx, dy, dz = joints[f, 0] - P[f, 0], joints[f, 1] - P[f, 1], joints[f, 2] - P[f, 2]
+        n = math.sqrt(dx * dx + dy * dy + dz * dz)
+        k = 2 * f
+        flex = abd = np.nan
+        if n > 1e-3 and np.isfinite(n):  # also rejects NaN
+            dx, dy, dz = dx / n, dy / n, dz / n
+            v0 = F[f, 0, 0] * dx + F[f, 1, 0] * dy + F[f, 2, 0] * dz
+            v1 = F[f, 0, 1] * dx + F[f, 1, 1] * dy + F[f, 2, 1] * dz
+            v2 = F[f, 0, 2] * dx + F[f, 1, 2] * dy + F[f, 2, 2] * dz
+            abd = math.asin(min(max(-v0, -1.0), 1.0))
+            flex = math.atan2(-v2, v1)
+        if not (np.isfinite(flex) and np.isfinite(abd)):
+            flex = abd = 0.0
+        mu[k] = min(max(flex, lo[k]), hi[k])
+        mu[k + 1] = min(max(abd, lo[k + 1]), hi[k + 1])
+
+
+@kernel(inline="always")
+def _kabsch(model, observed, R, t):
+    """Rigid fit ``R @ model + t ≈ observed`` of six points (proper rotation)."""
+    cm = np.zeros(3)
+    co = np.zeros(3)
+    n = model.shape[0]
+    for p in range(n):
+        for i in range(3):
+            cm[i] += model[p, i] / n
+            co[i] += observed[p, i] / n
+    H = np.zeros((3, 3))
+    for p in range(n):
+        for i in range(3):
+            for j in range(3):
+                H[i, j] += (model[p, i] - cm[i]) * (observed[p, j] - co[j])
+    U, _, Vt = np.linalg.svd(H)
+    Rt = Vt.T @ U.T
+    if np.linalg.det(Rt) < 0:
+        for i in range(3):
+            Vt[2, i] = -Vt[2, i]
+        Rt = Vt.T @ U.T
+    for i in range(3):
+        t[i] = co[i]
+        for j in range(3):
+            R[i, j] = Rt[i, j]
+            t[i] -= Rt[i, j] * cm[j]
+
+
+@kernel(inline="always")
+def _matrix_quat(R, q):
+    """Unit quaternion (w, x, y, z) of a rotation matrix (Shepperd's method), w ≥ 0."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        w, x, y, z = 0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        w, x, y, z = (R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        w, x, y, z = (R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        w, x, y, z = (R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0:
+        n = -n
+    q[0], q[1], q[2], q[3] = w / n, x / n, y / n, z / n
+
+
+@kernel(inline="always")
+def _commit(layer, x, R0, t0, F, P, root_frames, palm, bones, out_joints, pose):
+    """Fix φ_layer = ``x``: update the chain (R0/t0 or F, P), write its joints and pose entries."""
+    M = np.empty((3, 3))
+    T = np.empty((3, 3))
+    L = np.empty((3, 3))
+    if layer == 0:
+        _rodrigues(x[0], x[1], x[2], M)
+        for i in range(3):
+            for j in range(3):
+                T[i, j] = R0[i, 0] * M[0, j] + R0[i, 1] * M[1, j] + R0[i, 2] * M[2, j]
+        for i in range(3):
+            t0[i] += x[3 + i]
+            for j in range(3):
+                R0[i, j] = T[i, j]
+        # Re-orthonormalise through the quaternion, so pose and chain agree exactly.
+        _matrix_quat(R0, pose[0:4])
+        _quat_matrix(pose[0], pose[1], pose[2], pose[3], R0)
+        for i in range(3):
+            pose[4 + i] = t0[i]
+        for p in range(6):
+            for i in range(3):
+                out_joints[p, i] = R0[i, 0] * palm[p, 0] + R0[i, 1] * palm[p, 1] + R0[i, 2] * palm[p, 2] + t0[i]
+        for f in range(5):
+            for i in range(3):
+                P[f, i] = out_joints[f + 1, i]
+                for j in range(3):
+                    F[f, i, j] = (R0[i, 0] * root_frames[f, 0, j] + R0[i, 1] * root_frames[f, 1, j]
+                                  + R0[i, 2] * root_frames[f, 2, j])
+        return
+    for f in range(5):
+        base = 7 + 15 * (layer - 1) + 3 * f
+        pose[base], pose[base + 1], pose[base + 2] = x[2 * f], x[2 * f + 1], 0.0
+        _local_rotation(x[2 * f], x[2 * f + 1], 0.0, L)
+        for i in range(3):
+            for j in range(3):
+                T[i, j] = F[f, i, 0] * L[0, j] + F[f, i, 1] * L[1, j] + F[f, i, 2] * L[2, j]
+        b = bones[layer - 1, f]
+        for i in range(3):
+            for j in range(3):
+                F[f, i, j] = T[i, j]
+            P[f, i] = P[f, i] + b * F[f, i, 1]
+            out_joints[5 * layer + 1 + f, i] = P[f, i]
+
+
+# Status codes of run_layer.
+OK, NON_FINITE, COLLAPSED, OUTSIDE = 0, 1, 2, 3
+STATUS_TEXT = {NON_FINITE: "layer-0 joints are not finite", COLLAPSED: "layer-0 joints collapsed",
+               OUTSIDE: "the fitted palm lies outside the hand's crop"}
+
+
+@kernel
+def run_layer(layer, cnn_in, mode, generations, cfg, bounds, Z, R0, t0, F, P, palm, root_frames, bones, bmap, front,
+              obs, centre, X, V, PB, PBE, work, vec, joints, pose, energy, out_crop):
+    """One layer of the partial PSO: φ_layer from the CNN's joints ``cnn_in`` (camera mm in
+    mode 0, crop coordinates in mode 2) or held at ``vec[0]`` (mode 1), searched for
+    ``generations`` (0: none), committed to the chain; the layer's joints also go to
+    ``out_crop`` in crop coordinates. Returns a status code (OK, or why layer 0 admits no palm)."""
+    n_in = cnn_in.shape[0]
+    cnn = np.empty((n_in, 3))
+    for p in range(n_in):
+        if mode == 2:
+            z = obs[4] + obs[5] * cnn_in[p, 2]
+            cnn[p, 0] = (obs[18] + obs[20] * cnn_in[p, 0] - obs[16]) * z / obs[14]
+            cnn[p, 1] = (obs[19] + obs[21] * cnn_in[p, 1] - obs[17]) * z / obs[15]
+            cnn[p, 2] = z
+        else:
+            for i in range(3):
+                cnn[p, i] = cnn_in[p, i]
+    status = _run_layer(layer, cnn, mode, generations, cfg, bounds, Z, R0, t0, F, P, palm, root_frames, bones, bmap,
+                        front, obs, centre, X, V, PB, PBE, work, vec, joints, pose, energy)
+    if status == OK:
+        first = 0 if layer == 0 else 5 * layer + 1
+        for p in range(out_crop.shape[0]):
+            x, y, z = joints[first + p, 0], joints[first + p, 1], joints[first + p, 2]
+            out_crop[p, 0] = (obs[14] * x / z + obs[16] - obs[18]) / obs[20]
+            out_crop[p, 1] = (obs[15] * y / z + obs[17] - obs[19]) / obs[21]
+            out_crop[p, 2] = (z - obs[4]) / obs[5]
+    return status
+
+
+@kernel(inline="always")
+def _run_layer(layer, cnn, mode, generations, cfg, bounds, Z, R0, t0, F, P, palm, root_frames, bones, bmap, front,
+               obs, centre, X, V, PB, PBE, work, vec, joints, pose, energy):
+    mu, best = vec[0], vec[1]
+    D = 6 if layer == 0 else 10
+    lo, hi, sigma, inv_sigma = bounds[layer, 0, :D], bounds[layer, 1, :D], bounds[layer, 2, :D], bounds[layer, 3, :D]
+    if layer == 0:
+        cx = cy = cz = 0.0
+        for p in range(6):
+            for i in range(3):
+                if not np.isfinite(cnn[p, i]):
+                    return NON_FINITE
+            cx += cnn[p, 0] / 6
+            cy += cnn[p, 1] / 6
+            cz += cnn[p, 2] / 6
+        spread = 0.0
+        mx = my = mz = 0.0
+        for p in range(6):
+            mx += palm[p, 0] / 6
+            my += palm[p, 1] / 6
+            mz += palm[p, 2] / 6
+        model_spread = 0.0
+        for p in range(6):
+            spread += (cnn[p, 0] - cx) ** 2 + (cnn[p, 1] - cy) ** 2 + (cnn[p, 2] - cz) ** 2
+            model_spread += (palm[p, 0] - mx) ** 2 + (palm[p, 1] - my) ** 2 + (palm[p, 2] - mz) ** 2
+        if spread < 0.0625 * model_spread:
+            return COLLAPSED
+        _kabsch(palm, cnn, R0, t0)
+        d = math.sqrt((t0[0] - centre[0]) ** 2 + (t0[1] - centre[1]) ** 2 + (t0[2] - centre[2]) ** 2)
+        if not (t0[2] > 1.0) or d > 2.0 * obs[5] + 100.0:
+            return OUTSIDE
+        for k in range(D):
+            mu[k] = 0.0
+    elif mode != 1:
+        _finger_prior(layer, cnn, F, P, lo, hi, mu[:D])
+    if generations > 0:
+        e = _swarm(layer, mu[:D], sigma, inv_sigma, lo, hi, generations, cfg, Z[layer], R0, t0, F, P, palm, bones,
+                   bmap, front, obs, X, V, PB, PBE, work[0], work[1], best)
+    else:
+        for k in range(D):
+            best[k] = mu[k]
+            X[k, 0] = mu[k]
+        _evaluate(layer, X, 1, mu[:D], inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, work[1], work[0])
+        e = work[0, 0]
+    energy[layer] = math.exp(e)
+    _commit(layer, best, R0, t0, F, P, root_frames, palm, bones, joints, pose)
+    return OK
+
+
+@kernel
+def observe(img, dt, obs, bmap, front):
+    """Per-frame maps of the energy, flattened S×S: ``bmap`` (B of each crop pixel from the
+    distance transform ``dt``), ``front`` (the depth, mm, a joint may not be in front of; -inf
+    off the hand); and the depth range (obs[6:8]): 2nd and 98th percentile depth (mm) of the
+    crop's in-cube pixels (a 256-bin histogram) widened by the margin obs[9]. Returns the number
+    of in-cube pixels."""
+    S = img.shape[0]
+    hist = np.zeros(256, dtype=np.int64)
+    n = 0
+    zc, r = obs[4], obs[5]
+    for i in range(S):
+        for j in range(S):
+            bmap[i * S + j] = _soft(dt[i, j] * obs[8])
+            t = img[i, j]
+            if t < 1.0:
+                hist[min(int((t + 1.0) * 128.0), 255)] += 1
+                n += 1
+                front[i * S + j] = zc + r * t - obs[11]
+            else:
+                front[i * S + j] = -np.inf
+    if n == 0:
+        obs[6], obs[7] = obs[4] - obs[5], obs[4] + obs[5]
+        return 0
+    lo_n, hi_n = 0.02 * n, 0.98 * n
+    acc = 0
+    lo_b, hi_b = 0, 255
+    found_lo = False
+    for b in range(256):
+        acc += hist[b]
+        if not found_lo and acc >= lo_n:
+            lo_b, found_lo = b, True
+        if acc >= hi_n:
+            hi_b = b
+            break
+    obs[6] = obs[4] + obs[5] * (lo_b / 128.0 - 1.0) - obs[9]
+    obs[7] = obs[4] + obs[5] * ((hi_b + 1) / 128.0 - 1.0) + obs[9]
+    return n
+
+
+class PartialPSO:
+    """The partial PSO of one estimator thread: observation maps of the current crop, the chain
+    fixed so far, scratch buffers. Call :meth:`observe`, then :meth:`layer` for 0, 1, 2, 3 in
+    order; :attr:`pose`, :attr:`joints` and :attr:`energy` hold the result."""
+
+    def __init__(self, config: PSOConfig = DEFAULT_PSO, shape: HandShape = DEFAULT_SHAPE) -> None:
+        c = self.config = config
+        self.set_shape(shape)
+        N = c.particles
+        # Particles parameter-major (10, N): the loops over particles vectorise.
+        self._X, self._V, self._PB = np.zeros((10, N)), np.zeros((10, N)), np.zeros((10, N))
+        self._PBE = np.empty(N)
+        self._work = np.empty((2, N))
+        self._out_crop = np.empty((2, 6, 3))
+        self._vec = np.zeros((2, 10))
+        self._obs = np.zeros(_OBS)
+        self._obs[4:6] = (1.0, 1.0)
+        self._centre = np.zeros(3)
+        self._cfg = np.array([c.seed, c.inertia[0], c.inertia[1], c.c1, c.c2], dtype=np.float64)
+        self._dt = np.zeros((1, 1), dtype=np.float32)
+        self._mask = np.zeros((1, 1), dtype=np.uint8)
+        self._bmap = np.zeros(4, dtype=np.float32)
+        self._front = np.full(4, -np.inf, dtype=np.float32)
+        self.R0, self.t0 = np.eye(3), np.zeros(3)
+        self.F, self.P = np.empty((5, 3, 3)), np.empty((5, 3))
+        self.joints = np.full((21, 3), np.nan)
+        self.pose = np.zeros(POSE_DIM)
+        self.energy = np.zeros(4)
+        # bounds[layer] = (lo, hi, σ, 1/σ) of φ_layer's searched parameters (6 for layer 0).
+        self._bounds = np.zeros((4, 4, 10))
+        lim = POSE_LIMITS[7:].reshape(3, 5, 3, 2)[:, :, :2, :].reshape(3, 10, 2)
+        self._bounds[1:, 0], self._bounds[1:, 1] = lim[..., 0], lim[..., 1]
+        self._bounds[1:, 2] = (lim[..., 1] - lim[..., 0]) * c.sigma_range_fraction
+        s0 = np.array([c.sigma_rot_rad] * 3 + [c.sigma_xyz_mm] * 3)
+        self._bounds[0, 0, :6], self._bounds[0, 1, :6], self._bounds[0, 2, :6] = -3 * s0, 3 * s0, s0
+        self._bounds[0, 2, 6:] = 1.0
+        self._bounds[:, 3] = 1.0 / self._bounds[:, 2]
+        self._Z = np.random.default_rng([c.seed, 0x9E3779B9]).standard_normal((4, 10, N))
+
+    def set_shape(self, shape: HandShape) -> None:
+        """The hand model the forward kinematics uses (e.g. after a hand-scale estimate)."""
+        self.shape = shape
+        self._palm, self._root_frames, self._bones = shape_arrays(shape)
+
+    def observe(self, crop: HandCrop) -> int:
+        """The energy's maps of ``crop`` (silhouette distance, depth range); returns its hand pixels."""
+        img = crop.image
+        S = img.shape[0]
+        if self._dt.shape != img.shape:
+            self._dt = np.zeros(img.shape, dtype=np.float32)
+            self._mask = np.zeros(img.shape, dtype=np.uint8)
+            self._bmap = np.zeros(img.size, dtype=np.float32)
+            self._front = np.zeros(img.size, dtype=np.float32)
+        np.greater_equal(img, 1.0, out=self._mask.view(bool))
+        cv2.distanceTransform(self._mask, cv2.DIST_L2, 3, dst=self._dt)
+        self._centre[:] = crop.centre_mm
+        K = crop.intrinsics
+        r = crop.cube_mm / 2.0
+        zc = float(crop.centre_mm[2])
+        cu = K.fx * crop.centre_mm[0] / zc + K.cx
+        cv = K.fy * crop.centre_mm[1] / zc + K.cy
+        su, sv = K.fx * r / zc, K.fy * r / zc
+        pixel_mm = 2.0 * r / S
+        c = self.config
+        o = self._obs
+        o[0] = K.fx * S / (2 * su)
+        o[1] = ((K.cx - cu) / su + 1.0) * S / 2.0 - 0.5
+        o[2] = K.fy * S / (2 * sv)
+        o[3] = ((K.cy - cv) / sv + 1.0) * S / 2.0 - 0.5
+        o[4], o[5] = zc, r
+        o[8] = pixel_mm / c.silhouette_tau_mm  # inverse scales: the kernels multiply
+        o[9], o[10], o[11], o[12] = c.depth_margin_mm, 1 / c.depth_sigma_mm, c.front_margin_mm, 1 / c.front_sigma_mm
+        o[13] = pixel_mm
+        o[14:22] = K.fx, K.fy, K.cx, K.cy, cu, cv, su, sv
+        return int(observe(img, self._dt, o, self._bmap, self._front))
+
+    def _call(self, layer: int, cnn: np.ndarray, mode: int, generations: int | None) -> int:
+        g = self.config.generations if generations is None else generations
+        out = self._out_crop[0] if layer == 0 else self._out_crop[1, :5]
+        return run_layer(layer, cnn, mode, g, self._cfg, self._bounds, self._Z, self.R0, self.t0, self.F, self.P,
+                         self._palm, self._root_frames, self._bones, self._bmap, self._front, self._obs, self._centre,
+                         self._X, self._V, self._PB, self._PBE, self._work, self._vec, self.joints, self.pose,
+                         self.energy, out)
+
+    def layer(self, layer: int, joints_mm: np.ndarray, generations: int | None = None) -> np.ndarray:
+        """φ_layer from the CNN's joints of ``layer`` (camera mm; six for layer 0, five after),
+        searched for ``generations`` (default the config's; 0: the kinematic projection only).
+        Returns the layer's optimised joints (camera mm, a view). Layer 0 raises
+        :class:`NoValidPose` for joints that admit no palm."""
+        self._layer(layer, joints_mm, 0, generations)
+        return self.joints[0:6] if layer == 0 else self.joints[5 * layer + 1: 5 * layer + 6]
+
+    def layer_crop(self, layer: int, joints_crop: np.ndarray, generations: int | None = None) -> np.ndarray:
+        """:meth:`layer` with the CNN's joints and the result in the crop's coordinates (what
+        the next layer crops around; the estimator's hot path)."""
+        self._layer(layer, joints_crop, 2, generations)
+        return self._out_crop[0] if layer == 0 else self._out_crop[1, :5]
+
+    def _layer(self, layer: int, joints: np.ndarray, mode: int, generations: int | None) -> None:
+        n = 6 if layer == 0 else 5
+        j = np.ascontiguousarray(joints, dtype=np.float64)
+        if j.shape != (n, 3):
+            raise ValueError(f"layer {layer} takes ({n}, 3) joints, got {j.shape}")
+        status = self._call(layer, j, mode, generations)
+        if status != OK:
+            raise NoValidPose(STATUS_TEXT[status])
+
+    def hold(self, layer: int, angles: np.ndarray) -> np.ndarray:
+        """Fix φ_layer (layers 1-3) to given (flex, abd) angles (10,), clipped to the limits,
+        e.g. the last good pose's when the frame is over budget."""
+        self._vec[0] = np.clip(angles, self._bounds[layer, 0], self._bounds[layer, 1])
+        self._call(layer, self.joints[:5], 1, 0)
+        return self.joints[5 * layer + 1: 5 * layer + 6]
+
+    def angles(self, layer: int) -> np.ndarray:
+        """(10,) (flex, abd) of each finger of ``layer`` in :attr:`pose`."""
+        return self.pose[7 + 15 * (layer - 1): 7 + 15 * layer].reshape(5, 3)[:, :2].reshape(10).copy()
+
+    def energy_of(self, layer: int, x: np.ndarray, mu: np.ndarray | None = None) -> float:
+        """E = P·Q of parameters ``x`` of ``layer`` against the chain fixed so far (tests, tools):
+        layer 0's ``x`` is (ω, Δt) about the current palm; ``mu`` defaults to ``x`` (P = 1)."""
+        D = 6 if layer == 0 else 10
+        X = np.zeros((D, 1))
+        X[:, 0] = x
+        m = X[:, 0].copy() if mu is None else np.ascontiguousarray(mu, dtype=np.float64)
+        work = np.empty((2, 1))
+        _energy_kernel(layer, X, m, np.ascontiguousarray(self._bounds[layer, 3, :D]), self.R0, self.t0, self.F,
+                       self.P, self._palm, self._bones, self._bmap, self._front, self._obs, work)
+        return math.exp(work[0, 0])
+
+
+@kernel
+def _energy_kernel(layer, X, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, work):
+    _evaluate(layer, X, X.shape[1], mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, work[1], work[0])
+
+
+def palm_scale(model: np.ndarray, observed: np.ndarray) -> float:
+    """Umeyama's scale of ``observed`` relative to ``model`` (six points): the hand-scale cue."""
+    R, _ = kabsch(model, observed)
+    a, b = model - model.mean(0), observed - observed.mean(0)
+    return float(np.sum(b * (a @ R.T)) / np.sum(a * a))
+
+
+__all__ = ["DEFAULT_PSO", "NoValidPose", "PSOConfig", "PartialPSO", "palm_scale", "run_layer"]

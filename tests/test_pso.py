@@ -1,0 +1,278 @@
+"""The partial PSO (Sec. 6) and Hybr_Hier_SA: valid hands from any CNN output, on rendered frames."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hhpe.models.hand import (
+    DEFAULT_SHAPE,
+    LAYER_JOINTS,
+    bone_lengths,
+    forward_kinematics,
+    reference_bone_lengths,
+    within_limits,
+)
+from hhpe.models.rotation import quat_to_matrix
+from hhpe.pipeline.estimator import HybrHierSA, create_estimator
+from hhpe.pipeline.pso import NoValidPose, PartialPSO, PSOConfig
+from hhpe.pipeline.segment import HandLocator
+from hhpe.replay.errors import HhpeError
+from hhpe.replay.sources import open_source
+
+LAYERS = [list(j) for j in LAYER_JOINTS]
+
+
+@pytest.fixture(scope="module")
+def clean_samples():
+    """Clean rendered frames (ideal sensor) with their crops and true joints."""
+    src = open_source("synthetic:clean?seed=5&mode=iid&frames=40")
+    loc = HandLocator()
+    out = []
+    for i in range(len(src)):
+        s = src.sample(i)
+        crop = loc(s.frame.depth_mm, s.frame.intrinsics)
+        if crop is not None:
+            out.append((s, crop, forward_kinematics(s.pose, s.shape)))
+    assert len(out) >= 30
+    return out
+
+
+def assert_valid_hand(pso: PartialPSO, shape=DEFAULT_SHAPE) -> None:
+    assert np.all(np.isfinite(pso.joints))
+    assert within_limits(pso.pose), "an angle outside its limits, or a non-unit quaternion"
+    np.testing.assert_allclose(bone_lengths(pso.joints), reference_bone_lengths(shape), atol=1e-6)
+    np.testing.assert_allclose(forward_kinematics(pso.pose, shape), pso.joints, atol=1e-6)
+
+
+def run_all(pso: PartialPSO, joints: np.ndarray, generations: int | None = None) -> None:
+    for layer in range(4):
+        pso.layer(layer, joints[LAYERS[layer]], generations=generations)
+
+
+def test_kabsch_and_palm_model_recover_a_rendered_palm_pose(clean_samples):
+    pso = PartialPSO()
+    rng = np.random.default_rng(0)
+    for s, crop, truth in clean_samples[:15]:
+        pso.observe(crop)
+        pso.set_shape(s.shape)
+        pso.layer(0, truth[:6], generations=0)          # exact joints: exact pose
+        np.testing.assert_allclose(pso.pose[4:7], s.pose[4:7], atol=1e-6)
+        np.testing.assert_allclose(quat_to_matrix(pso.pose[0:4]), quat_to_matrix(s.pose[0:4]), atol=1e-6)
+        pso.layer(0, truth[:6] + rng.normal(0, 3.0, (6, 3)), generations=0)   # 3 mm noise
+        R = quat_to_matrix(pso.pose[0:4]).T @ quat_to_matrix(s.pose[0:4])
+        angle = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+        assert angle < 8.0 and np.linalg.norm(pso.pose[4:7] - s.pose[4:7]) < 8.0
+
+
+def test_pso_started_at_the_true_pose_stays_there(clean_samples):
+    pso = PartialPSO()
+    moved = []
+    for s, crop, truth in clean_samples:
+        pso.set_shape(s.shape)
+        pso.observe(crop)
+        run_all(pso, truth)
+        assert_valid_hand(pso, s.shape)
+        moved.append(np.linalg.norm(pso.joints - truth, axis=1))
+    moved = np.array(moved)
+    assert moved.mean() < 0.5, moved.mean()
+    assert np.percentile(moved, 99) < 5.0, np.percentile(moved, 99)
+
+
+def test_energy_prefers_the_true_pose_to_perturbed_ones(clean_samples):
+    pso = PartialPSO()
+    rng = np.random.default_rng(1)
+    wins = {layer: [] for layer in range(4)}
+    for s, crop, truth in clean_samples:
+        pso.set_shape(s.shape)
+        pso.observe(crop)
+        pso.layer(0, truth[:6], generations=0)
+        e_true = pso.energy_of(0, np.zeros(6))
+        for _ in range(4):
+            d = np.concatenate([rng.normal(0, 0.25, 3), rng.normal(0, 15.0, 3)])
+            wins[0].append(e_true > pso.energy_of(0, d))
+        for layer in (1, 2, 3):
+            angles = s.pose[7 + 15 * (layer - 1): 7 + 15 * layer].reshape(5, 3)[:, :2].reshape(10)
+            e_true = pso.energy_of(layer, angles)        # P = 1: Q alone judges
+            for _ in range(4):
+                wins[layer].append(e_true > pso.energy_of(layer, angles + rng.normal(0, 0.5, 10)))
+            pso.layer(layer, truth[LAYERS[layer]], generations=0)
+    for layer, w in wins.items():
+        assert np.mean(w) >= 0.85, (layer, np.mean(w))
+
+
+def test_pso_is_deterministic_for_a_seed(clean_samples):
+    _, crop, truth = clean_samples[0]
+    noisy = truth + np.random.default_rng(2).normal(0, 10.0, truth.shape)
+    results = []
+    for seed in (7, 7, 8):
+        pso = PartialPSO(PSOConfig(seed=seed))
+        pso.observe(crop)
+        run_all(pso, noisy)
+        results.append(pso.joints.copy())
+    np.testing.assert_array_equal(results[0], results[1])
+    assert not np.array_equal(results[0], results[2])
+
+
+def test_pso_improves_the_energy_of_its_start(clean_samples):
+    """The swarm keeps particle 0 (the CNN's φl), so its optimum is never worse than it."""
+    pso = PartialPSO()
+    rng = np.random.default_rng(3)
+    for _, crop, truth in clean_samples[:10]:
+        noisy = truth + rng.normal(0, 12.0, truth.shape)
+        pso.observe(crop)
+        for layer in range(4):
+            def start_chain(layer=layer, noisy=noisy):
+                for m in range(layer):
+                    pso.layer(m, noisy[LAYERS[m]], generations=0)
+
+            start_chain()
+            pso.layer(layer, noisy[LAYERS[layer]], generations=0)
+            start = pso.energy[layer]
+            start_chain()
+            pso.layer(layer, noisy[LAYERS[layer]])
+            assert pso.energy[layer] >= start - 1e-12
+
+
+# -- bad CNN output: a valid hand, or a typed "no valid pose" ------------------------------------
+
+finite = st.floats(-3000, 3000, allow_nan=False, allow_infinity=False)
+joint_value = st.one_of(finite, st.just(np.nan), st.just(np.inf), st.just(-np.inf), st.just(1e12))
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(joint_value, min_size=63, max_size=63), st.integers(0, 3))
+def test_any_cnn_output_gives_a_valid_hand_or_no_valid_pose(clean_samples, values, which):
+    _, crop, truth = clean_samples[which]
+    pso = PartialPSO()
+    pso.observe(crop)
+    junk = np.array(values).reshape(21, 3)
+    # Half the time, keep a plausible palm so the finger layers see the junk.
+    if np.isfinite(junk[0, 0]) and junk[0, 0] > 0:
+        junk[:6] = truth[:6] + np.random.default_rng(0).normal(0, 5, (6, 3))
+    try:
+        pso.layer(0, junk[:6])
+    except NoValidPose:
+        return
+    for layer in (1, 2, 3):
+        pso.layer(layer, junk[LAYERS[layer]])
+    assert_valid_hand(pso)
+
+
+@pytest.mark.parametrize("case", ["nan", "collapsed", "far", "outlier", "mirrored", "zeros_fingers"])
+def test_adversarial_cnn_outputs(clean_samples, case):
+    _, crop, truth = clean_samples[1]
+    pso = PartialPSO()
+    pso.observe(crop)
+    j = truth.copy()
+    if case == "nan":
+        j[3] = np.nan
+    elif case == "collapsed":
+        j[:] = truth[0]
+    elif case == "far":
+        j += [0.0, 0.0, 5000.0]
+    elif case == "outlier":
+        j[2] += [400.0, -300.0, 900.0]
+        j[12] += [1e6, 1e6, -1e6]
+    elif case == "mirrored":
+        j[:, 0] = 2 * truth[0, 0] - j[:, 0]
+    elif case == "zeros_fingers":
+        j[6:] = 0.0
+    if case in ("nan", "collapsed", "far"):
+        with pytest.raises(NoValidPose):
+            pso.layer(0, j[:6])
+        return
+    run_all(pso, j)
+    assert_valid_hand(pso)
+
+
+# -- the estimator ---------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def nyu_frames():
+    src = open_source("synthetic:nyu-test?frames=12")
+    return [src[i] for i in range(len(src))]
+
+
+def test_hybr_estimates_are_real_hands(nyu_frames):
+    est = create_estimator("hybr_hier_sa")
+    ok = 0
+    for f in nyu_frames:
+        e = est(f.depth_mm, f.intrinsics)
+        if e.status != "ok":
+            assert e.status in ("no_hand", "no_pose")
+            continue
+        ok += 1
+        assert e.pose is not None and within_limits(e.pose)
+        np.testing.assert_allclose(bone_lengths(e.joints_mm.astype(np.float64)), reference_bone_lengths(), atol=1e-3)
+        assert len(e.pso_energy) == 4 and all(0.0 < x <= 1.0 for x in e.pso_energy)
+        assert {"pso.layer0", "pso.layer3", "pso", "layer3.onnx"} <= set(e.latency_ms)
+        err = np.linalg.norm(e.joints_mm - f.joints_mm, axis=1).mean()
+        assert err < 60.0
+    assert ok >= 10
+
+
+class NaNPalm(HybrHierSA):
+    """A CNN whose palm output is NaN (the narrowest seam: the network's output)."""
+
+    def _layer0(self, x, lat):
+        s0, theta = super()._layer0(x, lat)
+        return np.full_like(s0, np.nan), theta
+
+
+def test_unusable_cnn_palm_is_status_no_pose_not_an_exception(nyu_frames):
+    e = NaNPalm()(nyu_frames[0].depth_mm, nyu_frames[0].intrinsics)
+    assert e.status == "no_pose" and "finite" in e.reason
+    assert np.all(np.isnan(e.joints_mm)) and e.pose is None
+
+
+def test_deadline_degrades_to_a_valid_hand(nyu_frames):
+    est = create_estimator("hybr_hier_sa")
+    f = nyu_frames[0]
+    e = est(f.depth_mm, f.intrinsics, deadline=time.perf_counter() - 1.0)   # already missed
+    assert e.status == "degraded"
+    assert "pso_generations:0=0" in e.degraded and "layers_neutral:1-3" in e.degraded
+    np.testing.assert_allclose(bone_lengths(e.joints_mm.astype(np.float64)), reference_bone_lengths(), atol=1e-3)
+    assert within_limits(e.pose)
+    good = est(f.depth_mm, f.intrinsics)
+    assert good.status == "ok" and not good.degraded
+    e = est(nyu_frames[1].depth_mm, nyu_frames[1].intrinsics, deadline=time.perf_counter() - 1.0)
+    assert "layers_from_last_pose:1-3" in e.degraded
+    # The held layers are the last good frame's angles.
+    np.testing.assert_allclose(e.pose[7:], good.pose[7:])
+
+
+def test_hier_sa_deadline_keeps_the_last_bone_vectors(nyu_frames):
+    est = create_estimator("hier_sa")
+    f0, f1 = nyu_frames[0], nyu_frames[1]
+    first = est(f0.depth_mm, f0.intrinsics, deadline=time.perf_counter() - 1.0)
+    assert first.status == "ok"     # nothing to fall back on: it runs every layer
+    e = est(f1.depth_mm, f1.intrinsics, deadline=time.perf_counter() - 1.0)
+    assert e.status == "degraded" and e.degraded == ("layers_from_last_pose:1-3",)
+    j = e.joints_mm.astype(np.float64)
+    ref = first.joints_mm.astype(np.float64)
+    np.testing.assert_allclose(j[6:] - j[1:16], ref[6:] - ref[1:16], atol=1e-3)
+
+
+def test_auto_hand_scale_follows_the_hand():
+    frames = open_source("synthetic:nyu?seed=77&frames=30&hand_scale=0.8")
+    est = create_estimator("hybr_hier_sa?hand_scale=auto")
+    assert est.name == "hybr_hier_sa?hand_scale=auto"
+    scales = []
+    for i in range(len(frames)):
+        f = frames[i]
+        scales.append(est(f.depth_mm, f.intrinsics).hand_scale)
+    assert scales[0] == 1.0 and 0.75 < scales[-1] < 0.9   # fitted over 30 frames, then held
+    est.reset()
+    assert est.hand_scale == 1.0
+
+
+@pytest.mark.parametrize("spec", ["hybr_hier_sa?hand_scale=9", "hybr_hier_sa?bogus=1", "hier_sa?hand_scale=auto",
+                                  "hybr_hier_sa?generations=0", "nope"])
+def test_bad_variant_specs_are_typed_errors(spec):
+    with pytest.raises(HhpeError):
+        create_estimator(spec)

@@ -517,6 +517,11 @@ class Stream:
         if not self.stop_event.is_set():
             self.end_reason = "interrupted"
             self.stop_event.set()
+            if not self.indexed:   # a camera or a depthai replay: ends a wait inside the source
+                try:
+                    self.source.close()
+                except HhpeError:
+                    pass
 
     @property
     def error(self) -> BaseException | None:
@@ -527,8 +532,13 @@ class Stream:
         """Warm up the estimator, wait for a subscriber if asked, start both threads."""
         self._warm_up()
         if self.config.wait_subscriber_s > 0:
-            if not self.publisher.wait_for_subscriber(self.config.wait_subscriber_s):
-                self.notify(f"no subscriber within {self.config.wait_subscriber_s:g} s; streaming anyway")
+            end = time.monotonic() + self.config.wait_subscriber_s
+            while not self.publisher.wait_for_subscriber(min(0.25, max(end - time.monotonic(), 0.0))):
+                if self.stop_event.is_set():
+                    break
+                if time.monotonic() >= end:
+                    self.notify(f"no subscriber within {self.config.wait_subscriber_s:g} s; streaming anyway")
+                    break
         self._consumer.start()
         self._producer.start()
 
@@ -547,8 +557,12 @@ class Stream:
                 self.source.close()
             except HhpeError:
                 pass
-        self.wait(timeout_s)
-        if not self.publisher.closed and not self._consumer.is_alive():
+        if not self.wait(timeout_s) and self._consumer.is_alive():
+            # ZeroMQ and Rerun belong to the estimator thread: never closed under its feet. It is a
+            # daemon thread, so the process still exits.
+            self.notify(f"the estimator thread did not stop within {timeout_s:g} s; leaving its sinks open")
+            self._closers = [c for c in self._closers if c == self.source.close]
+        elif not self.publisher.closed:
             self.publisher.publish_status(state="ended", message=f"hhpe-stream: {self.end_reason.replace('_', ' ')}")
         self.close()
 
@@ -755,6 +769,9 @@ class Stream:
             header["error_mm"] = round(error, 3)
         if degraded:
             header["degraded"] = degraded
+        reason = getattr(est, "reason", None)
+        if status == "no_pose" and isinstance(reason, str) and reason:
+            header["reason"] = reason[:500]
         if energy:
             header["pso_energy"] = {f"layer{i}": float(e) for i, e in enumerate(energy)}
         t = time.perf_counter()

@@ -44,16 +44,16 @@ _END_WORDS = {"end_of_source": "end of source", "frame_limit": "--frames reached
 
 
 @contextmanager
-def _stop_on_signals(stop: Callable[[], None]) -> Iterator[None]:
+def _stop_on_signals(stop: Callable[[], bool]) -> Iterator[None]:
     """Ctrl-C and SIGTERM: the first calls ``stop`` (the stream ends cleanly after the frame in
-    hand), a second raises KeyboardInterrupt (the stream still closes, with bounded waits)."""
+    hand; ``stop`` returns False while there is no stream yet, and opening is interrupted), a
+    second raises KeyboardInterrupt (the stream still closes, with bounded waits)."""
     state = {"n": 0}
 
     def handler(signum: int, frame: Any) -> None:
         state["n"] += 1
-        if state["n"] > 1:
+        if state["n"] > 1 or not stop():
             raise KeyboardInterrupt
-        stop()
 
     previous = {}
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -184,7 +184,14 @@ def run_and_report(args: argparse.Namespace, *, prog: str, rerun: str, status_ev
     _check_writable(args.summary_json)
     variant, notice = choose_variant(args.variant, args.models)
     holder: dict[str, Stream] = {}
-    with _stop_on_signals(lambda: holder["stream"].request_stop() if "stream" in holder else None):
+
+    def stop() -> bool:
+        if "stream" not in holder:
+            return False
+        holder["stream"].request_stop()
+        return True
+
+    with _stop_on_signals(stop):
         stream = holder["stream"] = Stream(_config(args, variant, rerun), notify=notify)
         if notice:  # after the source opened: a missing camera stays a one-line error
             notify(notice)

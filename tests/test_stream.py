@@ -21,7 +21,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_oak import DEV, FakeDevices
 
+from hhpe.device import oak
 from hhpe.models.hand import mirror_x
 from hhpe.pipeline.client import subscribe
 from hhpe.pipeline.estimator import Estimate, HierSA, register_estimator
@@ -37,7 +39,7 @@ from hhpe.pipeline.stream import (
     StreamError,
     run_stream,
 )
-from hhpe.pipeline.wire import STATUSES
+from hhpe.pipeline.wire import STATUSES, StatusMessage
 from hhpe.replay.frame import Frame
 from hhpe.replay.recording import RecordingWriter
 from hhpe.replay.sources import open_source
@@ -224,7 +226,8 @@ def _children(pid: int) -> list[int]:
     return out
 
 
-def test_sigterm_mid_stream_exits_cleanly_with_the_summary(tmp_path, endpoint):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_sigterm_mid_stream_exits_cleanly_with_the_summary(tmp_path, endpoint, sig):
     summary = tmp_path / "s.json"
     proc = subprocess.Popen([sys.executable, "-c", STREAM, "--source", "replay:nyu", "--variant", "hier_sa",
                              "--loop", "--rerun", f"save:{tmp_path / 'x.rrd'}", "--summary-json", str(summary),
@@ -235,7 +238,7 @@ def test_sigterm_mid_stream_exits_cleanly_with_the_summary(tmp_path, endpoint):
             got = [next(messages) for _ in range(30)]     # a second: the status line has ticked
         assert [m.seq for m in got] == sorted(m.seq for m in got)
         assert _children(proc.pid) == []          # nothing to orphan
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(sig)
         rc, out, err = _finish(proc, timeout_s=30)
     finally:
         if proc.poll() is None:
@@ -273,6 +276,47 @@ def test_bad_options_are_typed_errors(tmp_path, endpoint, capsys):
     err = [line for line in lines if line.startswith("hhpe-stream: error: ")]
     assert len(err) == 4 and "Traceback" not in "".join(lines), lines
     assert "/nonexistent" in err[0] and "--frames" in err[1] and "does not exist" in err[2] and "non-loopback" in err[3]
+
+
+def test_a_camera_that_is_unplugged_reconnects_and_its_status_goes_on_the_stream(monkeypatch, clip, endpoint):
+    """An OAK (finding and opening faked as in test_oak; its depthai queues real) unplugged after 3
+    frames comes back, then stalls and does not come back: status messages on ZeroMQ, every frame
+    accounted for, and the run ends with the typed error, not a hang."""
+    fake = FakeDevices([[DEV], [DEV], []], [clip[:3], clip[3:6]])
+    monkeypatch.setattr(oak, "find_devices", fake.find)
+
+    def open_device(device_id, config, record_mcap):
+        session = fake.open(device_id, config, record_mcap)
+        if fake.opens == 1:
+            original, calls = session.get, []
+
+            def get(timeout_s: float):
+                msg = original(timeout_s)
+                calls.append(1)
+                if len(calls) == 3:
+                    session.queue.close()     # unplugged after its third frame
+                return msg
+
+            session.get = get
+        return session
+
+    monkeypatch.setattr(oak, "open_device", open_device)
+    stream = Stream(_config("oak?backoff=0&attempts=2&timeout=0.2", endpoint, wait_subscriber_s=TIMEOUT_S))
+    assert stream.realtime and not stream.paced
+    with subscribe(endpoint, timeout_s=TIMEOUT_S, include_status=True) as messages:
+        s = run_stream(stream)
+        got = []
+        for m in messages:
+            got.append(m)
+            if isinstance(m, StatusMessage) and m.state == "ended":
+                break
+    assert isinstance(stream.error, oak.DeviceLostError) and s["end"] == "error"
+    assert s["frames_in"] == 6
+    _accounted(s)
+    states = [m.state for m in got if isinstance(m, StatusMessage)]
+    assert states[0] == "streaming" and "reconnecting" in states and states[-2:] == ["lost", "ended"]
+    assert states.index("reconnecting") < states.index("streaming", 1)      # back after the unplug
+    assert sum(not isinstance(m, StatusMessage) for m in got) == s["published"]
 
 
 # -- overload, budgets, stalled subscribers ------------------------------------------------------
@@ -390,7 +434,8 @@ def test_left_hand_is_mirrored_in_and_its_joints_mirrored_back_out(tmp_path, cli
     right = _write_recording(tmp_path / "right", clip[:8], fps=30.0)
     runs = {}
     for name, uri, hand in (("right", right, "right"), ("left", left, "left"), ("left_as_right", left, "right")):
-        runs[name] = run_stream(Stream(_config(uri, endpoint, fast=True, hand=hand)))
+        # A budget nobody misses: no deadline cuts the estimate short, so runs are deterministic.
+        runs[name] = run_stream(Stream(_config(uri, endpoint, fast=True, hand=hand, budget_ms=1e5)))
         _accounted(runs[name])
     # The models see exactly the right hand's image: the same joints, mirrored, the same error.
     assert runs["left"]["mean_error_mm"] == pytest.approx(runs["right"]["mean_error_mm"], abs=1e-3)

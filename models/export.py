@@ -110,6 +110,15 @@ def sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def _stage_history(workdir: Path, name: str) -> dict:
+    """Epochs and losses of a stage's training, from its checkpoint's JSON."""
+    js = workdir / "ckpt" / f"{name}.json"
+    if not js.is_file():
+        return {}
+    h = json.loads(js.read_text()).get("history", [])
+    return {"epochs": len(h), "final_val_loss": h[-1]["val_loss"] if h else None}
+
+
 def export_cascade(c: Cascade, val: Dataset, out_dir: Path, *, workdir: Path, keep_fp32: bool = False) -> dict:
     """Write ``<net>.int8.onnx`` for every trained net and ``manifest.json`` into ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -136,6 +145,7 @@ def export_cascade(c: Cascade, val: Dataset, out_dir: Path, *, workdir: Path, ke
             "parameters": nets.parameter_count(m),
             "fp32_bytes": 4 * nets.parameter_count(m),
             "int8_vs_fp32_mean_abs_output": float(np.abs(ya - yb).mean()),
+            "training": _stage_history(workdir, name),
         }
         print(f"export {name}: int8 vs fp32 mean |Δoutput| {models[name]['int8_vs_fp32_mean_abs_output']:.5f}",
               file=sys.stderr)

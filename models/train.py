@@ -431,9 +431,13 @@ def main(argv: list[str] | None = None) -> int:
     hier_params = nets.parameter_count(*[m for k, m in cascade.nets.items() if k.startswith("hier_sa")])
     # Baselines with about Hier_SA's parameter budget: widen Holi's hidden layer to match.
     hidden = 256
+    previous = args.workdir / "cascade.json"
     if hier_params:
         base = nets.parameter_count(nets.Regressor(63, hidden=1)) - 64
         hidden = max(256, int((hier_params - base) / (nets.MultiRes().features + 64)))
+    elif previous.is_file():
+        # Baselines trained on their own: keep the width the earlier run matched to Hier_SA.
+        hidden = int(json.loads(previous.read_text()).get("holi_hidden", hidden))
     if "holi" in variants or "holi_sa" in variants:
         train_holi(t, args.resume, cascade, hidden)
     if "holi_sa" in variants:

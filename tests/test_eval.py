@@ -49,5 +49,9 @@ def test_eval_command_with_the_shipped_models(tmp_path):
         assert len(v["per_joint_error_mm"]) == 21
         assert list(v["frames_within_mm"]) == [str(d) for d in range(10, 81, 10)]
         assert 0 < v["mean_error_mm"] < 100
+    # The PSO variant outputs real hands; the raw CNN's bones vary.
+    assert "hybr_hier_sa" in variants
+    assert r["variants"]["hybr_hier_sa"]["bone_length_error_mm"] < 0.01
+    assert r["variants"]["hier_sa"]["bone_length_error_mm"] > 0.5
     assert png.stat().st_size > 1000
     assert eval_main(["--source", "replay:nyu?split=train"]) == 2  # the bundled clip has no train split

@@ -230,6 +230,29 @@ def test_unusable_cnn_palm_is_status_no_pose_not_an_exception(nyu_frames):
     assert np.all(np.isnan(e.joints_mm)) and e.pose is None
 
 
+class JunkFingers(HybrHierSA):
+    """A CNN whose layer-2 output is NaN and layer-3 output absurd (the networks' outputs)."""
+
+    def _run(self, name, x):
+        out = super()._run(name, x)
+        if name == "hier_sa.l2":
+            out[0][...] = np.nan
+        elif name == "hier_sa.l3":
+            out[0][...] = 1e9
+        return out
+
+
+def test_junk_finger_outputs_still_give_a_real_hand(nyu_frames):
+    est = JunkFingers()
+    for f in nyu_frames[:4]:
+        e = est(f.depth_mm, f.intrinsics)
+        assert e.status in ("ok", "no_hand")
+        if e.status == "ok":
+            assert within_limits(e.pose) and np.all(np.isfinite(e.joints_mm))
+            np.testing.assert_allclose(bone_lengths(e.joints_mm.astype(np.float64)), reference_bone_lengths(),
+                                       atol=1e-3)
+
+
 def test_deadline_degrades_to_a_valid_hand(nyu_frames):
     est = create_estimator("hybr_hier_sa")
     f = nyu_frames[0]

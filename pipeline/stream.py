@@ -4,8 +4,9 @@ Threads (each owns its loop; the caller's thread only waits, shows the status li
 signals):
 
 - **producer**: reads the source. Replays are paced at their recorded rate (each frame is handed
-  over at its recorded time, from ``capture_ns``; a wrap of ``--loop`` restarts the clock), a live
-  camera paces itself. ``fast`` hands replays over as fast as the estimator takes them.
+  over at its recorded time, from ``capture_ns``, and read just before; a wrap of ``--loop``
+  restarts the clock), a live camera paces itself. ``fast`` hands each frame of a replay over the
+  moment the estimator is free for it, having read it meanwhile.
 - **hand-off** (:class:`LatestFrameSlot`): room for one frame. In real time (paced replays and
   cameras) a new frame replaces one the estimator has not taken yet, which is dropped as
   ``superseded``: a slow estimator makes the stream drop frames, never queue them, so latency
@@ -214,13 +215,17 @@ class LatestFrameSlot:
 
     ``lossless=False`` (real time): :meth:`put` replaces a frame not yet taken and returns it
     (the caller counts it as dropped). ``lossless=True`` (``--fast``): :meth:`put` waits until the
-    slot is free. ``max_waiting`` stays 1: nothing ever queues up.
+    slot is empty and the estimator has finished the frame before (:meth:`done`), so a frame is
+    handed over the moment the estimator is free for it, as from a camera exactly as fast as the
+    estimator (the producer reads the next frame meanwhile). ``max_waiting`` stays 1: nothing
+    ever queues up.
     """
 
     def __init__(self, *, lossless: bool) -> None:
         self.lossless = lossless
         self._cond = threading.Condition()
         self._item: Arrival | None = None
+        self._busy = False
         self._closed = False
         self.max_waiting = 0
 
@@ -229,7 +234,7 @@ class LatestFrameSlot:
         With ``lossless``, returns ``item`` itself if ``stop`` was set while waiting."""
         with self._cond:
             if self.lossless:
-                while self._item is not None:
+                while self._item is not None or self._busy:
                     if stop.is_set():
                         return item
                     self._cond.wait(0.05)
@@ -244,8 +249,15 @@ class LatestFrameSlot:
             if self._item is None and not self._closed:
                 self._cond.wait(timeout_s)
             item, self._item = self._item, None
+            self._busy = item is not None
             self._cond.notify_all()
             return item
+
+    def done(self) -> None:
+        """The estimator finished the frame it took."""
+        with self._cond:
+            self._busy = False
+            self._cond.notify_all()
 
     @property
     def waiting(self) -> bool:
@@ -672,6 +684,7 @@ class Stream:
                         self.stats.drop("shutdown")
                     elif old is not None:
                         self.stats.drop("superseded")
+                    time.sleep(0)   # let the estimator thread have the GIL now, not a switch interval later
                 if limit is not None and count >= limit:
                     self.end_reason = "frame_limit"
                     break
@@ -700,10 +713,13 @@ class Stream:
                 if self.slot.drained:
                     break
                 continue
-            if stop.is_set() and self.end_reason == "interrupted":
-                self.stats.drop("shutdown")
-                continue
-            self._process(arrival)
+            try:
+                if stop.is_set() and self.end_reason == "interrupted":
+                    self.stats.drop("shutdown")
+                else:
+                    self._process(arrival)
+            finally:
+                self.slot.done()
         self._flush_status()
 
     def _estimate(self, depth: np.ndarray, k: Intrinsics, arrival: Arrival) -> Any:

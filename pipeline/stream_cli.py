@@ -123,6 +123,15 @@ class StatusLine:
             self._shown = False
 
 
+def _by_kind(reasons: dict[str, int]) -> dict[str, int]:
+    """Degradation counts by kind (``pso_generations:1=2`` → ``pso_generations``), most first."""
+    kinds: dict[str, int] = {}
+    for reason, n in reasons.items():
+        kind = reason.partition(":")[0]
+        kinds[kind] = kinds.get(kind, 0) + n
+    return dict(sorted(kinds.items(), key=lambda kv: -kv[1]))
+
+
 def summary_text(s: dict[str, Any]) -> str:
     """The final summary, for people."""
     dropped = {k: v for k, v in s["dropped"].items() if v}
@@ -132,7 +141,8 @@ def summary_text(s: dict[str, Any]) -> str:
         f"  frames in {s['frames_in']} = published {s['published']} + dropped {sum(dropped.values())}"
         + (f" ({', '.join(f'{k} {v}' for k, v in dropped.items())})" if dropped else ""),
         "  statuses: " + ", ".join(f"{k} {v}" for k, v in s["statuses"].items())
-        + (f"; degraded because: {', '.join(f'{k} {v}' for k, v in s['degraded'].items())}" if s["degraded"] else ""),
+        + (f"; degraded because: {', '.join(f'{k} {v}' for k, v in _by_kind(s['degraded']).items())}"
+           if s["degraded"] else ""),
         f"  sustained {s['fps']:.1f} fps (published)" if s["fps"] else "  sustained fps: n/a",
         f"  {'latency ms':<16}{'p50':>8}{'p90':>8}{'p99':>8}{'max':>8}   budget (misses)",
     ]

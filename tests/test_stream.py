@@ -526,8 +526,11 @@ def test_latest_frame_slot_replaces_and_never_queues(clip):
     assert slot.drained
     lossless = LatestFrameSlot(lossless=True)
     assert lossless.put(a, stop) is None
+    assert lossless.take(0.0) is a           # taken: the estimator is busy with it
     stop.set()
-    assert lossless.put(b, stop) is b        # full and stopping: handed back, not queued
+    assert lossless.put(b, stop) is b        # busy and stopping: handed back, not queued
+    lossless.done()
+    assert lossless.put(b, stop) is None     # free again
 
 
 def test_the_stream_never_imports_torch(endpoint):

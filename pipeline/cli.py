@@ -120,6 +120,7 @@ def bench_estimator_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--json", metavar="PATH")
 
     def main(args: argparse.Namespace) -> int:
+        from hhpe.pipeline.bench import stage_latencies
         from hhpe.pipeline.estimator import ModelSet, available_variants, create_estimator
         from hhpe.replay.sources import open_source
 
@@ -128,13 +129,7 @@ def bench_estimator_main(argv: Sequence[str] | None = None) -> int:
         models = ModelSet(args.models)
         results = {}
         for v in args.variants.split(",") if args.variants else available_variants(models):
-            est = create_estimator(v, models)
-            for f in frames[:10]:
-                est(f.depth_mm, f.intrinsics)
-            lat: dict[str, list[float]] = {}
-            for f in frames:
-                for k, ms in est(f.depth_mm, f.intrinsics).latency_ms.items():
-                    lat.setdefault(k, []).append(ms)
+            lat = stage_latencies(create_estimator(v, models), frames, warmup=10)
             results[v] = {k: {"p50_ms": round(float(np.median(x)), 3), "p90_ms": round(float(np.percentile(x, 90)), 3),
                               "frames": len(x)} for k, x in lat.items()}
             print(f"{v}:")

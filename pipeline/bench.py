@@ -1,0 +1,514 @@
+"""``hhpe-bench``: what the estimator and the stream cost on this machine, measured.
+
+- **stages**: per-stage latency (p50, p90, p99 ms) of each variant on a replay, one thread, after
+  a warm-up; the stages are those of ``Estimate.latency_ms`` (``segment``, ``crops``,
+  ``layerN.onnx``, ``layerN.crops``, ``pso.layerN``, ``pso``, ``total``).
+- **end to end**: the stream itself (:mod:`hhpe.pipeline.stream`, as ``hhpe-stream --fast
+  --rerun off``, publishing on a loopback ZeroMQ port): latency from the frame's hand-over to
+  ZeroMQ (p50, p90, p99), the sustained published fps, and the publish step (encode + send).
+- **cold start**: a fresh ``hhpe-stream`` process to the first pose received by a subscriber,
+  with an empty numba cache (``NUMBA_CACHE_DIR`` pointed at a new temporary folder) and then with
+  that cache warm; **peak RSS** of the warm run's process (``getrusage``).
+- **peers**, a SPEED comparison only: the inference alone of the A2J, V2V-PoseNet and
+  DeepPrior++ architectures (:mod:`hhpe.models.peers`) through onnxruntime on this CPU, at their
+  published input sizes, with deterministic random weights (He-scaled normal, fixed seed).
+  Nothing about their accuracy is measured or implied.
+- **soak** (``--soak N``): N frames through the stream (replay, looped, ``--fast``), the RSS
+  after warm-up and at the end, and frames unaccounted for (in − published − dropped).
+
+Everything uses one intra-op thread by default (the estimator is built for one core);
+``--threads 1,2`` also times the peers with two.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hhpe.replay.errors import HhpeError
+
+DEFAULT_VARIANTS = ("hybr_hier_sa", "hier_sa")
+DEFAULT_SOURCE = "replay:nyu"
+PEER_SEED = 2016
+
+
+class BenchError(HhpeError):
+    """A benchmark that cannot run (missing peer graphs, a stream process that failed)."""
+
+
+# -- statistics -----------------------------------------------------------------------------------
+
+def percentiles(values: Iterable[float]) -> dict[str, float]:
+    """p50, p90, p99 (ms) and the count of a series of ms values."""
+    x = np.asarray(list(values), dtype=np.float64)
+    if not x.size:
+        return {"p50_ms": float("nan"), "p90_ms": float("nan"), "p99_ms": float("nan"), "n": 0}
+    p50, p90, p99 = np.percentile(x, [50, 90, 99])
+    return {"p50_ms": round(float(p50), 3), "p90_ms": round(float(p90), 3), "p99_ms": round(float(p99), 3),
+            "n": int(x.size)}
+
+
+def machine() -> dict[str, Any]:
+    """Facts about this machine that a number needs next to it."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import onnxruntime
+
+    return {"cpu": cpu, "cores": os.cpu_count(), "machine": platform.machine(), "system": platform.system(),
+            "python": platform.python_version(), "onnxruntime": onnxruntime.__version__,
+            "load_average": [round(v, 2) for v in os.getloadavg()] if hasattr(os, "getloadavg") else None}
+
+
+# -- the estimator's stages -------------------------------------------------------------------------
+
+def stage_latencies(estimator: Callable, frames: Iterable, *, warmup: int = 10) -> dict[str, list[float]]:
+    """Run ``estimator`` on each frame (after ``warmup`` untimed calls on the first frames) and
+    collect ``Estimate.latency_ms``: stage name → ms per frame (a stage only where it ran)."""
+    frames = iter(frames)
+    lat: dict[str, list[float]] = {}
+    head = []
+    for f in frames:
+        head.append(f)
+        if len(head) >= warmup:
+            break
+    for f in head:
+        estimator(f.depth_mm, f.intrinsics)
+    for f in (*head, *frames):
+        for k, ms in estimator(f.depth_mm, f.intrinsics).latency_ms.items():
+            lat.setdefault(k, []).append(ms)
+    return lat
+
+
+def _frames(source: str, n: int) -> Iterable:
+    """``n`` frames of ``source``, cycling through it, read one at a time."""
+    from hhpe.replay.sources import open_source
+
+    src = open_source(source)
+    try:
+        count = len(src)
+    except TypeError:
+        count = None
+    if count is not None and count == 0:
+        raise BenchError(f"{source}: no frames")
+    for i in range(n):
+        yield src[i % count] if count is not None else next(iter(src))
+
+
+def bench_stages(variant: str, *, source: str, frames: int, models: str | None = None) -> dict[str, dict]:
+    from hhpe.pipeline.estimator import ModelSet, create_estimator
+
+    est = create_estimator(variant, ModelSet(models))
+    return {k: percentiles(v) for k, v in stage_latencies(est, _frames(source, frames)).items()}
+
+
+# -- the stream, end to end -------------------------------------------------------------------------
+
+def run_stream_fast(variant: str, *, source: str, frames: int, models: str | None = None,
+                    on_tick: Callable | None = None, tick_s: float = 0.5) -> dict[str, Any]:
+    """The stream's own summary of a ``--fast --loop --rerun off`` run of ``frames`` frames."""
+    from hhpe.pipeline.stream import Stream, StreamConfig, run_stream
+
+    config = StreamConfig(source=source, variant=variant, models=models, fast=True, loop=True, frames=frames,
+                          rerun="off", zmq_bind="tcp://127.0.0.1:*")
+    return run_stream(Stream(config), on_tick=on_tick, tick_s=tick_s)
+
+
+def _from_summary(p: dict[str, float]) -> dict[str, float]:
+    return {"p50_ms": p["p50"], "p90_ms": p["p90"], "p99_ms": p["p99"], "max_ms": p["max"]}
+
+
+def bench_end_to_end(variant: str, *, source: str, frames: int, models: str | None = None) -> dict[str, Any]:
+    s = run_stream_fast(variant, source=source, frames=frames, models=models)
+    lat = s["latency_ms"]
+    return {"source": source, "frames": s["frames_in"], "published": s["published"],
+            **_from_summary(lat["total"]), "fps": s["fps"],
+            "publish": _from_summary(lat["publish"]) if "publish" in lat else None,
+            "estimate": _from_summary(lat["estimate"]) if "estimate" in lat else None,
+            "statuses": s["statuses"], "dropped": sum(s["dropped"].values())}
+
+
+# -- cold start -------------------------------------------------------------------------------------
+
+_STREAM = "from hhpe.pipeline.stream_cli import stream_main; raise SystemExit(stream_main())"
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def first_pose_s(variant: str, *, source: str, frames: int, numba_cache: str | None, timeout_s: float = 300.0
+                 ) -> tuple[float, float]:
+    """Seconds from starting a fresh ``hhpe-stream`` process to the first joints message a
+    subscriber here receives, and that process's peak RSS in MB. ``numba_cache``: the
+    ``NUMBA_CACHE_DIR`` of the process (None: this process's environment)."""
+    import zmq
+
+    port = _free_port()
+    ctx = zmq.Context()
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.LINGER, 0)
+    sub.setsockopt(zmq.RECONNECT_IVL, 5)   # retry fast: the publisher binds only once it is up
+    sub.setsockopt(zmq.SUBSCRIBE, b"hhpe.joints")
+    sub.connect(f"tcp://127.0.0.1:{port}")
+    env = dict(os.environ) if numba_cache is None else {**os.environ, "NUMBA_CACHE_DIR": numba_cache}
+    cmd = [sys.executable, "-c", _STREAM, "--source", source, "--variant", variant, "--fast",
+           "--frames", str(frames), "--rerun", "off", "--zmq-bind", f"tcp://127.0.0.1:{port}",
+           "--wait-subscriber", "30", "--status-every", "0"]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+    def reap(block: bool):
+        pid, status, usage = os.wait4(proc.pid, 0 if block else os.WNOHANG)
+        if not pid:
+            return None
+        proc.returncode = os.waitstatus_to_exitcode(status)   # reaped here: Popen must not wait again
+        return usage
+
+    first = usage = None
+    try:
+        while first is None and usage is None and time.perf_counter() - t0 < timeout_s:
+            if sub.poll(20):
+                sub.recv_multipart()
+                first = time.perf_counter() - t0
+            else:
+                usage = reap(False)
+        if usage is None:
+            if first is None:
+                proc.kill()
+            usage = reap(True)
+        err = proc.stderr.read().decode(errors="replace")[-500:]
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            reap(True)
+        proc.stderr.close()
+        sub.close()
+        ctx.term()
+    if first is None or proc.returncode != 0:
+        raise BenchError(f"hhpe-stream {' '.join(cmd[3:])}: exit code {proc.returncode}"
+                         f"{'' if first else ', nothing published'}: {err.strip()}")
+    return first, usage.ru_maxrss / 1024.0
+
+
+def bench_cold_start(variant: str, *, source: str, frames: int) -> dict[str, Any]:
+    """Cold (empty numba cache) and warm (the same cache, now filled) starts, and the warm run's peak RSS."""
+    with tempfile.TemporaryDirectory(prefix="hhpe-numba-") as cache:
+        cold, _ = first_pose_s(variant, source=source, frames=frames, numba_cache=cache)
+        warm, rss = first_pose_s(variant, source=source, frames=frames, numba_cache=cache)
+    return {"cold_s": round(cold, 3), "warm_s": round(warm, 3), "stream_peak_rss_mb": round(rss, 1),
+            "frames": frames}
+
+
+# -- peers ------------------------------------------------------------------------------------------
+
+def peers_dir() -> Path:
+    return Path(str(resources.files("hhpe.models") / "peers"))
+
+
+def peer_manifest(directory: Path | None = None) -> dict:
+    path = (directory or peers_dir()) / "peers.json"
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise BenchError(f"{path}: cannot read the peer graphs' manifest ({e})") from None
+    if meta.get("format") != "hhpe-peers":
+        raise BenchError(f"{path}: not an hhpe peer manifest")
+    return meta
+
+
+def random_weights(params: Sequence[dict], seed: int = PEER_SEED) -> list[np.ndarray]:
+    """Deterministic weights of the given shapes: He-scaled normal (std √(2 / fan_in)), biases 0."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for p in params:
+        shape = tuple(p["shape"])
+        if p["fan_in"]:
+            out.append(rng.standard_normal(shape, dtype=np.float32) * np.float32(np.sqrt(2.0 / p["fan_in"])))
+        else:
+            out.append(np.zeros(shape, dtype=np.float32))
+    return out
+
+
+@dataclass
+class Peer:
+    name: str
+    title: str
+    session: Any
+    input_shape: tuple[int, ...]
+    output_shape: tuple[int, ...]
+    parameters: int
+    _keep: list   # the OrtValues the session reads its weights from
+
+    def run(self, x: np.ndarray) -> np.ndarray:
+        return self.session.run(None, {"input": x})[0]
+
+
+def load_peer(name: str, *, threads: int = 1, directory: Path | None = None, seed: int = PEER_SEED) -> Peer:
+    """An onnxruntime session of peer ``name`` with random weights as constant initializers.
+
+    Raises:
+        BenchError: an unknown peer, a graph file missing or altered (sha256), or one onnxruntime
+            cannot load.
+    """
+    import hashlib
+
+    import onnxruntime as ort
+
+    directory = directory or peers_dir()
+    meta = peer_manifest(directory)
+    entry = meta["peers"].get(name)
+    if entry is None:
+        raise BenchError(f"unknown peer {name!r}; known: {', '.join(meta['peers'])}")
+    path = directory / entry["file"]
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise BenchError(f"{path}: cannot read the peer graph ({e.strerror})") from None
+    if hashlib.sha256(data).hexdigest() != entry["sha256"]:
+        raise BenchError(f"{path}: sha256 does not match peers.json; refusing to load it")
+    o = ort.SessionOptions()
+    o.intra_op_num_threads = threads
+    o.inter_op_num_threads = 1
+    o.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    o.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    values = [ort.OrtValue.ortvalue_from_numpy(w) for w in random_weights(entry["weights"], seed)]
+    o.add_external_initializers([p["name"] for p in entry["weights"]], values)
+    try:
+        s = ort.InferenceSession(data, o, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own exception types
+        raise BenchError(f"{path}: onnxruntime cannot load it ({e})") from None
+    return Peer(name, entry["title"], s, tuple(entry["input"]), tuple(entry["output"]), int(entry["parameters"]),
+                values)
+
+
+def bench_peer(name: str, *, threads: int = 1, repeats: int = 10, warmup: int = 2) -> dict[str, Any]:
+    """Inference time of one peer (ms over ``repeats`` runs after ``warmup``) on a random input."""
+    peer = load_peer(name, threads=threads)
+    x = np.random.default_rng(0).uniform(-1, 1, peer.input_shape).astype(np.float32)
+    for _ in range(warmup):
+        y = peer.run(x)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        y = peer.run(x)
+        times.append((time.perf_counter() - t) * 1e3)
+    if y.shape != peer.output_shape:
+        raise BenchError(f"peer {name}: output {y.shape}, expected {peer.output_shape}")
+    return {"title": peer.title, "threads": threads, "input": list(peer.input_shape),
+            "parameters": peer.parameters, **percentiles(times)}
+
+
+# -- soak -------------------------------------------------------------------------------------------
+
+def rss_mb() -> float:
+    """This process's resident set now, MB (Linux /proc; the peak from getrusage elsewhere)."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+        return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def soak(frames: int, *, variant: str, source: str, warmup_frames: int = 2000,
+         models: str | None = None) -> dict[str, Any]:
+    """``frames`` frames through the stream: RSS after ``warmup_frames`` and at the end, growth %,
+    and the frames unaccounted for (frames in − published − dropped, which must be 0)."""
+    samples: list[tuple[int, float]] = []
+
+    def tick(stats) -> None:
+        samples.append((stats.frames_in, rss_mb()))
+
+    t0 = time.perf_counter()
+    s = run_stream_fast(variant, source=source, frames=frames, models=models, on_tick=tick, tick_s=1.0)
+    end_rss = rss_mb()
+    after = [r for n, r in samples if n >= min(warmup_frames, frames // 2)]
+    base = after[0] if after else end_rss
+    unaccounted = s["frames_in"] - s["published"] - sum(s["dropped"].values())
+    return {"frames": s["frames_in"], "published": s["published"], "dropped": s["dropped"],
+            "unaccounted": unaccounted, "seconds": round(time.perf_counter() - t0, 1), "fps": s["fps"],
+            "rss_after_warmup_mb": round(base, 1), "rss_end_mb": round(end_rss, 1),
+            "rss_max_mb": round(max([end_rss, *(r for _, r in samples)]), 1),
+            "rss_growth_pct": round(100.0 * (end_rss - base) / base, 2), "warmup_frames": warmup_frames,
+            "latency_ms": {"total": _from_summary(s["latency_ms"]["total"])} if "total" in s["latency_ms"] else {}}
+
+
+# -- everything -------------------------------------------------------------------------------------
+
+def run_bench(*, variants: Sequence[str] = DEFAULT_VARIANTS, source: str = DEFAULT_SOURCE, frames: int = 300,
+              e2e_frames: int = 1000, peers: Sequence[str] | None = None, peer_repeats: int = 10,
+              threads: Sequence[int] = (1,), cold_start: bool = True, cold_frames: int = 240,
+              models: str | None = None, log: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
+    """The whole benchmark as a JSON-ready dict (see the module docstring)."""
+    out: dict[str, Any] = {"variant": variants[0], "source": source, "machine": machine(),
+                           "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "variants": {}}
+    from hhpe.replay.sources import open_source
+
+    open_source(source).close()   # a bundled clip renders on first use: not part of any timing
+    for v in variants:
+        log(f"{v}: per-stage latency over {frames} frames")
+        stages = bench_stages(v, source=source, frames=frames, models=models)
+        log(f"{v}: end to end over {e2e_frames} frames (hhpe-stream --fast)")
+        e2e = bench_end_to_end(v, source=source, frames=e2e_frames, models=models)
+        out["variants"][v] = {"stages": stages, "end_to_end": e2e}
+    out["stages"] = out["variants"][variants[0]]["stages"]
+    out["end_to_end"] = out["variants"][variants[0]]["end_to_end"]
+    out["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
+    if cold_start:
+        log(f"{variants[0]}: cold and warm start (fresh processes)")
+        out["cold_start_s"] = bench_cold_start(variants[0], source=source, frames=cold_frames)
+        out["peak_rss_mb"] = out["cold_start_s"]["stream_peak_rss_mb"]
+        out["peak_rss_of"] = f"an hhpe-stream process, {cold_frames} frames of {source}"
+    else:
+        out["cold_start_s"] = {}
+        out["peak_rss_of"] = "this benchmark process, before the peers"
+    names = list(peers) if peers is not None else list(peer_manifest()["peers"])
+    out["peers"] = {}
+    out["peers_note"] = ("SPEED comparison only: the published architectures through onnxruntime on this CPU "
+                         "with random weights (hhpe.models.peers); no accuracy is measured or implied")
+    ours = out["end_to_end"]["p50_ms"]
+    for n in names:
+        for t in threads:
+            log(f"peer {n}: {peer_repeats} runs, {t} thread(s)")
+            r = bench_peer(n, threads=t, repeats=peer_repeats)
+            r["ratio_vs_ours_e2e_p50"] = round(r["p50_ms"] / ours, 1) if ours > 0 else None
+            key = n if t == threads[0] else f"{n}@{t}threads"
+            out["peers"][key] = r
+    return out
+
+
+def print_table(r: dict[str, Any], out=sys.stdout) -> None:
+    m = r["machine"]
+    print(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, onnxruntime {m['onnxruntime']}, "
+          f"load average {m['load_average']}", file=out)
+    for v, res in r["variants"].items():
+        print(f"\n{v}: per-stage latency, ms ({r['source']}, one thread)", file=out)
+        print(f"  {'stage':<16}{'p50':>8}{'p90':>8}{'p99':>8}", file=out)
+        for k, p in res["stages"].items():
+            print(f"  {k:<16}{p['p50_ms']:8.3f}{p['p90_ms']:8.3f}{p['p99_ms']:8.3f}", file=out)
+        e = res["end_to_end"]
+        print(f"  end to end (hhpe-stream --fast, {e['published']} frames): p50 {e['p50_ms']:.2f}  "
+              f"p90 {e['p90_ms']:.2f}  p99 {e['p99_ms']:.2f} ms, {e['fps']} fps sustained", file=out)
+        if e.get("publish"):
+            print(f"  publish (encode + ZeroMQ send): p50 {e['publish']['p50_ms']:.3f}  "
+                  f"p99 {e['publish']['p99_ms']:.3f} ms", file=out)
+    c = r.get("cold_start_s") or {}
+    if c:
+        print(f"\ncold start to the first published pose: {c['cold_s']:.2f} s with an empty numba cache, "
+              f"{c['warm_s']:.2f} s with a warm one", file=out)
+    print(f"peak RSS: {r['peak_rss_mb']:.1f} MB ({r['peak_rss_of']})", file=out)
+    if r["peers"]:
+        ours = r["end_to_end"]["p50_ms"]
+        print(f"\npeers — {r['peers_note']}", file=out)
+        print(f"  {'architecture':<46}{'threads':>8}{'p50 ms':>10}{'p90 ms':>10}   ours ({r['variant']}, end to end "
+              f"p50 {ours:.2f} ms) is", file=out)
+        for p in r["peers"].values():
+            ratio = p["ratio_vs_ours_e2e_p50"]
+            than = "n/a" if not ratio else f"{ratio:.1f}× faster" if ratio >= 1 else f"{1 / ratio:.1f}× slower"
+            print(f"  {p['title']:<46}{p['threads']:>8}{p['p50_ms']:10.2f}{p['p90_ms']:10.2f}   {than}", file=out)
+
+
+# -- command line -----------------------------------------------------------------------------------
+
+def _ints(text: str) -> list[int]:
+    try:
+        values = [int(t) for t in text.split(",") if t]
+    except ValueError:
+        values = []
+    if not values or min(values) < 1:
+        import argparse
+
+        raise argparse.ArgumentTypeError(f"expected positive integers separated by commas, got {text!r}")
+    return values
+
+
+def bench_main(argv: Sequence[str] | None = None) -> int:
+    """``hhpe-bench``: stages, end to end, cold start, RSS and the peers' inference, measured."""
+    import argparse
+
+    from hhpe.pipeline.cli import run_cli
+
+    p = argparse.ArgumentParser(prog="hhpe-bench", description=(
+        "Measure the estimator (per-stage p50/p90/p99), the stream end to end (hhpe-stream --fast on a "
+        "replay: latency, sustained fps, publish), cold start with an empty and a warm numba cache, peak "
+        "RSS, and - a SPEED comparison only, random weights - the inference of the A2J, V2V-PoseNet and "
+        "DeepPrior++ architectures through onnxruntime on this CPU. One thread unless --threads."))
+    p.add_argument("--variants", default=",".join(DEFAULT_VARIANTS),
+                   help=f"comma-separated; the first is the headline (default {','.join(DEFAULT_VARIANTS)})")
+    p.add_argument("--source", default=DEFAULT_SOURCE, help=f"replay to run on (default {DEFAULT_SOURCE})")
+    p.add_argument("--models", default=None, help="model folder (default: the shipped models)")
+    p.add_argument("--frames", type=int, default=300, help="frames for the per-stage latencies (default 300)")
+    p.add_argument("--e2e-frames", type=int, default=1000, help="frames through the stream (default 1000)")
+    p.add_argument("--peers", default=None, help="comma-separated peers (default: a2j,v2v,deepprior); '' for none")
+    p.add_argument("--peer-repeats", type=int, default=10, help="timed runs per peer (default 10)")
+    p.add_argument("--threads", type=_ints, default=[1], help="intra-op threads for the peers, e.g. 1,2 (default 1)")
+    p.add_argument("--no-cold-start", action="store_true", help="skip the cold/warm start processes")
+    p.add_argument("--cold-frames", type=int, default=240, help="frames the cold-start processes stream (default 240)")
+    p.add_argument("--soak", type=int, default=None, metavar="N",
+                   help="instead: N frames through the stream, RSS growth after warm-up and unaccounted frames")
+    p.add_argument("--soak-warmup", type=int, default=2000, metavar="N", help="soak warm-up frames (default 2000)")
+    p.add_argument("--json", metavar="PATH", help="also write the results as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+
+    def main(args: argparse.Namespace) -> int:
+        for name in ("frames", "e2e_frames", "peer_repeats", "cold_frames"):
+            if getattr(args, name) < 1:
+                raise BenchError(f"--{name.replace('_', '-')} must be >= 1")
+        if args.json and not Path(args.json).resolve().parent.is_dir():
+            raise BenchError(f"--json {args.json}: directory {Path(args.json).resolve().parent} does not exist")
+        variants = [v for v in args.variants.split(",") if v]
+        if not variants:
+            raise BenchError("--variants: none given")
+
+        def log(text: str) -> None:
+            if not args.quiet:
+                print(f"hhpe-bench: {text}", file=sys.stderr, flush=True)
+
+        if args.soak is not None:
+            if args.soak < 1:
+                raise BenchError("--soak must be >= 1")
+            log(f"soak: {args.soak} frames of {args.source} with {variants[0]} (hhpe-stream --fast --loop)")
+            result = {"soak": soak(args.soak, variant=variants[0], source=args.source, warmup_frames=args.soak_warmup,
+                                   models=args.models), "variant": variants[0], "source": args.source,
+                      "machine": machine()}
+            s = result["soak"]
+            print(f"soak: {s['frames']} frames in {s['seconds']} s ({s['fps']} fps): published {s['published']}, "
+                  f"dropped {sum(s['dropped'].values())}, unaccounted {s['unaccounted']}; RSS "
+                  f"{s['rss_after_warmup_mb']} MB after {s['warmup_frames']} frames -> {s['rss_end_mb']} MB at the end "
+                  f"({s['rss_growth_pct']:+.2f} %)")
+            code = 0 if s["unaccounted"] == 0 else 1
+        else:
+            peers = None if args.peers is None else [n for n in args.peers.split(",") if n]
+            result = run_bench(variants=variants, source=args.source, frames=args.frames, e2e_frames=args.e2e_frames,
+                               peers=peers, peer_repeats=args.peer_repeats, threads=args.threads,
+                               cold_start=not args.no_cold_start, cold_frames=args.cold_frames, models=args.models,
+                               log=log)
+            print_table(result)
+            code = 0
+        if args.json:
+            Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+        return code
+
+    return run_cli(main, p, argv)

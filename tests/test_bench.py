@@ -1,0 +1,99 @@
+"""hhpe-bench: the JSON it writes, the peer graphs it times, a fresh process's first pose. No timing asserts."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import tomllib
+from fnmatch import fnmatch
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hhpe.pipeline.bench import BenchError, first_pose_s, load_peer, peer_manifest, peers_dir, random_weights
+
+ROOT = Path(__file__).resolve().parent.parent
+PEER_OUTPUTS = {"a2j": (1, 14, 3), "v2v": (1, 14, 44, 44, 44), "deepprior": (1, 14, 3)}
+PEER_INPUTS = {"a2j": (1, 1, 176, 176), "v2v": (1, 1, 88, 88, 88), "deepprior": (1, 1, 128, 128)}
+
+
+def test_peer_graphs_are_small_load_and_give_the_documented_shapes():
+    meta = peer_manifest()
+    assert set(meta["peers"]) == set(PEER_OUTPUTS)
+    for name, entry in meta["peers"].items():
+        assert (peers_dir() / entry["file"]).stat().st_size < 100_000, name   # no weights in the file
+        peer = load_peer(name)
+        assert peer.input_shape == PEER_INPUTS[name]
+        assert [i.shape for i in peer.session.get_inputs()] == [list(PEER_INPUTS[name])]
+        y = peer.run(np.random.default_rng(1).uniform(-1, 1, peer.input_shape).astype(np.float32))
+        assert y.shape == PEER_OUTPUTS[name] and y.dtype == np.float32
+        assert np.all(np.isfinite(y)), name
+        assert peer.session.get_providers() == ["CPUExecutionProvider"]
+    assert meta["peers"]["a2j"]["parameters"] > 23_000_000       # a ResNet-50 backbone and three heads
+
+
+def test_random_weights_are_deterministic_and_he_scaled():
+    params = [{"name": "w", "shape": [256, 128, 3, 3], "fan_in": 128 * 9}, {"name": "b", "shape": [256], "fan_in": 0}]
+    a, b = random_weights(params), random_weights(params)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    assert a[0].dtype == np.float32 and abs(a[0].std() - np.sqrt(2 / (128 * 9))) < 1e-3
+    assert not a[1].any()
+
+
+def test_an_altered_peer_graph_is_refused(tmp_path):
+    for f in peers_dir().iterdir():
+        shutil.copy(f, tmp_path / f.name)
+    data = bytearray((tmp_path / "deepprior.onnx").read_bytes())
+    data[-1] ^= 0xFF
+    (tmp_path / "deepprior.onnx").write_bytes(bytes(data))
+    with pytest.raises(BenchError, match="sha256"):
+        load_peer("deepprior", directory=tmp_path)
+    with pytest.raises(BenchError, match="unknown peer"):
+        load_peer("resnet", directory=tmp_path)
+
+
+def test_peer_graphs_are_package_data():
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    patterns = config["tool"]["setuptools"]["package-data"]["hhpe.models"]
+    for f in (ROOT / "models" / "peers").iterdir():
+        assert any(fnmatch(f"peers/{f.name}", p) for p in patterns), f.name
+
+
+def test_short_bench_writes_the_documented_json_without_torch_or_onnx(tmp_path):
+    out = tmp_path / "bench.json"
+    # torch and onnx made unimportable: the benchmark must run on a plain install.
+    code = ("import sys; sys.modules['torch'] = None; sys.modules['onnx'] = None; "
+            "from hhpe.pipeline.bench import bench_main; raise SystemExit(bench_main(sys.argv[1:]))")
+    p = subprocess.run([sys.executable, "-c", code, "--frames", "3", "--e2e-frames", "12", "--peers", "deepprior",
+                        "--peer-repeats", "1", "--no-cold-start", "--quiet", "--json", str(out)],
+                       capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    r = json.loads(out.read_text())
+    assert r["variant"] == "hybr_hier_sa" and set(r["variants"]) == {"hybr_hier_sa", "hier_sa"}
+    for v, stages in ((v, r["variants"][v]["stages"]) for v in r["variants"]):
+        assert {"segment", "crops", "layer0.onnx", "layer3.onnx", "total"} <= set(stages), v
+        for p_ in stages.values():
+            assert {"p50_ms", "p90_ms", "p99_ms"} <= set(p_) and p_["p50_ms"] <= p_["p99_ms"]
+    assert {"pso", "pso.layer0", "pso.layer3", "layer1.crops"} <= set(r["stages"])
+    e = r["end_to_end"]
+    assert {"p50_ms", "p99_ms", "fps"} <= set(e) and e["published"] == 12 and e["fps"] > 0
+    assert e["publish"]["p50_ms"] >= 0
+    assert r["peers"]["deepprior"]["p50_ms"] > 0 and r["peers"]["deepprior"]["ratio_vs_ours_e2e_p50"] > 0
+    assert isinstance(r["cold_start_s"], dict) and isinstance(r["peak_rss_mb"], float)
+    assert r["machine"]["cores"] >= 1 and r["machine"]["cpu"]
+    assert "SPEED comparison only" in p.stdout and ("faster" in p.stdout or "slower" in p.stdout)
+
+
+def test_a_fresh_stream_process_publishes_its_first_pose():
+    seconds, rss_mb = first_pose_s("hier_sa", source="replay:nyu", frames=3, numba_cache=None)
+    assert seconds > 0 and rss_mb > 50
+
+
+def test_bench_option_errors_are_one_line(tmp_path):
+    from hhpe.pipeline.bench import bench_main
+
+    assert bench_main(["--frames", "0", "--quiet"]) == 2
+    assert bench_main(["--json", str(tmp_path / "no" / "such" / "x.json"), "--quiet"]) == 2

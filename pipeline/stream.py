@@ -788,8 +788,8 @@ class Stream:
         reason = getattr(est, "reason", None)
         if status == "no_pose" and isinstance(reason, str) and reason:
             header["reason"] = reason[:500]
-        if energy:
-            header["pso_energy"] = {f"layer{i}": float(e) for i, e in enumerate(energy)}
+        if energy:   # per layer, in the order the estimator gives them; non-finite ones left out
+            header["pso_energy"] = {f"layer{i}": float(e) for i, e in enumerate(energy) if math.isfinite(e)}
         t = time.perf_counter()
         sent = self.publisher.publish(header, joints, raw_joints_mm=raw)
         lat["publish"] = (time.perf_counter() - t) * 1e3

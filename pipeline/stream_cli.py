@@ -106,9 +106,9 @@ class StatusLine:
             return
         self._next = time.monotonic() + self.every_s
         live = stats.live()
+        p50, p99 = (f"{live[k]:.2f}" if math.isfinite(live[k]) else "--" for k in ("p50", "p99"))
         text = (f"hhpe-stream: {live['frames_in']} in, {live['published']} out  {live['fps']:5.1f} fps  "
-                f"total p50 {live['p50']:.2f} ms p99 {live['p99']:.2f} ms  dropped {live['dropped']}  "
-                f"budget misses {live['misses']}")
+                f"total p50 {p50} ms p99 {p99} ms  dropped {live['dropped']}  budget misses {live['misses']}")
         if self.tty:
             self.out.write("\r\x1b[2K" + text)
             self._shown = True
@@ -211,10 +211,10 @@ def run_and_report(args: argparse.Namespace, *, prog: str, rerun: str, status_ev
             summary = stream.summary()
         finally:
             status.clear()
+    if args.summary_json:   # first: a closed stdout (``| head``) must not cost the file
+        _write_json(args.summary_json, summary)
     if print_summary:
         print(summary_text(summary), flush=True)
-    if args.summary_json:
-        _write_json(args.summary_json, summary)
     error = stream.error
     if error is not None:
         if isinstance(error, HhpeError):

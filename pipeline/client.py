@@ -10,6 +10,12 @@ Iteration ends when ``timeout_s`` seconds pass without a message (never, with ``
 the subscription is closed. ``latest_only=True`` skips to the newest message queued, for
 consumers slower than the stream (the skipped ones are counted). Malformed messages are skipped
 and counted, or raise :class:`~hhpe.pipeline.wire.WireFormatError` with ``strict=True``.
+
+A publisher with CURVE (``hhpe-keys``): ``subscribe(endpoint, server_key="server.pub")``; the client
+makes an ephemeral key pair of its own, and without the right server key receives nothing.
+A frame larger than the largest valid one (``MAX_FRAME_BYTES``, the header limit) makes ZeroMQ
+drop the connection to that publisher on the frame's size field, before allocating it (a real
+hhpe-stream never sends one); iteration then times out.
 """
 
 from __future__ import annotations
@@ -17,15 +23,27 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import zmq
 
-from hhpe.pipeline.wire import TOPIC_JOINTS, TOPIC_STATUS, Message, StatusMessage, WireFormatError, decode_any
+from hhpe.pipeline.keys import read_key
+from hhpe.pipeline.wire import (
+    MAX_HEADER_BYTES,
+    TOPIC_JOINTS,
+    TOPIC_STATUS,
+    Message,
+    StatusMessage,
+    WireFormatError,
+    decode_any,
+)
 from hhpe.pipeline.zmq_sink import DEFAULT_ENDPOINT
 from hhpe.replay.errors import HhpeError
 
 #: Longest single wait inside ZeroMQ, s: keeps Ctrl-C responsive whatever the timeout.
 _POLL_SLICE_S = 0.25
+#: Largest frame accepted from a publisher, bytes: the largest valid frame is a header.
+MAX_FRAME_BYTES = MAX_HEADER_BYTES
 
 
 class ClientError(HhpeError):
@@ -43,7 +61,8 @@ class Subscription(Iterator["Message | StatusMessage"]):
     """
 
     def __init__(self, endpoint: str, *, timeout_s: float | None, latest_only: bool, include_status: bool,
-                 strict: bool, rcvhwm: int, context: zmq.Context | None) -> None:
+                 strict: bool, rcvhwm: int, context: zmq.Context | None,
+                 server_key: str | bytes | Path | None = None) -> None:
         if timeout_s is not None and timeout_s < 0:
             raise ValueError(f"timeout_s must be >= 0 or None, got {timeout_s}")
         self.endpoint = endpoint
@@ -52,12 +71,19 @@ class Subscription(Iterator["Message | StatusMessage"]):
         self.strict = strict
         self.received = self.skipped = self.malformed = 0
         self.timed_out = False
+        server = None if server_key is None else read_key(server_key)   # before any socket exists
         self._own_context = context is None
         self._context = zmq.Context() if context is None else context
         self._socket = self._context.socket(zmq.SUB)
         try:
             self._socket.setsockopt(zmq.LINGER, 0)
             self._socket.setsockopt(zmq.RCVHWM, rcvhwm)
+            self._socket.setsockopt(zmq.MAXMSGSIZE, MAX_FRAME_BYTES)
+            if server_key is not None:
+                public, secret = zmq.curve_keypair()   # ephemeral: the server authenticates, not us
+                self._socket.curve_serverkey = server
+                self._socket.curve_publickey = public
+                self._socket.curve_secretkey = secret
             if endpoint.startswith("tcp://[") or endpoint.count(":") > 2:
                 self._socket.setsockopt(zmq.IPV6, 1)
             self._socket.setsockopt(zmq.SUBSCRIBE, TOPIC_JOINTS)
@@ -139,7 +165,8 @@ class Subscription(Iterator["Message | StatusMessage"]):
 
 def subscribe(endpoint: str = DEFAULT_ENDPOINT, *, timeout_s: float | None = None, latest_only: bool = False,
               include_status: bool = False, strict: bool = False, rcvhwm: int = 1000,
-              context: zmq.Context | None = None) -> Subscription:
+              context: zmq.Context | None = None, server_key: str | bytes | Path | None = None
+              ) -> Subscription:
     """Subscribe to an ``hhpe-stream`` publisher.
 
     Args:
@@ -151,6 +178,8 @@ def subscribe(endpoint: str = DEFAULT_ENDPOINT, *, timeout_s: float | None = Non
             instead of skipping it.
         rcvhwm: messages ZeroMQ queues for this subscriber before dropping.
         context: a ZeroMQ context to use; by default the subscription owns one.
+        server_key: the publisher's CURVE public key (an ``hhpe-keys`` ``.pub`` file or the
+            40-character Z85 text) when it publishes with CURVE.
 
     Returns:
         A :class:`Subscription`: an iterator of :class:`~hhpe.pipeline.wire.Message`, and a
@@ -159,6 +188,7 @@ def subscribe(endpoint: str = DEFAULT_ENDPOINT, *, timeout_s: float | None = Non
     Raises:
         ClientError: a malformed endpoint. (Connecting to an endpoint nobody binds is not an
             error: ZeroMQ reconnects in the background, and iteration times out.)
+        CurveKeyError: a server key that cannot be read or is not a Z85 key.
     """
     return Subscription(endpoint, timeout_s=timeout_s, latest_only=latest_only, include_status=include_status,
-                        strict=strict, rcvhwm=rcvhwm, context=context)
+                        strict=strict, rcvhwm=rcvhwm, context=context, server_key=server_key)

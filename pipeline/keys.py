@@ -3,9 +3,9 @@
     hhpe-keys --out keys/server        # keys/server.key (secret, mode 0600) and keys/server.pub
 
 Both files hold one Z85 line (40 characters, ``zmq.curve_keypair``). The publisher reads the
-secret key (``hhpe-stream --zmq-curve-secret keys/server.key``, or
-``ZmqPublisher(bind, curve_secret_key=...)``); clients need only the public one
-(``subscribe(endpoint, server_key=...)``), and make an ephemeral key pair of their own.
+secret key (``ZmqPublisher(bind, curve_secret_key="keys/server.key")``); clients need only the
+public one (``subscribe(endpoint, server_key="keys/server.pub")``), and make an ephemeral key
+pair of their own.
 """
 
 from __future__ import annotations

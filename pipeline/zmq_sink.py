@@ -7,8 +7,15 @@ never blocks the pipeline: sends are non-blocking, and once a subscriber's queue
 subscriber sees the gap in ``seq``.
 
 Binding is loopback-only unless asked otherwise: a non-loopback ``tcp://`` address (or any other
-network transport) needs ``insecure=True``, which warns, because v1 has no authentication or
-encryption (CURVE comes later). ``ipc://`` and ``inproc://`` are local and always allowed.
+network transport) needs either CURVE (``curve_secret_key=``: the socket is a CURVE server, every
+message is encrypted and only clients that hold the server's public key can complete the
+handshake; make a key pair with ``hhpe-keys``) or ``insecure=True``, which warns: plain wire
+format v1 has no authentication or encryption. ``ipc://`` and ``inproc://`` are local and always
+allowed. CURVE here authenticates the server to its clients; it does not restrict which clients
+may subscribe (anyone given the public key can).
+
+Inbound sizes are bounded: the only messages a publisher receives are subscriptions, and ZeroMQ
+disconnects a peer that sends a frame over ``MAX_INBOUND_BYTES`` before allocating it.
 
 A publisher belongs to one thread (ZeroMQ sockets are not thread-safe).
 """
@@ -20,11 +27,13 @@ import math
 import time
 import warnings
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zmq
 
+from hhpe.pipeline.keys import read_key
 from hhpe.pipeline.wire import TOPIC_JOINTS, encode, encode_status
 from hhpe.replay.errors import HhpeError
 
@@ -34,6 +43,8 @@ DEFAULT_SNDHWM = 32
 #: How long close() may wait to deliver messages still queued, ms.
 DEFAULT_LINGER_MS = 200
 _LOOPBACK_NAMES = {"localhost", "lo"}
+#: Largest frame a publisher accepts from a peer (subscriptions are a byte and a topic), bytes.
+MAX_INBOUND_BYTES = 1024
 
 
 class ZmqSinkError(HhpeError):
@@ -76,7 +87,9 @@ class ZmqPublisher:
     Args:
         bind: ZeroMQ endpoint to bind, e.g. ``tcp://127.0.0.1:5556``, ``tcp://127.0.0.1:*`` (a free
             port; see :attr:`endpoint`) or ``ipc:///tmp/hhpe.sock`` (at most 107 characters of path).
-        insecure: allow a non-loopback address (warns with :class:`InsecureBindWarning`).
+        insecure: allow a non-loopback address without CURVE (warns with :class:`InsecureBindWarning`).
+        curve_secret_key: the server's CURVE secret key (a ``hhpe-keys`` ``.key`` file or the
+            40-character Z85 text): encrypt and authenticate with CURVE; clients need the public key.
         sndhwm: messages queued per subscriber before ZeroMQ drops messages for it.
         linger_ms: how long :meth:`close` waits to flush queued messages.
         context: a ZeroMQ context to use; by default the publisher owns one.
@@ -90,17 +103,22 @@ class ZmqPublisher:
         subscriptions: live subscriptions that receive joints messages (from XPUB notifications).
 
     Raises:
-        InsecureBindError: a non-loopback address without ``insecure=True``.
+        InsecureBindError: a non-loopback address without CURVE or ``insecure=True``.
+        CurveKeyError: a secret key file that cannot be read or is not a Z85 key.
         ZmqSinkError: the address cannot be bound.
     """
 
     def __init__(self, bind: str = DEFAULT_ENDPOINT, *, insecure: bool = False, sndhwm: int = DEFAULT_SNDHWM,
-                 linger_ms: int = DEFAULT_LINGER_MS, context: zmq.Context | None = None) -> None:
-        if not is_local_endpoint(bind):
+                 linger_ms: int = DEFAULT_LINGER_MS, context: zmq.Context | None = None,
+                 curve_secret_key: str | bytes | Path | None = None) -> None:
+        secret = None if curve_secret_key is None else read_key(curve_secret_key)
+        self.curve = secret is not None
+        if not is_local_endpoint(bind) and not self.curve:
             if not insecure:
                 raise InsecureBindError(
                     f"{bind}: refusing to publish on a non-loopback address without authentication; "
-                    f"use tcp://127.0.0.1:PORT or ipc://PATH, or pass insecure=True (--zmq-insecure)")
+                    f"use tcp://127.0.0.1:PORT or ipc://PATH, a CURVE key (hhpe-keys; curve_secret_key=), "
+                    f"or pass insecure=True (--zmq-insecure)")
             warnings.warn(f"publishing hand poses on {bind} without authentication or encryption: "
                           f"anyone who can reach it can read them", InsecureBindWarning, stacklevel=2)
         if sndhwm < 1:
@@ -112,6 +130,10 @@ class ZmqPublisher:
             self._socket.setsockopt(zmq.SNDHWM, sndhwm)
             self._socket.setsockopt(zmq.LINGER, linger_ms)
             self._socket.setsockopt(zmq.XPUB_VERBOSER, 1)  # every subscribe and unsubscribe: a count
+            self._socket.setsockopt(zmq.MAXMSGSIZE, MAX_INBOUND_BYTES)
+            if secret is not None:
+                self._socket.curve_server = True
+                self._socket.curve_secretkey = secret
             if bind.startswith("tcp://[") or bind.count(":") > 2:
                 self._socket.setsockopt(zmq.IPV6, 1)
             self._socket.bind(bind)

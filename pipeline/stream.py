@@ -52,6 +52,7 @@ import inspect
 import math
 import threading
 import time
+import warnings
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -498,7 +499,11 @@ class Stream:
             self.takes_deadline = "deadline" in inspect.signature(self.estimator).parameters
             self.publisher = ZmqPublisher(config.zmq_bind, insecure=config.zmq_insecure)
             self._closers.append(self.publisher.close)
-            self.rerun = open_rerun(config.rerun, depth_every=config.rerun_depth_every)
+            with warnings.catch_warnings(record=True) as caught:   # "no viewer there": one line for the user
+                warnings.simplefilter("always", RuntimeWarning)
+                self.rerun = open_rerun(config.rerun, depth_every=config.rerun_depth_every)
+            for w in caught:
+                notify(str(w.message))
             if self.rerun is not None:
                 self._closers.append(self.rerun.close)
                 notify(self.rerun.describe())

@@ -540,3 +540,37 @@ def test_the_stream_never_imports_torch(endpoint):
             "assert 'torch' not in sys.modules, 'torch imported'")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=TIMEOUT_S, env=_env())
     assert p.returncode == 0, p.stderr
+
+
+def test_loop_plays_the_replay_again(tmp_path, clip, endpoint):
+    uri = _write_recording(tmp_path / "short", clip[:5], fps=30.0)
+    stream = Stream(_config(uri, endpoint, fast=True, loop=True, frames=13, wait_subscriber_s=TIMEOUT_S))
+    with subscribe(endpoint, timeout_s=TIMEOUT_S) as messages:
+        s = run_stream(stream)
+        got = [next(messages) for _ in range(13)]
+    assert s["frames_in"] == s["published"] == 13 and s["end"] == "frame_limit"
+    assert [m.frame_index for m in got] == [0, 1, 2, 3, 4] * 2 + [0, 1, 2]
+    assert [m.seq for m in got] == list(range(13))
+
+
+def test_bench_stream_reports_latency_and_fps(capsys):
+    from hhpe.pipeline.stream_cli import bench_stream_main
+
+    assert bench_stream_main(["--variant", "hier_sa", "--frames", "6"]) == 0
+    out = capsys.readouterr().out
+    assert "replay:nyu, hier_sa, --fast: 6 of 6 frames published" in out
+    assert "sustained" in out and "end-to-end ms  p50" in out and "p99" in out
+
+
+def test_a_viewer_nobody_runs_is_one_notice(endpoint):
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    notices: list[str] = []
+    cfg = dataclasses.replace(_config("replay:nyu", endpoint, fast=True, frames=2),
+                              rerun=f"connect:rerun+http://127.0.0.1:{port}/proxy")
+    s = run_stream(Stream(cfg, notify=notices.append))
+    assert s["published"] == 2 and s["rerun"] is None
+    assert any("nothing listens" in n for n in notices)

@@ -22,6 +22,32 @@ import numpy as np
 
 from hhpe.models._numba import kernel
 from hhpe.models.camera import Intrinsics
+from hhpe.replay.errors import HhpeError
+
+
+class DepthFrameError(HhpeError, ValueError):
+    """A depth image the estimator cannot take: not a 2-D uint16 array (mm, 0 = no depth) of the
+    size its intrinsics say."""
+
+
+def check_depth(depth_mm: object, intrinsics: Intrinsics) -> None:
+    """Refuse anything but a (height, width) native uint16 array, millimetres, 0 = no depth.
+
+    Float images (NaN or inf for missing depth, metres or mm) are refused rather than guessed
+    at: convert them first, e.g. ``np.nan_to_num(z_mm, nan=0, posinf=0, neginf=0).clip(0, 65535)
+    .astype(np.uint16)``. Any uint16 value is valid (65535 is simply far away).
+
+    Raises:
+        DepthFrameError: naming the type, dtype or shape that was given.
+    """
+    if not isinstance(depth_mm, np.ndarray):
+        raise DepthFrameError(f"depth_mm must be a numpy array (uint16, mm), got {type(depth_mm).__name__}")
+    want = (intrinsics.height, intrinsics.width)
+    if depth_mm.dtype != np.dtype(np.uint16):
+        raise DepthFrameError(f"depth_mm must be uint16 millimetres (0 = no depth), got dtype {depth_mm.dtype.str!r}"
+                              f" ({depth_mm.dtype}) of shape {depth_mm.shape}")
+    if depth_mm.shape != want:
+        raise DepthFrameError(f"depth_mm has shape {depth_mm.shape}; its intrinsics say (height, width) = {want}")
 
 
 @dataclass(frozen=True)
@@ -225,7 +251,12 @@ class HandLocator:
         self._queue = np.zeros((1, 2), dtype=np.int64)
 
     def locate(self, depth_mm: np.ndarray, intrinsics: Intrinsics) -> np.ndarray | None:
-        """Centre of the hand (3,) mm, camera frame, or None when there is no hand."""
+        """Centre of the hand (3,) mm, camera frame, or None when there is no hand.
+
+        Raises:
+            DepthFrameError: ``depth_mm`` is not a uint16 image of the intrinsics' size (:func:`check_depth`).
+        """
+        check_depth(depth_mm, intrinsics)
         c = self.config
         H, W = depth_mm.shape
         gh, gw = (H + c.step - 1) // c.step, (W + c.step - 1) // c.step

@@ -1,0 +1,150 @@
+"""Fuzzing every dataset reader with malformed files (hypothesis): truncated, bytes overwritten,
+random bytes, wrong magic, huge claimed sizes, empty or missing files. Only the documented typed
+errors (hhpe.replay.errors) may come out, never anything else.
+
+A valid tiny dataset is written once per reader (in each dataset's exact format, by the writers
+in dataset_fixtures); each example copies it, damages one of its files and plays it to the end.
+"""
+
+from __future__ import annotations
+
+import shutil
+import struct
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from dataset_fixtures import (
+    icvl_uvd,
+    msra_stored_joints,
+    nyu_xyz,
+    small_depth,
+    write_icvl,
+    write_msra_sequence,
+    write_nyu,
+)
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from hhpe.models.camera import Intrinsics
+from hhpe.replay.errors import DatasetFormatError, DatasetNotFoundError, SourceError
+from hhpe.replay.frame import Frame
+from hhpe.replay.recording import RecordingWriter
+from hhpe.replay.sources import open_source
+
+DOCUMENTED = (DatasetFormatError, DatasetNotFoundError, SourceError)
+EXAMPLES = 60
+
+
+def _nyu(root: Path) -> str:
+    depth = np.stack([small_depth((480, 640), i) for i in range(2)])
+    write_nyu(root, "test", [depth], nyu_xyz(1, 2))
+    return f"replay:nyu:{root}"
+
+
+def _icvl(root: Path) -> str:
+    rows = [(f"test_seq_1/image_{k:04d}.png", small_depth((240, 320), k), icvl_uvd(k)) for k in range(2)]
+    write_icvl(root, "test", {"test_seq_1.txt": rows, "test_seq_2.txt": rows[:1]})
+    return f"replay:icvl:{root}"
+
+
+def _msra(root: Path) -> str:
+    rng = np.random.default_rng(0)
+    boxes = [(10, 20, rng.uniform(200, 600, (12, 17)).astype(np.float32)) for _ in range(2)]
+    write_msra_sequence(root / "P0" / "1", boxes, msra_stored_joints(2, 0))
+    return f"replay:msra:{root}"
+
+
+def _recording(root: Path) -> str:
+    k = Intrinsics(fx=200.0, fy=200.0, cx=80.0, cy=60.0, width=160, height=120)
+    with RecordingWriter(root / "rec", intrinsics=k, fps=30.0, device={"name": "fuzz"}) as w:
+        for i in range(2):
+            joints = np.full((21, 3), 100.0 + i, dtype=np.float32)
+            w.write(Frame(depth_mm=small_depth(k.shape, i), intrinsics=k, capture_ns=33_000_000 * i, source="fuzz",
+                          index=i, joints_mm=joints))
+    return f"replay:{root / 'rec'}"
+
+
+READERS = {"nyu": _nyu, "icvl": _icvl, "msra": _msra, "recording": _recording}
+
+
+@pytest.fixture(scope="module")
+def golden(tmp_path_factory) -> dict[str, tuple[Path, str, list[str]]]:
+    out = {}
+    for name, make in READERS.items():
+        root = tmp_path_factory.mktemp(name)
+        uri = make(root)
+        files = sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
+        _play(open_source(uri))   # the undamaged dataset plays
+        out[name] = (root, uri, files)
+    return out
+
+
+def _play(src) -> int:
+    n = 0
+    with src:
+        for i in range(len(src)):
+            f = src[i]
+            assert f.depth_mm.dtype == np.uint16 and f.depth_mm.ndim == 2
+            n += 1
+    return n
+
+
+# A damage to one file: what it does, and where (fractions of the file, so any file size works).
+DAMAGE = st.one_of(
+    st.tuples(st.just("truncate"), st.floats(0.0, 0.999)),
+    st.tuples(st.just("overwrite"), st.floats(0.0, 1.0), st.binary(min_size=1, max_size=64)),
+    st.tuples(st.just("random"), st.binary(max_size=2048)),
+    st.tuples(st.just("magic"), st.binary(min_size=8, max_size=8)),
+    st.tuples(st.just("huge"), st.sampled_from([0, 4, 8, 12, 16, 20, 24, 33]),
+              st.sampled_from([0xFFFFFFFF, 0x7FFFFFFF, 0x10000, 0])),
+    st.tuples(st.just("append"), st.binary(min_size=1, max_size=512)),
+    st.tuples(st.just("empty")),
+    st.tuples(st.just("delete")),
+)
+
+
+def _damage(path: Path, damage: tuple) -> None:
+    kind = damage[0]
+    data = path.read_bytes()
+    if kind == "truncate":
+        data = data[: int(len(data) * damage[1])]
+    elif kind == "overwrite":
+        at = int(len(data) * damage[1])
+        data = data[:at] + damage[2] + data[at + len(damage[2]):]
+    elif kind == "random":
+        data = damage[1]
+    elif kind == "magic":
+        data = damage[1] + data[8:]
+    elif kind == "huge":
+        at = damage[1]
+        data = data[:at].ljust(at, b"\0") + struct.pack("<I", damage[2]) + data[at + 4:]
+        # PNG and big-endian headers read the same field the other way round as well
+        if data[1:4] == b"PNG":
+            data = data[:at] + struct.pack(">I", damage[2]) + data[at + 4:]
+    elif kind == "append":
+        data = data + damage[1]
+    elif kind == "empty":
+        data = b""
+    elif kind == "delete":
+        path.unlink()
+        return
+    path.write_bytes(data)
+
+
+@pytest.mark.parametrize("reader", sorted(READERS))
+@settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_damaged_files_raise_only_documented_errors(golden, reader, data):
+    root, uri, files = golden[reader]
+    target = data.draw(st.sampled_from(files), label="file")
+    damage = data.draw(DAMAGE, label="damage")
+    with tempfile.TemporaryDirectory(prefix=f"hhpe-fuzz-{reader}-") as tmp:
+        copy = Path(tmp) / "d"
+        shutil.copytree(root, copy)
+        _damage(copy / target, damage)
+        try:
+            _play(open_source(uri.replace(str(root), str(copy))))
+        except DOCUMENTED as e:
+            assert str(copy) in str(e) or isinstance(e, SourceError), f"the error names no file: {e}"

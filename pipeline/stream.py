@@ -11,8 +11,9 @@ signals):
   cameras) a new frame replaces one the estimator has not taken yet, which is dropped as
   ``superseded``: a slow estimator makes the stream drop frames, never queue them, so latency
   stays bounded. With ``fast`` the producer waits for the slot instead (nothing is dropped).
-- **estimator** thread: takes the newest frame, estimates, smooths, publishes on ZeroMQ, logs
-  to Rerun. ZeroMQ and Rerun belong to this thread.
+- **estimator** thread: takes the newest frame, estimates, smooths, publishes on ZeroMQ (the
+  socket belongs to this thread) and hands what Rerun shows to the **rerun** thread
+  (:class:`RerunWorker`), which logs it (depth image, point cloud, skeleton, scalars).
 
 Every frame read is accounted for: ``frames_in = published + sum(dropped.values())``. Drop reasons:
 
@@ -40,8 +41,8 @@ each stage has a share of it (``STAGE_SHARES``) unless given in ms. Degradation 
    good pose) and says what it did in ``Estimate.degraded``, with status ``degraded``;
 3. a message whose ``total`` is over the end-to-end budget gets ``"over_budget"`` in
    ``degraded`` and status ``degraded`` (if it was ``ok``);
-4. while a newer frame already waits in the hand-off, Rerun skips the depth image and the point
-   cloud of this frame (joints and scalars are still logged);
+4. Rerun logs in a thread of its own; in real time, when it falls behind it logs the newest
+   frame and skips those in between (``rerun.frames_skipped``), never holding up the estimator;
 5. every stage over its own budget is counted (``budget_misses``) per stage.
 """
 
@@ -387,6 +388,84 @@ class StreamStats:
             return out
 
 
+# -- Rerun in its own thread ------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _RerunItem:
+    """What Rerun logs of one published frame (joints and centre None without a pose)."""
+
+    frame: Frame
+    joints_mm: np.ndarray | None
+    centre_mm: np.ndarray | None
+    status: str
+    latency_ms: Mapping[str, float]
+    pso_energy: Mapping[str, float] | None
+    error_mm: float | None
+
+
+class RerunWorker:
+    """Logs to a :class:`~hhpe.pipeline.rerun_sink.RerunSink` from its own thread, so Rerun (the
+    depth image, the point cloud, a slow viewer) never holds up the estimator.
+
+    The hand-off is a :class:`LatestFrameSlot`: in real time a frame Rerun has not started on is
+    replaced by the next one (``frames_skipped``); with ``lossless`` (``--fast``) the estimator
+    waits for it instead, so every frame is logged. Device messages are logged in order.
+    """
+
+    def __init__(self, sink: Any, *, lossless: bool, cube_mm: float, stats: StreamStats) -> None:
+        self.sink = sink
+        self.cube_mm = cube_mm
+        self.stats = stats
+        self.frames_skipped = 0
+        self._slot = LatestFrameSlot(lossless=lossless)
+        self._messages: list[tuple[str, str]] = []
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._run, name="hhpe-rerun", daemon=True)
+        self._thread.start()
+
+    def log(self, item: _RerunItem, stop: threading.Event) -> None:
+        if self._slot.put(item, stop) is not None:   # replaced, or handed back while stopping
+            self.frames_skipped += 1
+
+    def message(self, text: str, level: str) -> None:
+        with self._lock:
+            self._messages.append((text, level))
+
+    def _flush_messages(self) -> None:
+        with self._lock:
+            pending, self._messages = self._messages, []
+        for text, level in pending:
+            self.sink.log_message(text, level=level)
+
+    def _run(self) -> None:
+        while True:
+            self._flush_messages()
+            item = self._slot.take(0.1)
+            if item is None:
+                if self._slot.drained:
+                    break
+                continue
+            try:
+                t = time.perf_counter()
+                f = item.frame
+                points = (hand_points(f.depth_mm, f.intrinsics, item.centre_mm, self.cube_mm)
+                          if item.centre_mm is not None else None)
+                self.sink.log_frame(frame_index=f.index, capture_ns=f.capture_ns, depth_mm=f.depth_mm,
+                                    intrinsics=f.intrinsics, joints_mm=item.joints_mm, status=item.status,
+                                    latency_ms=item.latency_ms, points_mm=points, pso_energy=item.pso_energy,
+                                    error_mm=item.error_mm)
+                self.stats.add_latency({"rerun": (time.perf_counter() - t) * 1e3})
+            finally:
+                self._slot.done()
+        self._flush_messages()
+
+    def close(self, timeout_s: float) -> bool:
+        """Log what is pending and stop the thread; True when it stopped within ``timeout_s``."""
+        self._slot.close()
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()
+
+
 # -- configuration --------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -515,7 +594,9 @@ class Stream:
         self.mirror = HandMirror() if config.hand == "left" else None
         self.smoother = OneEuroFilter(config.smooth) if config.smooth is not None else None
         locator = getattr(self.estimator, "locator", None)
-        self._cube_mm = locator.config.cube_mm if locator is not None else 300.0
+        self.rerun_worker = None if self.rerun is None else RerunWorker(
+            self.rerun, lossless=not self.realtime, stats=self.stats,
+            cube_mm=locator.config.cube_mm if locator is not None else 300.0)
         self._producer = threading.Thread(target=self._guard, args=(self._produce,), name="hhpe-producer",
                                           daemon=True)
         self._consumer = threading.Thread(target=self._guard, args=(self._consume,), name="hhpe-estimator",
@@ -579,8 +660,13 @@ class Stream:
             # daemon thread, so the process still exits.
             self.notify(f"the estimator thread did not stop within {timeout_s:g} s; leaving its sinks open")
             self._closers = [c for c in self._closers if c == self.source.close]
-        elif not self.publisher.closed:
-            self.publisher.publish_status(state="ended", message=f"hhpe-stream: {self.end_reason.replace('_', ' ')}")
+        else:
+            if not self.publisher.closed:
+                self.publisher.publish_status(state="ended",
+                                              message=f"hhpe-stream: {self.end_reason.replace('_', ' ')}")
+            if self.rerun_worker is not None and not self.rerun_worker.close(timeout_s):
+                self.notify(f"Rerun did not finish logging within {timeout_s:g} s; leaving it open")
+                self._closers = [c for c in self._closers if c != self.rerun.close]
         self.close()
 
     def summary(self) -> dict[str, Any]:
@@ -590,7 +676,8 @@ class Stream:
                 "smooth": None if c.smooth is None else c.smooth.__dict__, "end": self.end_reason,
                 "zmq_endpoint": self.publisher.endpoint,
                 "rerun": None if self.rerun is None else {"target": self.rerun.describe(),
-                                                          "frames_logged": self.rerun.frames_logged},
+                                                          "frames_logged": self.rerun.frames_logged,
+                                                          "frames_skipped": self.rerun_worker.frames_skipped},
                 "source_fps": self.fps, "budget_total_ms": round(self.budgets.total_ms, 3),
                 "handoff_max_waiting": self.slot.max_waiting, **s}
 
@@ -706,8 +793,8 @@ class Stream:
             pending, self._status_messages = self._status_messages, []
         for state, message in pending:
             self.publisher.publish_status(state=state, message=message)
-            if self.rerun is not None:
-                self.rerun.log_message(message, level="INFO" if state == "streaming" else "WARN")
+            if self.rerun_worker is not None:
+                self.rerun_worker.message(message, "INFO" if state == "streaming" else "WARN")
 
     def _consume(self) -> None:
         stop = self.stop_event
@@ -801,17 +888,10 @@ class Stream:
         lat["read"] = arrival.read_ms
         if not sent:
             self.stats.drop("sink_full")
-        if self.rerun is not None:
-            t = time.perf_counter()
-            behind = self.realtime and self.slot.waiting   # with --fast a waiting frame is the normal case
-            points = (hand_points(frame.depth_mm, frame.intrinsics, centre, self._cube_mm)
-                      if centre is not None and has_joints and not behind else None)
-            self.rerun.log_frame(frame_index=frame.index, capture_ns=frame.capture_ns,
-                                 depth_mm=None if behind else frame.depth_mm, intrinsics=frame.intrinsics,
-                                 joints_mm=joints if has_joints else None, status=status,
-                                 latency_ms=header["latency_ms"], points_mm=points,
-                                 pso_energy=header.get("pso_energy"), error_mm=error)
-            lat["rerun"] = (time.perf_counter() - t) * 1e3
+        if self.rerun_worker is not None:
+            self.rerun_worker.log(_RerunItem(frame, joints if has_joints else None, centre if has_joints else None,
+                                             status, header["latency_ms"], header.get("pso_energy"), error),
+                                  self.stop_event)
         self.stats.add_latency(lat)
         if sent:
             self.stats.published_one(status, degraded, error, raw_error)

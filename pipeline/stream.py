@@ -261,6 +261,22 @@ class LatestFrameSlot:
             self._busy = False
             self._cond.notify_all()
 
+    def serve(self, handle: Callable[[Any], None], between: Callable[[], None]) -> None:
+        """The consumer's loop: ``handle`` each item (then :meth:`done`) until closed and empty,
+        calling ``between`` before each wait and at the end."""
+        while True:
+            between()
+            item = self.take(0.1)
+            if item is None:
+                if self.drained:
+                    break
+                continue
+            try:
+                handle(item)
+            finally:
+                self.done()
+        between()
+
     @property
     def waiting(self) -> bool:
         return self._item is not None
@@ -438,26 +454,18 @@ class RerunWorker:
             self.sink.log_message(text, level=level)
 
     def _run(self) -> None:
-        while True:
-            self._flush_messages()
-            item = self._slot.take(0.1)
-            if item is None:
-                if self._slot.drained:
-                    break
-                continue
-            try:
-                t = time.perf_counter()
-                f = item.frame
-                points = (hand_points(f.depth_mm, f.intrinsics, item.centre_mm, self.cube_mm)
-                          if item.centre_mm is not None else None)
-                self.sink.log_frame(frame_index=f.index, capture_ns=f.capture_ns, depth_mm=f.depth_mm,
-                                    intrinsics=f.intrinsics, joints_mm=item.joints_mm, status=item.status,
-                                    latency_ms=item.latency_ms, points_mm=points, pso_energy=item.pso_energy,
-                                    error_mm=item.error_mm)
-                self.stats.add_latency({"rerun": (time.perf_counter() - t) * 1e3})
-            finally:
-                self._slot.done()
-        self._flush_messages()
+        self._slot.serve(self._log, self._flush_messages)
+
+    def _log(self, item: _RerunItem) -> None:
+        t = time.perf_counter()
+        f = item.frame
+        points = (hand_points(f.depth_mm, f.intrinsics, item.centre_mm, self.cube_mm)
+                  if item.centre_mm is not None else None)
+        self.sink.log_frame(frame_index=f.index, capture_ns=f.capture_ns, depth_mm=f.depth_mm,
+                            intrinsics=f.intrinsics, joints_mm=item.joints_mm, status=item.status,
+                            latency_ms=item.latency_ms, points_mm=points, pso_energy=item.pso_energy,
+                            error_mm=item.error_mm)
+        self.stats.add_latency({"rerun": (time.perf_counter() - t) * 1e3})
 
     def close(self, timeout_s: float) -> bool:
         """Log what is pending and stop the thread; True when it stopped within ``timeout_s``."""
@@ -797,22 +805,13 @@ class Stream:
                 self.rerun_worker.message(message, "INFO" if state == "streaming" else "WARN")
 
     def _consume(self) -> None:
-        stop = self.stop_event
-        while True:
-            self._flush_status()
-            arrival = self.slot.take(0.1)
-            if arrival is None:
-                if self.slot.drained:
-                    break
-                continue
-            try:
-                if stop.is_set() and self.end_reason == "interrupted":
-                    self.stats.drop("shutdown")
-                else:
-                    self._process(arrival)
-            finally:
-                self.slot.done()
-        self._flush_status()
+        self.slot.serve(self._take, self._flush_status)
+
+    def _take(self, arrival: Arrival) -> None:
+        if self.stop_event.is_set() and self.end_reason == "interrupted":
+            self.stats.drop("shutdown")
+        else:
+            self._process(arrival)
 
     def _estimate(self, depth: np.ndarray, k: Intrinsics, arrival: Arrival) -> Any:
         if self.takes_deadline:

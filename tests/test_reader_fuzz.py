@@ -8,6 +8,7 @@ in dataset_fixtures); each example copies it, damages one of its files and plays
 
 from __future__ import annotations
 
+import json
 import shutil
 import struct
 import tempfile
@@ -148,3 +149,74 @@ def test_damaged_files_raise_only_documented_errors(golden, reader, data):
             _play(open_source(uri.replace(str(root), str(copy))))
         except DOCUMENTED as e:
             assert str(copy) in str(e) or isinstance(e, SourceError), f"the error names no file: {e}"
+
+
+# -- depthai .mcap: damaged files played in a child process, so a crash inside depthai shows ------
+
+_MCAP_CHILD = """
+import json, sys
+from hhpe.device.mcap import open_mcap
+from hhpe.replay.errors import DatasetFormatError, DatasetNotFoundError, SourceError
+for path in sys.argv[1:]:
+    try:
+        with open_mcap(path) as src:
+            for f in src:
+                assert f.depth_mm.dtype.name == "uint16" and f.depth_mm.ndim == 2
+        out = "ok"
+    except (DatasetFormatError, DatasetNotFoundError, SourceError) as e:
+        out = "documented" if path in str(e) else "unnamed: " + str(e)
+    except BaseException as e:
+        out = f"{type(e).__name__}: {e}"
+    print("RESULT", json.dumps([path, out]), flush=True)   # depthai logs on stdout too
+"""
+
+
+def _mcap_damages(data: bytes, sidecar: bytes, rng: np.random.Generator) -> list[tuple[bytes, bytes | None]]:
+    n = len(data)
+    out: list[tuple[bytes, bytes | None]] = [
+        (b"", sidecar), (data[:8], sidecar), (data[: n // 3], sidecar), (data[:-9], sidecar),
+        (data[:-8] + bytes(8), sidecar), (b"\x89MCAP0\r\n" + rng.bytes(3000) + b"\x89MCAP0\r\n", sidecar),
+        (data, b"{"), (data, b"[]"), (data, b'{"format": "hhpe-mcap-sidecar", "version": 1, "fps": 1e999}'),
+        (data + rng.bytes(200), sidecar),
+    ]
+    for _ in range(8):   # random bytes written over the records (headers, lengths, chunk data)
+        b = bytearray(data)
+        at = int(rng.integers(8, n - 64))
+        b[at: at + 16] = rng.bytes(16)
+        out.append((bytes(b), sidecar))
+    for _ in range(4):   # a huge length field
+        b = bytearray(data)
+        at = int(rng.integers(8, n - 16))
+        b[at: at + 8] = struct.pack("<Q", int(rng.choice([2**63 - 1, 2**40, 2**32 + 5])))
+        out.append((bytes(b), sidecar))
+    return out
+
+
+def test_damaged_mcap_files_raise_only_documented_errors_and_never_crash(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from hhpe.device.mcap import McapWriter, sidecar_path
+    from hhpe.replay.synthetic import open_synthetic
+
+    synth = open_synthetic("clean", frames=2)
+    good = tmp_path / "good.mcap"
+    with McapWriter(good, fps=30.0, device={"kind": "fuzz"}) as w:
+        for i in range(2):
+            w.write(synth.read(i))
+    data, sidecar = good.read_bytes(), sidecar_path(good).read_bytes()
+    paths = []
+    for k, (body, side) in enumerate(_mcap_damages(data, sidecar, np.random.default_rng(2016))):
+        p = tmp_path / f"d{k}.mcap"
+        p.write_bytes(body)
+        sidecar_path(p).write_bytes(side)
+        paths.append(str(p))
+    proc = subprocess.run([sys.executable, "-c", _MCAP_CHILD, *paths], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "DEPTHAI_LEVEL": "error"})
+    assert proc.returncode == 0, f"the replay crashed (exit code {proc.returncode}): {proc.stderr[-2000:]}"
+    results = dict(json.loads(line[7:]) for line in proc.stdout.splitlines() if line.startswith("RESULT "))
+    assert set(results) == set(paths)
+    bad = {p: r for p, r in results.items() if r not in ("ok", "documented")}
+    assert not bad, bad
+    assert list(results.values()).count("documented") >= 8

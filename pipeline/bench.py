@@ -148,7 +148,22 @@ def bench_end_to_end(variant: str, *, source: str, frames: int, models: str | No
 
 # -- cold start -------------------------------------------------------------------------------------
 
-_STREAM = "from hhpe.pipeline.stream_cli import stream_main; raise SystemExit(stream_main())"
+# The child reports its own peak RSS (VmHWM) as it exits: getrusage's ru_maxrss of a child (or of
+# itself) also counts the parent's pages it held between fork and exec.
+_STREAM = """
+import atexit, sys
+def _peak():
+    try:
+        with open("/proc/self/status") as f:
+            kb = next(int(line.split()[1]) for line in f if line.startswith("VmHWM:"))
+    except (OSError, StopIteration, ValueError):
+        return
+    sys.stderr.write(f"HHPE_BENCH_PEAK_RSS_KB {kb}\\n")
+atexit.register(_peak)
+from hhpe.pipeline.stream_cli import stream_main
+raise SystemExit(stream_main())
+"""
+_PEAK_LINE = "HHPE_BENCH_PEAK_RSS_KB "
 
 
 def _free_port() -> int:
@@ -199,7 +214,7 @@ def first_pose_s(variant: str, *, source: str, frames: int, numba_cache: str | N
             if first is None:
                 proc.kill()
             usage = reap(True)
-        err = proc.stderr.read().decode(errors="replace")[-500:]
+        err = proc.stderr.read().decode(errors="replace")
     finally:
         if proc.returncode is None:
             proc.kill()
@@ -209,8 +224,9 @@ def first_pose_s(variant: str, *, source: str, frames: int, numba_cache: str | N
         ctx.term()
     if first is None or proc.returncode != 0:
         raise BenchError(f"hhpe-stream {' '.join(cmd[3:])}: exit code {proc.returncode}"
-                         f"{'' if first else ', nothing published'}: {err.strip()}")
-    return first, usage.ru_maxrss / 1024.0
+                         f"{'' if first else ', nothing published'}: {err.strip()[-500:]}")
+    peak = [int(line[len(_PEAK_LINE):]) for line in err.splitlines() if line.startswith(_PEAK_LINE)]
+    return first, (peak[-1] if peak else usage.ru_maxrss) / 1024.0
 
 
 def bench_cold_start(variant: str, *, source: str, frames: int) -> dict[str, Any]:

@@ -97,3 +97,15 @@ def test_bench_option_errors_are_one_line(tmp_path):
 
     assert bench_main(["--frames", "0", "--quiet"]) == 2
     assert bench_main(["--json", str(tmp_path / "no" / "such" / "x.json"), "--quiet"]) == 2
+
+
+def test_a_short_soak_accounts_for_every_frame(tmp_path, capsys):
+    from hhpe.pipeline.bench import bench_main
+
+    out = tmp_path / "soak.json"
+    assert bench_main(["--soak", "60", "--soak-warmup", "20", "--variants", "hier_sa", "--quiet",
+                       "--json", str(out)]) == 0
+    s = json.loads(out.read_text())["soak"]
+    assert s["frames"] == 60 and s["unaccounted"] == 0 and s["published"] + sum(s["dropped"].values()) == 60
+    assert s["rss_end_mb"] > 0 and s["rss_after_warmup_mb"] > 0 and "rss_growth_pct" in s
+    assert "unaccounted 0" in capsys.readouterr().out

@@ -19,6 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from processes import finish
 
 from hhpe.pipeline.client import subscribe
 from hhpe.replay.frame import Frame
@@ -57,13 +58,7 @@ def _stream(source: str, endpoint: str, summary: Path, *extra: str) -> subproces
 
 
 def _finish(proc: subprocess.Popen) -> tuple[int, str, str]:
-    try:
-        out, err = proc.communicate(timeout=TIMEOUT_S)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    return proc.returncode, out, err
+    return finish(proc, TIMEOUT_S)
 
 
 def _accounted(s: dict) -> None:

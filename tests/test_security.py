@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zmq
+from processes import finish
 
 from hhpe.pipeline.client import MAX_FRAME_BYTES, subscribe
 from hhpe.pipeline.keys import CurveKeyError, keys_main, read_key, write_keypair
@@ -95,12 +96,9 @@ def test_a_subscriber_process_receives_over_curve_on_a_network_bind(keys):
             assert pub.wait_for_subscriber(TIMEOUT_S), "the CURVE client never completed the handshake"
             for i in range(5):
                 assert pub.publish({**FIELDS, "frame_index": i}, JOINTS + i)
-            out, err = proc.communicate(timeout=TIMEOUT_S)
         finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.communicate()
-    assert proc.returncode == 0, err
+            code, out, err = finish(proc, TIMEOUT_S)
+    assert code == 0, err
     got = json.loads(out)
     assert [s for s, _ in got] == list(range(5))
     np.testing.assert_array_equal(np.array(got[4][1], dtype=np.float32), JOINTS + 4)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from processes import finish
 
 from hhpe.models.hand import JOINT_NAMES
 from hhpe.pipeline.client import subscribe
@@ -53,13 +54,7 @@ def _listener(endpoint: str, out: Path, count: int) -> subprocess.Popen:
 
 
 def _finish(proc: subprocess.Popen) -> tuple[int, str, str]:
-    try:
-        out, err = proc.communicate(timeout=TIMEOUT_S)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    return proc.returncode, out, err
+    return finish(proc, TIMEOUT_S)
 
 
 @pytest.fixture

@@ -491,7 +491,9 @@ class StreamConfig:
         stage_budget_ms: per-stage budgets, stage name or fnmatch pattern → ms.
         hand: ``right`` or ``left`` (mirrored in, joints mirrored back out).
         smooth: One-Euro parameters, or None for no smoothing.
-        zmq_bind: ZeroMQ endpoint; ``zmq_insecure`` allows a non-loopback one.
+        zmq_bind: ZeroMQ endpoint; ``zmq_insecure`` allows a non-loopback one without CURVE.
+        zmq_curve_key: the CURVE secret key (an ``hhpe-keys`` ``.key`` file or the Z85 text):
+            messages encrypted, the server authenticated; None: plain.
         wait_subscriber_s: wait up to this long for a subscriber before starting, s.
         rerun: ``--rerun`` value (``hhpe.pipeline.rerun_sink``); ``off`` for none.
         rerun_depth_every: log the depth image every N-th frame.
@@ -509,6 +511,7 @@ class StreamConfig:
     smooth: OneEuroParams | None = None
     zmq_bind: str = "tcp://127.0.0.1:5556"
     zmq_insecure: bool = False
+    zmq_curve_key: str | None = None
     wait_subscriber_s: float = 0.0
     rerun: str = "off"
     rerun_depth_every: int = 1
@@ -584,7 +587,8 @@ class Stream:
                 self._on_device_status(self.source.status)
             self.estimator = create_estimator(config.variant, ModelSet(config.models))
             self.takes_deadline = "deadline" in inspect.signature(self.estimator).parameters
-            self.publisher = ZmqPublisher(config.zmq_bind, insecure=config.zmq_insecure)
+            self.publisher = ZmqPublisher(config.zmq_bind, insecure=config.zmq_insecure,
+                                          curve_secret_key=config.zmq_curve_key)
             self._closers.append(self.publisher.close)
             with warnings.catch_warnings(record=True) as caught:   # "no viewer there": one line for the user
                 warnings.simplefilter("always", RuntimeWarning)

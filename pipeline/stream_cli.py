@@ -168,6 +168,7 @@ def _config(args: argparse.Namespace, variant: str, rerun: str) -> StreamConfig:
     return StreamConfig(source=args.source, variant=variant, models=args.models, fast=args.fast, loop=args.loop,
                         frames=args.frames, budget_ms=args.budget_ms, stage_budget_ms=dict(args.stage_budget or ()),
                         hand=args.hand, smooth=smooth, zmq_bind=args.zmq_bind, zmq_insecure=args.zmq_insecure,
+                        zmq_curve_key=args.zmq_curve_key,
                         wait_subscriber_s=args.wait_subscriber, rerun=rerun, rerun_depth_every=args.rerun_depth_every)
 
 
@@ -251,7 +252,10 @@ def _add_stream_options(p: argparse.ArgumentParser, *, bench: bool) -> None:
     p.add_argument("--zmq-bind", default="tcp://127.0.0.1:*" if bench else DEFAULT_ENDPOINT,
                    help="ZeroMQ endpoint to publish on" + ("" if bench else f" (default {DEFAULT_ENDPOINT})"))
     p.add_argument("--zmq-insecure", action="store_true",
-                   help="allow a non-loopback address (no authentication or encryption in wire format v1)")
+                   help="allow a non-loopback address without CURVE (no authentication or encryption)")
+    p.add_argument("--zmq-curve-key", metavar="KEY",
+                   help="CURVE secret key (hhpe-keys --out STEM writes STEM.key): encrypted messages; "
+                        "subscribers need STEM.pub")
     p.add_argument("--wait-subscriber", type=float, default=0.0, metavar="S",
                    help="wait up to S seconds for a subscriber before starting (default 0)")
     p.add_argument("--summary-json", metavar="PATH", help="also write the summary as JSON")

@@ -574,3 +574,16 @@ def test_a_viewer_nobody_runs_is_one_notice(endpoint):
     s = run_stream(Stream(cfg, notify=notices.append))
     assert s["published"] == 2 and s["rerun"] is None
     assert any("nothing listens" in n for n in notices)
+
+
+def test_curve_encrypted_stream_reaches_a_subscriber_with_the_server_key(tmp_path):
+    from hhpe.pipeline.keys import write_keypair
+
+    secret, public = write_keypair(tmp_path / "server")
+    stream = Stream(dataclasses.replace(_config("replay:nyu", "tcp://127.0.0.1:*", fast=True, frames=3,
+                                                wait_subscriber_s=TIMEOUT_S), zmq_curve_key=str(secret)))
+    assert stream.publisher.curve
+    with subscribe(stream.publisher.endpoint, timeout_s=TIMEOUT_S, server_key=public) as messages:
+        s = run_stream(stream)
+        got = [next(messages) for _ in range(3)]
+    assert [m.frame_index for m in got] == [0, 1, 2] and s["published"] == 3

@@ -5,8 +5,9 @@
   depthai's own ``DIR.mcap`` next to it, with its sidecar ``DIR.mcap.json``
   (``replay:DIR.mcap`` plays that); ``--mcap`` does the same for any other source, through a
   host-only depthai pipeline.
-- ``hhpe-listen [--endpoint E] [--count N] [--out FILE.jsonl] [--timeout S]`` subscribes to
-  ``hhpe-stream``'s ZeroMQ messages and prints one line per message, or records them as JSON lines.
+- ``hhpe-listen [--endpoint E] [--count N] [--out FILE.jsonl] [--timeout S] [--server-key PUB]``
+  subscribes to ``hhpe-stream``'s ZeroMQ messages and prints one line per message, or records
+  them as JSON lines; ``--server-key`` for a publisher with CURVE (``hhpe-keys``).
 """
 
 from __future__ import annotations
@@ -233,7 +234,7 @@ def _listen(args: argparse.Namespace) -> int:
             except OSError as e:
                 raise HhpeError(f"{args.out}: cannot write ({e.strerror})") from None
         sub = stack.enter_context(subscribe(args.endpoint, timeout_s=args.timeout, latest_only=args.latest,
-                                            include_status=args.status))
+                                            include_status=args.status, server_key=args.server_key))
         try:
             for msg in sub:
                 if out is not None:
@@ -273,4 +274,6 @@ def listen_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--latest", action="store_true", help="skip to the newest message when behind")
     p.add_argument("--status", action="store_true", help="also show status messages (device reconnects)")
     p.add_argument("--quiet", action="store_true", help="do not print a line per message")
+    p.add_argument("--server-key", metavar="PUB", default=None,
+                   help="the publisher's CURVE public key (a hhpe-keys .pub file) when it publishes with CURVE")
     return _run(_listen, p, argv)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import stat
 import subprocess
 import sys
@@ -68,40 +69,30 @@ def test_bad_keys_are_typed_errors(key, tmp_path):
     assert issubclass(CurveKeyError, HhpeError)
 
 
-_SUBSCRIBER = """
-import json, sys
-from hhpe.pipeline.client import subscribe
-endpoint, key, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
-seqs = []
-with subscribe(endpoint, server_key=key, timeout_s=30.0) as messages:
-    for msg in messages:
-        seqs.append([msg.seq, msg.joints.tolist()])
-        if len(seqs) == n:
-            break
-print(json.dumps(seqs))
-"""
-
-
-def test_a_subscriber_process_receives_over_curve_on_a_network_bind(keys):
+def test_a_subscriber_process_receives_over_curve_on_a_network_bind(keys, tmp_path):
     secret, public = keys
     with warnings.catch_warnings():
         warnings.simplefilter("error")   # CURVE on a non-loopback address: allowed, no warning
         pub = ZmqPublisher("tcp://0.0.0.0:*", curve_secret_key=secret)
+    out = tmp_path / "messages.jsonl"
     with pub:
         assert pub.curve
         port = pub.endpoint.rsplit(":", 1)[1]
-        proc = subprocess.Popen([sys.executable, "-c", _SUBSCRIBER, f"tcp://127.0.0.1:{port}", str(public), "5"],
+        code = "import sys; from hhpe.pipeline.record_cli import listen_main; sys.exit(listen_main(sys.argv[1:]))"
+        proc = subprocess.Popen([sys.executable, "-c", code, "--endpoint", f"tcp://127.0.0.1:{port}",
+                                 "--server-key", str(public), "--count", "5", "--out", str(out),
+                                 "--timeout", str(TIMEOUT_S), "--quiet"],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             assert pub.wait_for_subscriber(TIMEOUT_S), "the CURVE client never completed the handshake"
             for i in range(5):
                 assert pub.publish({**FIELDS, "frame_index": i}, JOINTS + i)
         finally:
-            code, out, err = finish(proc, TIMEOUT_S)
-    assert code == 0, err
-    got = json.loads(out)
-    assert [s for s, _ in got] == list(range(5))
-    np.testing.assert_array_equal(np.array(got[4][1], dtype=np.float32), JOINTS + 4)
+            rc, _, err = finish(proc, TIMEOUT_S)
+    assert rc == 0, err
+    got = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [r["header"]["seq"] for r in got] == list(range(5))
+    np.testing.assert_array_equal(np.array(got[4]["joints_mm"], dtype=np.float32), JOINTS + 4)
 
 
 def test_subscribers_without_the_right_server_key_receive_nothing(keys, tmp_path):
@@ -181,3 +172,17 @@ def test_the_package_never_unpickles_or_evaluates():
         # Every np.load says allow_pickle=False (numpy's default, but stated where it is read).
         for m in re.finditer(r"np\.load\(([^)]*)\)", text):
             assert "allow_pickle=False" in m.group(1), f"{path.relative_to(ROOT)}: {m.group(0)}"
+
+
+def test_a_model_that_does_not_match_its_manifest_is_refused_before_loading(tmp_path):
+    from hhpe.pipeline.estimator import ModelError, ModelSet, create_estimator, default_models_dir
+
+    models = tmp_path / "weights"
+    shutil.copytree(default_models_dir(), models)
+    target = models / "hier_sa.l2.int8.onnx"
+    data = bytearray(target.read_bytes())
+    data[len(data) // 2] ^= 0x01          # one bit
+    target.write_bytes(bytes(data))
+    with pytest.raises(ModelError, match=re.escape(str(target)) + ".*sha256.*refusing"):
+        create_estimator("hier_sa", ModelSet(models))
+    assert create_estimator("holi", ModelSet(models)).name == "holi"   # the other models still load

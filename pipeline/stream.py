@@ -662,7 +662,7 @@ class Stream:
 
     def finish(self, timeout_s: float = 5.0) -> None:
         """Stop the threads (bounded), close everything, publish the end on ZeroMQ."""
-        if self.stop_event.is_set():
+        if self.stop_event.is_set() and not self.indexed:
             try:  # a thread waiting inside a camera's queue returns once the source closes
                 self.source.close()
             except HhpeError:
@@ -718,7 +718,10 @@ class Stream:
             depth = np.zeros(k.shape, dtype=np.uint16)
         if self.mirror is not None:
             depth, k = self.mirror.depth_in(depth, k)
-        self.estimator(depth, k)
+        try:
+            self.estimator(depth, k)
+        except HhpeError:   # a frame the estimator refuses: the stream counts it when its turn comes
+            pass
 
     def _frames(self) -> Iterator[Frame | _Unreadable]:
         """Frames of the source, again and again with ``loop``; unreadable ones as markers."""

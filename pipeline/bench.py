@@ -55,7 +55,7 @@ def percentiles(values: Iterable[float]) -> dict[str, float]:
     """p50, p90, p99 (ms) and the count of a series of ms values."""
     x = np.asarray(list(values), dtype=np.float64)
     if not x.size:
-        return {"p50_ms": float("nan"), "p90_ms": float("nan"), "p99_ms": float("nan"), "n": 0}
+        return {"p50_ms": None, "p90_ms": None, "p99_ms": None, "n": 0}
     p50, p90, p99 = np.percentile(x, [50, 90, 99])
     return {"p50_ms": round(float(p50), 3), "p90_ms": round(float(p90), 3), "p99_ms": round(float(p99), 3),
             "n": int(x.size)}
@@ -99,18 +99,17 @@ def stage_latencies(estimator: Callable, frames: Iterable, *, warmup: int = 10) 
 
 
 def _frames(source: str, n: int) -> Iterable:
-    """``n`` frames of ``source``, cycling through it, read one at a time."""
-    from hhpe.replay.sources import open_source
+    """``n`` frames of ``source`` read one at a time (a replay cycles; a camera gives its next ``n``)."""
+    from hhpe.replay.sources import IndexedSource, open_source
 
-    src = open_source(source)
-    try:
-        count = len(src)
-    except TypeError:
-        count = None
-    if count is not None and count == 0:
-        raise BenchError(f"{source}: no frames")
-    for i in range(n):
-        yield src[i % count] if count is not None else next(iter(src))
+    with open_source(source) as src:
+        if not isinstance(src, IndexedSource):
+            yield from (f for _, f in zip(range(n), src, strict=False))
+            return
+        if not len(src):
+            raise BenchError(f"{source}: no frames")
+        for i in range(n):
+            yield src[i % len(src)]
 
 
 def bench_stages(variant: str, *, source: str, frames: int, models: str | None = None) -> dict[str, dict]:

@@ -142,6 +142,7 @@ def bench_end_to_end(variant: str, *, source: str, frames: int, models: str | No
             **_from_summary(lat["total"]), "fps": s["fps"],
             "publish": _from_summary(lat["publish"]) if "publish" in lat else None,
             "estimate": _from_summary(lat["estimate"]) if "estimate" in lat else None,
+            "read": _from_summary(lat["read"]) if "read" in lat else None,
             "statuses": s["statuses"], "dropped": sum(s["dropped"].values())}
 
 
@@ -426,9 +427,10 @@ def print_table(r: dict[str, Any], out=sys.stdout) -> None:
         e = res["end_to_end"]
         print(f"  end to end (hhpe-stream --fast, {e['published']} frames): p50 {e['p50_ms']:.2f}  "
               f"p90 {e['p90_ms']:.2f}  p99 {e['p99_ms']:.2f} ms, {e['fps']} fps sustained", file=out)
-        if e.get("publish"):
-            print(f"  publish (encode + ZeroMQ send): p50 {e['publish']['p50_ms']:.3f}  "
-                  f"p99 {e['publish']['p99_ms']:.3f} ms", file=out)
+        for key, what in (("estimate", "the estimator inside the stream"),
+                          ("read", "reading a frame (producer thread)"), ("publish", "publish (encode + ZeroMQ send)")):
+            if e.get(key):
+                print(f"  {what}: p50 {e[key]['p50_ms']:.3f}  p99 {e[key]['p99_ms']:.3f} ms", file=out)
     c = r.get("cold_start_s") or {}
     if c:
         print(f"\ncold start to the first published pose: {c['cold_s']:.2f} s with an empty numba cache, "

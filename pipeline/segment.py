@@ -2,7 +2,8 @@
 
 1. The nearest blob: on a subsampled grid, the first depth bin (10 mm) with enough support
    inside the working range is the nearest surface; a flood fill over depth-continuous pixels
-   within ``band_mm`` of it is the hand (with some forearm).
+   within ``band_mm`` of it is the hand (with some forearm). A blob covering more than
+   ``max_area_m2`` at its depth (a wall, a body) is no hand.
 2. Its centre of mass, refined a few times as the mean of all valid pixels inside a metric cube
    around the current centre (the usual refinement of DeepPrior-style pipelines).
 3. The crop: the cube (``cube_mm`` on a side, centred on the hand) projected into the image,
@@ -62,6 +63,7 @@ class LocateConfig:
     step: int = 4
     min_support: int = 3         # subsampled pixels in the nearest bin to accept it
     min_pixels: int = 40         # subsampled pixels in the blob to call it a hand
+    max_area_m2: float = 0.3     # a larger blob is a wall or a body, not a hand (hand + arm: < 0.15)
     cube_mm: float = 300.0
     refine_iters: int = 3
 
@@ -268,6 +270,9 @@ class HandLocator:
                             c.com_band_mm, c.continuity_mm, c.step, c.min_support, c.min_pixels, c.cube_mm / 2,
                             c.refine_iters, self._mask, self._queue)
         if n < c.min_pixels or not np.all(np.isfinite(centre)) or centre[2] <= 0:
+            return None
+        # The blob's area at its depth: every grid pixel covers (step · z / f)² mm².
+        if n * (c.step * centre[2]) ** 2 / (K.fx * K.fy) > c.max_area_m2 * 1e6:
             return None
         return centre
 

@@ -236,7 +236,18 @@ def _load_joints(path: Path, view: int) -> np.ndarray:
                                        f"joint_xyz {xyz.shape}")
     if xyz.shape[0] < view:
         raise DatasetFormatError(path, f"joint_xyz has {xyz.shape[0]} camera(s); view {view} asked for")
-    return _flip_y(xyz[view - 1].astype(np.float64))
+    joints = xyz[view - 1].astype(np.float64)
+    bad = ~np.isfinite(joints) | (np.abs(joints) > _MAX_JOINT_MM)
+    if bad.any():
+        frame = int(np.argwhere(bad.any(axis=(1, 2)))[0, 0])
+        raise DatasetFormatError(path, f"joint_xyz of view {view} has non-finite or absurd values "
+                                       f"(beyond ±{_MAX_JOINT_MM:.0f} mm), first in row {frame}")
+    return _flip_y(joints)
+
+
+#: Larger joint coordinates (mm) than any depth camera sees mark a damaged joint_data.mat
+#: (they would also overflow float32).
+_MAX_JOINT_MM = 1e6
 
 
 class NyuSource(IndexedSource):

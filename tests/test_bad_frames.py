@@ -45,7 +45,8 @@ def _palm_uv(frame) -> tuple[int, int]:
     return int(uvd[0]), int(uvd[1])
 
 
-@pytest.mark.parametrize("value", [0, 65535, 2000, 149, 2**16 - 500])   # 65036: a -500 wrapped into uint16
+# 65036: a -500 wrapped into uint16; 800 and 1200: a wall filling the view (over 0.3 m², no hand).
+@pytest.mark.parametrize("value", [0, 65535, 2000, 149, 2**16 - 500, 800, 1200])
 def test_uniform_frames_have_no_hand(est, clip, value):
     k = clip[0].intrinsics
     e = est(np.full(k.shape, value, dtype=np.uint16), k)

@@ -232,6 +232,12 @@ def test_wrong_mat_content(clip):
     scipy.io.savemat(mat, {"joint_xyz": xyz})
     with expect_error(DatasetFormatError, mat, "1 camera(s)"):
         NyuSource(root, view=2)
+    for value in (np.nan, np.inf, 1e300):
+        bad = xyz.copy()
+        bad[0, 1, 7, 2] = value
+        scipy.io.savemat(mat, {"joint_xyz": bad})
+        with expect_error(DatasetFormatError, mat, "non-finite or absurd", "row 1"):
+            NyuSource(root)
 
 
 def test_rows_and_pngs_must_match(clip):

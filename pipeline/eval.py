@@ -63,6 +63,7 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
     estimators = {v: create_estimator(v, models) for v in variants}
     pred = {v: np.full((n, 21, 3), np.nan) for v in variants}
     ms = {v: np.zeros(n) for v in variants}
+    scale: dict[str, float] = {}
     truth = np.full((n, 21, 3), np.nan)
     t0 = time.time()
     for i in range(n):
@@ -76,6 +77,8 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
             ms[v][i] = (time.perf_counter() - t) * 1e3
             if e.status != "no_hand":
                 pred[v][i] = e.joints_mm
+            if e.hand_scale is not None:
+                scale[v] = e.hand_scale
         if progress and (i % 50 == 0 or i == n - 1):
             print(f"\rhhpe-eval {source_uri}: {i + 1}/{n} frames, {time.time() - t0:.0f} s", end="",
                   file=sys.stderr, flush=True)
@@ -85,6 +88,8 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
     for v in variants:
         found = ~np.all(np.isnan(pred[v]), axis=(1, 2))
         out["variants"][v] = metrics(pred[v], truth, found, ms[v])
+        if v in scale:  # the hand scale the PSO's model used at the end (estimated with hand_scale=auto)
+            out["variants"][v]["hand_scale"] = scale[v]
     return out
 
 

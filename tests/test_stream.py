@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from processes import finish
 from test_oak import DEV, FakeDevices
 
 from hhpe.device import oak
@@ -70,13 +71,7 @@ def _env() -> dict[str, str]:
 
 
 def _finish(proc: subprocess.Popen, timeout_s: float = TIMEOUT_S) -> tuple[int, str, str]:
-    try:
-        out, err = proc.communicate(timeout=timeout_s)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    return proc.returncode, out, err
+    return finish(proc, timeout_s)
 
 
 def _config(source: str, endpoint: str, **kw) -> StreamConfig:

@@ -407,7 +407,7 @@ class HybrHierSA(HierSA):
         t = time.perf_counter()
         if layer == 0:
             self.pso.observe(crop)
-            lat["pso.observe"] = (time.perf_counter() - t) * 1e3
+            lat["pso.observe"] = lat["pso"] = (time.perf_counter() - t) * 1e3
             t = time.perf_counter()
         g = self.pso.config.generations
         if deadline is not None:
@@ -421,7 +421,7 @@ class HybrHierSA(HierSA):
         out = self.pso.layer_crop(layer, joints_crop, generations=g)
         took = (time.perf_counter() - t) * 1e3
         lat[f"pso.layer{layer}"] = took
-        lat["pso"] = lat.get("pso", 0.0) + took + lat.get("pso.observe", 0.0) * (layer == 0)
+        lat["pso"] += took
         if g > 0:
             self._gen_ms[layer] = 0.9 * self._gen_ms[layer] + 0.1 * took / g
         return out

@@ -17,13 +17,14 @@ Per layer l, from the CNN's joints of that layer:
     spans each valid range), palm rotation ``sigma_rot_rad``, wrist ``sigma_xyz_mm``.
   * Q = 1/(2J) Σ_j [B(S_lj) + D(S_lj)] over the layer's J joints placed by forward kinematics:
 
-    - B, inside the hand silhouette, soft: ``exp(-½ (d/τ)²)`` with d the distance (mm at the
-      hand's depth) from the joint's projection to the nearest silhouette pixel, a distance
-      transform of the crop's in-cube pixels, sampled bilinearly.
+    - B, inside the hand silhouette, soft: ``soft(d/τ)`` with d the distance (mm at the hand's
+      depth) from the joint's projection to the nearest silhouette pixel (a distance transform
+      of the crop's in-cube pixels, sampled at the nearest crop pixel) and the Gaussian-like
+      fall-off ``soft(e) = (1 + e²/16)^-8`` ≈ ``exp(-e²/2)`` (no exp per joint).
     - D, inside the depth range of the hand's main point cloud (its 2nd-98th percentile in
-      the crop, widened by ``depth_margin_mm``), with a smooth Gaussian fall-off
-      (``depth_sigma_mm``) outside; times a soft "not in front of the observed surface" term:
-      a joint more than ``front_margin_mm`` in front of the depth at its pixel falls off with
+      the crop, widened by ``depth_margin_mm``), falling off with ``soft`` over
+      ``depth_sigma_mm`` outside; times a soft "not in front of the observed surface" term:
+      a joint more than ``front_margin_mm`` in front of the depth at its pixel falls off over
       ``front_sigma_mm``.
 
 The optimum φl* replaces the layer's joints (forward kinematics with the hand model's bone
@@ -32,8 +33,10 @@ far outliers) still gives a valid pose: a finger whose CNN joint is unusable sta
 neutral angles; a palm that cannot be fitted raises :class:`NoValidPose`.
 
 Everything per particle runs in numba (``nogil``), with buffers owned by :class:`PartialPSO`
-(one per thread); the random numbers come from a 48-bit LCG seeded from ``seed`` and the layer,
-so a frame's result depends only on its input and the seed.
+(one per thread), particles stored parameter-major so the loops over them vectorise. The first
+generation's normal draws are fixed per ``seed`` and layer, and the swarm's uniforms are a
+counter-based hash of (seed, layer, generation, parameter, particle), so a frame's result
+depends only on its input and the seed.
 """
 
 from __future__ import annotations

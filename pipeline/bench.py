@@ -4,8 +4,10 @@
   a warm-up; the stages are those of ``Estimate.latency_ms`` (``segment``, ``crops``,
   ``layerN.onnx``, ``layerN.crops``, ``pso.layerN``, ``pso``, ``total``).
 - **end to end**: the stream itself (:mod:`hhpe.pipeline.stream`, as ``hhpe-stream --fast
-  --rerun off``, publishing on a loopback ZeroMQ port): latency from the frame's hand-over to
-  ZeroMQ (p50, p90, p99), the sustained published fps, and the publish step (encode + send).
+  --preload --rerun off``, publishing on a loopback ZeroMQ port): latency from the frame's
+  hand-over to ZeroMQ (p50, p90, p99), the sustained published fps, and the publish step (encode +
+  send); then the headline variant once more without ``--preload``, decoding each frame as the
+  producer reads it (``end_to_end_decoding``), which is what a replay of PNG files costs.
 - **cold start**: a fresh ``hhpe-stream`` process to the first pose received by a subscriber,
   with an empty numba cache (``NUMBA_CACHE_DIR`` pointed at a new temporary folder) and then with
   that cache warm; **peak RSS** of the warm run's process (``getrusage``).
@@ -122,12 +124,12 @@ def bench_stages(variant: str, *, source: str, frames: int, models: str | None =
 # -- the stream, end to end -------------------------------------------------------------------------
 
 def run_stream_fast(variant: str, *, source: str, frames: int, models: str | None = None,
-                    on_tick: Callable | None = None, tick_s: float = 0.5) -> dict[str, Any]:
-    """The stream's own summary of a ``--fast --loop --rerun off`` run of ``frames`` frames."""
+                    on_tick: Callable | None = None, tick_s: float = 0.5, preload: bool = False) -> dict[str, Any]:
+    """The stream's own summary of a ``--fast --loop --rerun off [--preload]`` run of ``frames`` frames."""
     from hhpe.pipeline.stream import Stream, StreamConfig, run_stream
 
     config = StreamConfig(source=source, variant=variant, models=models, fast=True, loop=True, frames=frames,
-                          rerun="off", zmq_bind="tcp://127.0.0.1:*")
+                          rerun="off", zmq_bind="tcp://127.0.0.1:*", preload=preload)
     return run_stream(Stream(config), on_tick=on_tick, tick_s=tick_s)
 
 
@@ -135,10 +137,11 @@ def _from_summary(p: dict[str, float]) -> dict[str, float]:
     return {"p50_ms": p["p50"], "p90_ms": p["p90"], "p99_ms": p["p99"], "max_ms": p["max"]}
 
 
-def bench_end_to_end(variant: str, *, source: str, frames: int, models: str | None = None) -> dict[str, Any]:
-    s = run_stream_fast(variant, source=source, frames=frames, models=models)
+def bench_end_to_end(variant: str, *, source: str, frames: int, models: str | None = None,
+                     preload: bool = True) -> dict[str, Any]:
+    s = run_stream_fast(variant, source=source, frames=frames, models=models, preload=preload)
     lat = s["latency_ms"]
-    return {"source": source, "frames": s["frames_in"], "published": s["published"],
+    return {"source": source, "preload": preload, "frames": s["frames_in"], "published": s["published"],
             **_from_summary(lat["total"]), "fps": s["fps"],
             "publish": _from_summary(lat["publish"]) if "publish" in lat else None,
             "estimate": _from_summary(lat["estimate"]) if "estimate" in lat else None,
@@ -376,21 +379,30 @@ def soak(frames: int, *, variant: str, source: str, warmup_frames: int = 2000,
 def run_bench(*, variants: Sequence[str] = DEFAULT_VARIANTS, source: str = DEFAULT_SOURCE, frames: int = 300,
               e2e_frames: int = 1000, peers: Sequence[str] | None = None, peer_repeats: int = 10,
               threads: Sequence[int] = (1,), cold_start: bool = True, cold_frames: int = 240,
-              models: str | None = None, log: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
+              models: str | None = None, decoding: bool = True,
+              log: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
     """The whole benchmark as a JSON-ready dict (see the module docstring)."""
     out: dict[str, Any] = {"variant": variants[0], "source": source, "machine": machine(),
                            "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "variants": {}}
-    from hhpe.replay.sources import open_source
+    from hhpe.replay.sources import IndexedSource, open_source
 
-    open_source(source).close()   # a bundled clip renders on first use: not part of any timing
+    with open_source(source) as src:   # a bundled clip renders on first use: not part of any timing
+        preload = isinstance(src, IndexedSource)   # only a replay with random access can be preloaded
+    decoding = decoding and preload
     for v in variants:
         log(f"{v}: per-stage latency over {frames} frames")
         stages = bench_stages(v, source=source, frames=frames, models=models)
-        log(f"{v}: end to end over {e2e_frames} frames (hhpe-stream --fast)")
-        e2e = bench_end_to_end(v, source=source, frames=e2e_frames, models=models)
+        log(f"{v}: end to end over {e2e_frames} frames (hhpe-stream --fast{' --preload' if preload else ''})")
+        e2e = bench_end_to_end(v, source=source, frames=e2e_frames, models=models, preload=preload)
         out["variants"][v] = {"stages": stages, "end_to_end": e2e}
+        if v == variants[0] and decoding:
+            log(f"{v}: end to end over {e2e_frames} frames, decoding each frame as it is read (hhpe-stream --fast)")
+            out["variants"][v]["end_to_end_decoding"] = bench_end_to_end(v, source=source, frames=e2e_frames,
+                                                                         models=models, preload=False)
     out["stages"] = out["variants"][variants[0]]["stages"]
     out["end_to_end"] = out["variants"][variants[0]]["end_to_end"]
+    if "end_to_end_decoding" in out["variants"][variants[0]]:
+        out["end_to_end_decoding"] = out["variants"][variants[0]]["end_to_end_decoding"]
     out["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
     if cold_start:
         log(f"{variants[0]}: cold and warm start (fresh processes)")
@@ -424,13 +436,17 @@ def print_table(r: dict[str, Any], out=sys.stdout) -> None:
         print(f"  {'stage':<16}{'p50':>8}{'p90':>8}{'p99':>8}", file=out)
         for k, p in res["stages"].items():
             print(f"  {k:<16}{p['p50_ms']:8.3f}{p['p90_ms']:8.3f}{p['p99_ms']:8.3f}", file=out)
-        e = res["end_to_end"]
-        print(f"  end to end (hhpe-stream --fast, {e['published']} frames): p50 {e['p50_ms']:.2f}  "
-              f"p90 {e['p90_ms']:.2f}  p99 {e['p99_ms']:.2f} ms, {e['fps']} fps sustained", file=out)
-        for key, what in (("estimate", "the estimator inside the stream"),
-                          ("read", "reading a frame (producer thread)"), ("publish", "publish (encode + ZeroMQ send)")):
-            if e.get(key):
-                print(f"  {what}: p50 {e[key]['p50_ms']:.3f}  p99 {e[key]['p99_ms']:.3f} ms", file=out)
+        for run in ("end_to_end", "end_to_end_decoding"):
+            e = res.get(run)
+            if not e:
+                continue
+            how = "--fast --preload" if e.get("preload") else "--fast, decoding each frame as it is read"
+            print(f"  end to end (hhpe-stream {how}, {e['published']} frames): p50 {e['p50_ms']:.2f}  "
+                  f"p90 {e['p90_ms']:.2f}  p99 {e['p99_ms']:.2f} ms, {e['fps']} fps sustained", file=out)
+            for key, what in (("estimate", "the estimator inside the stream"), ("read", "reading a frame (producer)"),
+                              ("publish", "publish (encode + ZeroMQ send)")):
+                if e.get(key):
+                    print(f"    {what}: p50 {e[key]['p50_ms']:.3f}  p99 {e[key]['p99_ms']:.3f} ms", file=out)
     c = r.get("cold_start_s") or {}
     if c:
         print(f"\ncold start to the first published pose: {c['cold_s']:.2f} s with an empty numba cache, "

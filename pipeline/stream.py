@@ -56,7 +56,7 @@ import time
 import warnings
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
@@ -231,15 +231,22 @@ class LatestFrameSlot:
         self._closed = False
         self.max_waiting = 0
 
-    def put(self, item: Arrival, stop: threading.Event) -> Arrival | None:
+    def put(self, item: Any, stop: threading.Event) -> Any:
         """Hand over ``item``; returns the frame it replaced (real time), else None.
-        With ``lossless``, returns ``item`` itself if ``stop`` was set while waiting."""
+        With ``lossless``, returns ``item`` itself if ``stop`` was set while waiting, and the
+        frame's ``handed_over_s`` becomes the moment the slot takes it (the time the producer
+        waited for the estimator to be free is not the frame's latency: a camera as fast as the
+        estimator would deliver it then)."""
         with self._cond:
             if self.lossless:
+                waited = False
                 while self._item is not None or self._busy:
                     if stop.is_set():
                         return item
                     self._cond.wait(0.05)
+                    waited = True
+                if waited and isinstance(item, Arrival):
+                    item = replace(item, handed_over_s=time.perf_counter())
             old, self._item = self._item, item
             self.max_waiting = max(self.max_waiting, 1)
             self._cond.notify_all()
@@ -486,6 +493,7 @@ class StreamConfig:
         models: model folder (None: the shipped models).
         fast: replays as fast as the estimator takes them (no pacing, nothing dropped).
         loop: replays start again at the end.
+        preload: read every frame of a replay into memory first (:class:`PreloadedSource`).
         frames: stop after this many frames read (None: end of source).
         budget_ms: end-to-end budget (None: one frame period of the source).
         stage_budget_ms: per-stage budgets, stage name or fnmatch pattern → ms.
@@ -504,6 +512,7 @@ class StreamConfig:
     models: str | None = None
     fast: bool = False
     loop: bool = False
+    preload: bool = False
     frames: int | None = None
     budget_ms: float | None = None
     stage_budget_ms: Mapping[str, float] = field(default_factory=dict)
@@ -558,7 +567,7 @@ class Stream:
         from hhpe.pipeline.estimator import ModelSet, create_estimator
         from hhpe.pipeline.rerun_sink import open_rerun
         from hhpe.pipeline.zmq_sink import ZmqPublisher
-        from hhpe.replay.sources import IndexedSource, open_source, parse_uri
+        from hhpe.replay.sources import IndexedSource, PreloadedSource, open_source, parse_uri
 
         self.config = config
         self.notify = notify
@@ -575,6 +584,15 @@ class Stream:
             if getattr(self.source, "notice", None):
                 notify(self.source.notice)
             self.indexed = isinstance(self.source, IndexedSource)
+            if config.preload:
+                if not self.indexed:
+                    raise StreamError(f"--preload: {config.source} is not a replay with random access "
+                                      "(datasets, recordings, the bundled clip); it cannot be preloaded")
+                t = time.perf_counter()
+                self.source = PreloadedSource(self.source)
+                self._closers[-1] = self.source.close
+                notify(f"preloaded {len(self.source)} frames ({self.source.nbytes / 2**20:.0f} MB) "
+                       f"in {time.perf_counter() - t:.1f} s")
             self.fps = self.source.fps or FALLBACK_FPS
             if not self.source.fps:
                 notify(f"{config.source}: no recorded frame rate; assuming {FALLBACK_FPS:g} fps")

@@ -166,6 +166,7 @@ def _config(args: argparse.Namespace, variant: str, rerun: str) -> StreamConfig:
         except ValueError as e:
             raise StreamError(str(e)) from None
     return StreamConfig(source=args.source, variant=variant, models=args.models, fast=args.fast, loop=args.loop,
+                        preload=args.preload,
                         frames=args.frames, budget_ms=args.budget_ms, stage_budget_ms=dict(args.stage_budget or ()),
                         hand=args.hand, smooth=smooth, zmq_bind=args.zmq_bind, zmq_insecure=args.zmq_insecure,
                         zmq_curve_key=args.zmq_curve_key,
@@ -234,6 +235,9 @@ def _add_stream_options(p: argparse.ArgumentParser, *, bench: bool) -> None:
     p.add_argument("--models", default=None, help="model folder (default: the shipped models)")
     p.add_argument("--frames", type=int, default=None, help="stop after N frames read")
     p.add_argument("--loop", action="store_true", help="play replays again from the start at their end")
+    p.add_argument("--preload", action="store_true",
+                   help="read (decode) every frame of a replay into memory before starting, so reading a frame "
+                        "costs nothing during the run (refused above half the available memory)")
     p.add_argument("--budget-ms", type=float, default=None,
                    help="end-to-end latency budget (default: one frame period of the source)")
     p.add_argument("--stage-budget", type=_stage_budget, action="append", metavar="STAGE=MS",

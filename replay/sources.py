@@ -18,10 +18,11 @@ from __future__ import annotations
 
 import abc
 import importlib
+import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
-from hhpe.replay.errors import SourceError
+from hhpe.replay.errors import DatasetFormatError, DatasetNotFoundError, SourceError
 from hhpe.replay.frame import Frame
 
 
@@ -63,6 +64,80 @@ class IndexedSource(Source):
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):
             yield self.read(i)
+
+
+def available_memory_bytes() -> int | None:
+    """Memory the system can still give (``MemAvailable``), or None where it cannot tell."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+class PreloadedSource(IndexedSource):
+    """Every frame of an indexed source read (decoded) once, up front, then served from memory.
+
+    For replays faster than their files decode (``hhpe-stream --preload``): reading a frame is
+    then a lookup, so the producer no longer competes with the estimator for the CPU. Frames
+    the source cannot read stay errors: :meth:`read` raises them again, as the source would have,
+    so the stream counts them as it always does. The depth arrays are made read-only (they are
+    served again on every loop).
+
+    Args:
+        source: the source to read; closed once it is read.
+        max_bytes: refuse (:class:`SourceError`, before reading everything) when the frames
+            would take more than this; None: half of the memory available now.
+        progress: called with (frames read, total) now and then.
+    """
+
+    def __init__(self, source: IndexedSource, *, max_bytes: int | None = None,
+                 progress: Callable[[int, int], None] | None = None) -> None:
+        self.name = source.name
+        self.fps = source.fps
+        self.notice = getattr(source, "notice", None)
+        if max_bytes is None:
+            avail = available_memory_bytes()
+            max_bytes = avail // 2 if avail is not None else 2 << 30
+        n = len(source)
+        self._items: list[Frame | DatasetFormatError | DatasetNotFoundError] = []
+        self.nbytes = 0
+        readable = 0
+        try:
+            for i in range(n):
+                try:
+                    frame = source.read(i)
+                except (DatasetFormatError, DatasetNotFoundError) as e:
+                    self._items.append(e)
+                    continue
+                frame.depth_mm.flags.writeable = False
+                self.nbytes += frame.depth_mm.nbytes
+                readable += 1
+                need = self.nbytes / readable * n
+                if need > max_bytes:
+                    raise SourceError(f"{source.name}: preloading its {n} frames needs about {need / 2**20:.0f} MB, "
+                                      f"more than the {max_bytes / 2**20:.0f} MB allowed (half the memory "
+                                      f"available); play it without --preload")
+                self._items.append(frame)
+                if progress is not None and (i % 64 == 63 or i == n - 1):
+                    progress(i + 1, n)
+        finally:
+            source.close()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def read(self, index: int) -> Frame:
+        item = self._items[index]
+        if isinstance(item, Exception):
+            raise item.with_traceback(None)
+        return item
 
 
 @dataclass(frozen=True)

@@ -80,7 +80,9 @@ def test_short_bench_writes_the_documented_json_without_torch_or_onnx(tmp_path):
     assert {"pso", "pso.layer0", "pso.layer3", "layer1.crops"} <= set(r["stages"])
     e = r["end_to_end"]
     assert {"p50_ms", "p99_ms", "fps"} <= set(e) and e["published"] == 12 and e["fps"] > 0
-    assert e["publish"]["p50_ms"] >= 0
+    assert e["publish"]["p50_ms"] >= 0 and e["preload"] is True
+    d = r["end_to_end_decoding"]          # the same stream decoding each frame as it is read
+    assert d["preload"] is False and d["published"] == 12 and d["read"]["p50_ms"] > 0
     assert r["peers"]["deepprior"]["p50_ms"] > 0 and r["peers"]["deepprior"]["ratio_vs_ours_e2e_p50"] > 0
     assert isinstance(r["cold_start_s"], dict) and isinstance(r["peak_rss_mb"], float)
     assert r["machine"]["cores"] >= 1 and r["machine"]["cpu"]

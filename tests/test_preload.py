@@ -1,0 +1,124 @@
+"""Preloaded replays (``hhpe-stream --preload``) and the hand-over time of ``--fast`` frames.
+
+Real recordings on disk (hhpe's own format, PNG depth), a real stream over real ZeroMQ sockets.
+"""
+
+from __future__ import annotations
+
+import shutil
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from test_stream import _accounted, _config, _ipc, _write_recording
+
+from hhpe.pipeline.stream import Arrival, LatestFrameSlot, Stream, StreamError, run_stream
+from hhpe.replay.errors import DatasetFormatError, SourceError
+from hhpe.replay.frame import Frame
+from hhpe.replay.sources import IndexedSource, PreloadedSource, Source, open_source, register_source
+
+
+@pytest.fixture(scope="module")
+def clip() -> list[Frame]:
+    src = open_source("replay:nyu")
+    return [src[i] for i in range(6)]
+
+
+@pytest.fixture
+def endpoint():
+    ep, d = _ipc()
+    yield ep
+    shutil.rmtree(d)
+
+
+class _Counting(IndexedSource):
+    """A source that counts its reads and whether it was closed."""
+
+    def __init__(self, inner: IndexedSource) -> None:
+        self.inner, self.reads, self.closed = inner, 0, False
+        self.name, self.fps = inner.name, inner.fps
+
+    def __len__(self) -> int:
+        return len(self.inner)
+
+    def read(self, index: int) -> Frame:
+        self.reads += 1
+        return self.inner.read(index)
+
+    def close(self) -> None:
+        self.closed = True
+        self.inner.close()
+
+
+def test_preloaded_frames_are_the_sources_and_unreadable_ones_stay_errors(tmp_path, clip):
+    rec = tmp_path / "rec"
+    uri = _write_recording(rec, clip, fps=30.0)
+    (rec / "depth" / "000003.png").write_bytes(b"\x89PNG not really")
+    src = _Counting(open_source(uri))
+    pre = PreloadedSource(src)
+    assert src.closed and src.reads == 6 and len(pre) == 6 and pre.fps == 30.0
+    assert pre.nbytes == 5 * clip[0].depth_mm.nbytes
+    shutil.rmtree(rec)                         # served from memory from now on
+    for i in (0, 1, 2, 4, 5):
+        f = pre[i]
+        np.testing.assert_array_equal(f.depth_mm, clip[i].depth_mm)
+        np.testing.assert_allclose(f.joints_mm, clip[i].joints_mm, atol=1e-3)
+        assert f.index == i and not f.depth_mm.flags.writeable
+    for _ in range(2):                         # the same typed error on every loop
+        with pytest.raises(DatasetFormatError, match=r"000003\.png"):
+            pre.read(3)
+
+
+def test_preloading_more_than_allowed_is_refused_before_reading_everything(clip, tmp_path):
+    src = _Counting(open_source(_write_recording(tmp_path / "r", clip, fps=30.0)))
+    with pytest.raises(SourceError, match=r"needs about .* MB, more than .* allowed.*without --preload"):
+        PreloadedSource(src, max_bytes=clip[0].depth_mm.nbytes * 3)
+    assert src.reads == 1 and src.closed
+
+
+def test_a_preloaded_stream_publishes_and_counts_as_the_file_does(tmp_path, clip, endpoint):
+    rec = tmp_path / "rec"
+    uri = _write_recording(rec, clip, fps=30.0)
+    (rec / "depth" / "000002.png").write_bytes(b"\x89PNG not really")
+    notices: list[str] = []
+    s = run_stream(Stream(_config(uri, endpoint, fast=True, loop=True, frames=12, preload=True),
+                          notify=notices.append))
+    _accounted(s)
+    assert s["frames_in"] == 12 and s["dropped"]["unreadable"] == 2 and s["published"] == 10
+    assert any(n.startswith("preloaded 6 frames") for n in notices)
+
+
+class _Live(Source):
+    name = "live-test"
+    fps = 30.0
+
+    def __iter__(self) -> Iterator[Frame]:
+        yield from ()
+
+
+register_source("live-test")(lambda spec: _Live())
+
+
+def test_preloading_a_live_source_is_a_clear_error(endpoint):
+    with pytest.raises(StreamError, match=r"live-test.*cannot be preloaded"):
+        Stream(_config("live-test", endpoint, preload=True))
+
+
+def test_a_fast_frame_is_handed_over_when_the_estimator_is_free(clip):
+    """--fast: the producer reads ahead and waits; the frame's latency starts when the slot takes
+    it (the estimator free), not when it was read."""
+    stop = threading.Event()
+    slot = LatestFrameSlot(lossless=True)
+    assert slot.put(Arrival(clip[0], time.perf_counter(), 0.0), stop) is None
+    assert slot.take(0.0) is not None                   # the estimator is busy with frame 0
+    read_at = time.perf_counter()
+    waiting = threading.Thread(target=slot.put, args=(Arrival(clip[1], read_at, 0.0), stop))
+    waiting.start()
+    time.sleep(0.05)
+    freed_at = time.perf_counter()
+    slot.done()
+    waiting.join(10)
+    got = slot.take(10.0)
+    assert got.frame is clip[1] and got.handed_over_s >= freed_at > read_at

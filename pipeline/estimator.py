@@ -47,7 +47,15 @@ import numpy as np
 
 from hhpe.models.camera import Intrinsics
 from hhpe.models.hand import DEFAULT_SHAPE
-from hhpe.pipeline.attention import attention_matrix, from_attention, in_plane_angle, warp
+from hhpe.pipeline.attention import (
+    attend,
+    attention_matrix,
+    from_attended,
+    from_attention,
+    in_plane_angle,
+    pyramid,
+    warp,
+)
 from hhpe.pipeline.pso import DEFAULT_PSO, NoValidPose, PartialPSO, PSOConfig, palm_scale
 from hhpe.pipeline.segment import DEFAULT_LOCATE, HandCrop, HandLocator, LocateConfig
 from hhpe.replay.errors import HhpeError
@@ -230,8 +238,13 @@ class HierSA(Estimator):
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         m = self.models.manifest
+        n = self.size
         self._lam = np.empty((6, 48, m["lambda_crop"], m["lambda_crop"]), dtype=np.float32)
-        self._patch = np.empty((3, 5, 1, m["patch"], m["patch"]), dtype=np.float32)
+        self._patch = np.empty((5, 3, m["patch"], m["patch"]), dtype=np.float32)   # the 3 levels as channels
+        self._half = np.empty((1, 1, n // 2, n // 2), dtype=np.float32)
+        self._quarter = np.empty((1, 1, n // 4, n // 4), dtype=np.float32)
+        self._A6 = np.empty((6, 2, 3))
+        self._A5 = np.empty((5, 2, 3))
         self._last: np.ndarray | None = None
 
     def _layer0(self, x: np.ndarray, lat: dict[str, float]) -> tuple[np.ndarray, float]:
@@ -241,13 +254,13 @@ class HierSA(Estimator):
         s0 = j.reshape(6, 3).astype(np.float64)
         theta = float(in_plane_angle(s0[0, :2], s0[3, :2]))
         b = self.models.b["hier_sa.ref0"]
-        A = attention_matrix(np.full(6, theta), s0[:, :2], b)
-        warp(lam, np.zeros(6, dtype=np.int64), A, 0.0, self._lam)
+        attend(lam, theta, s0, b, 0.0, self._A6, self._lam, 0)
         t = _timed(lat, "layer0.crops", t)
         res = _diag(self._run("hier_sa.ref0", self._lam)[0])
         t = _timed(lat, "layer0.onnx", t)
-        s0 = _apply(A, b, s0, res)
-        return s0, theta
+        out = np.empty_like(s0)
+        from_attended(self._A6, b, s0, res, out)
+        return out, theta
 
     def _estimate(self, crop: HandCrop, lat: dict[str, float], deadline: float | None,
                   degraded: list[str]) -> np.ndarray:
@@ -264,24 +277,27 @@ class HierSA(Estimator):
         s0 = self._constrain(0, s0, crop, lat, deadline, degraded)
         out = np.empty((21, 3))
         out[:6] = s0
-        levels = [x, x.reshape(1, 1, 32, 2, 32, 2).mean(axis=(3, 5)),
-                  x.reshape(1, 1, 16, 4, 16, 4).mean(axis=(3, 5))]
-        prev = s0[1:6]
-        zeros = np.zeros(5, dtype=np.int64)
+        t = time.perf_counter()
+        x = np.ascontiguousarray(x, dtype=np.float32)
+        pyramid(x, self._half, self._quarter)
+        t = _timed(lat, "layer1.crops", t)
+        prev = np.ascontiguousarray(s0[1:6])
+        A = self._A5
         for layer in (1, 2, 3):
             if deadline is not None and time.perf_counter() > deadline and self._cut(layer, out, crop, degraded):
                 break
             t = time.perf_counter()
             b = self.models.b[f"hier_sa.l{layer}"]
-            for level, src in enumerate(levels):
-                A = attention_matrix(np.full(5, theta), prev[:, :2], b * 2**level)
-                warp(np.ascontiguousarray(src, dtype=np.float32), zeros, A, 1.0, self._patch[level])
-            A = attention_matrix(np.full(5, theta), prev[:, :2], b)
-            p = np.concatenate([self._patch[0], self._patch[1], self._patch[2]], axis=1)
+            # levels /4 and /2 first: A is left holding Φ at scale b, the one the residuals are in
+            attend(self._quarter, theta, prev, 4 * b, 1.0, A, self._patch, 2)
+            attend(self._half, theta, prev, 2 * b, 1.0, A, self._patch, 1)
+            attend(x, theta, prev, b, 1.0, A, self._patch, 0)
             t = _timed(lat, f"layer{layer}.crops", t)
-            res = _diag(self._run(f"hier_sa.l{layer}", p)[0])
+            res = _diag(self._run(f"hier_sa.l{layer}", self._patch)[0])
             t = _timed(lat, f"layer{layer}.onnx", t)
-            prev = self._constrain(layer, _apply(A, b, prev, res), crop, lat, deadline, degraded)
+            nxt = np.empty((5, 3))
+            from_attended(A, b, prev, res, nxt)
+            prev = np.ascontiguousarray(self._constrain(layer, nxt, crop, lat, deadline, degraded))
             out[5 * layer + 1: 5 * layer + 6] = prev
         return out
 

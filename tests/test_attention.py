@@ -6,7 +6,16 @@ import numpy as np
 import torch
 
 from hhpe.models import torch_attention as TA
-from hhpe.pipeline.attention import attention_matrix, from_attention, in_plane_angle, to_attention, warp
+from hhpe.pipeline.attention import (
+    attend,
+    attention_matrix,
+    from_attended,
+    from_attention,
+    in_plane_angle,
+    pyramid,
+    to_attention,
+    warp,
+)
 
 
 def test_phi_and_its_inverse_invert_each_other():
@@ -53,3 +62,30 @@ def test_attention_turns_the_hand_upright():
     out = np.empty_like(img)
     warp(img, np.zeros(1, np.int64), attention_matrix(np.zeros(1), np.zeros((1, 2)), 1.0), 0.0, out)
     np.testing.assert_allclose(out, img, atol=1e-6)
+
+
+def test_the_fused_runtime_crops_are_the_torch_patches_of_training():
+    """attend + pyramid (the estimator's per-layer crops, one call per level) give what training's
+    torch patches give, and from_attended is Φ̄ of the residuals."""
+    from hhpe.models.train import patches
+
+    rng = np.random.default_rng(3)
+    img = rng.uniform(-1, 1, size=(1, 1, 64, 64)).astype(np.float32)
+    centres = np.column_stack([rng.uniform(-1.1, 1.1, (5, 2)), rng.normal(size=5)])   # some near the border
+    theta, b = 0.7, 0.3
+    half, quarter = np.empty((1, 1, 32, 32), np.float32), np.empty((1, 1, 16, 16), np.float32)
+    pyramid(img, half, quarter)
+    np.testing.assert_allclose(quarter, img.reshape(1, 1, 16, 4, 16, 4).mean(axis=(3, 5)), atol=1e-6)
+    out, A = np.empty((5, 3, 24, 24), np.float32), np.empty((5, 2, 3))
+    attend(quarter, theta, centres, 4 * b, 1.0, A, out, 2)
+    attend(half, theta, centres, 2 * b, 1.0, A, out, 1)
+    attend(img, theta, centres, b, 1.0, A, out, 0)
+    ref, A_ref = patches(torch.from_numpy(img), torch.tensor([theta]), torch.from_numpy(centres)[None].float(), b)
+    np.testing.assert_allclose(out, ref.numpy(), atol=1e-4)
+    np.testing.assert_allclose(A, A_ref.numpy(), atol=1e-6)
+    np.testing.assert_allclose(A, attention_matrix(np.full(5, theta), centres[:, :2], b), atol=1e-12)
+    res, joints = rng.normal(size=(5, 3)), np.empty((5, 3))
+    from_attended(A, b, centres, res, joints)
+    np.testing.assert_allclose(joints[:, :2], from_attention(A, np.column_stack([res[:, :2], np.zeros(5)])[:, None])
+                               [:, 0, :2], atol=1e-12)
+    np.testing.assert_allclose(joints[:, 2], centres[:, 2] + b * res[:, 2], atol=1e-12)

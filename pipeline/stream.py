@@ -217,55 +217,48 @@ class LatestFrameSlot:
 
     ``lossless=False`` (real time): :meth:`put` replaces a frame not yet taken and returns it
     (the caller counts it as dropped). ``lossless=True`` (``--fast``): :meth:`put` waits until the
-    slot is empty and the estimator has finished the frame before (:meth:`done`), so a frame is
-    handed over the moment the estimator is free for it, as from a camera exactly as fast as the
-    estimator (the producer reads the next frame meanwhile). ``max_waiting`` stays 1: nothing
-    ever queues up.
+    slot is empty, so the next frame is ready the moment the estimator is free (the producer reads
+    it while the estimator works), and :meth:`take` stamps an :class:`Arrival`'s
+    ``handed_over_s`` with that moment: the latency of a ``--fast`` frame counts from when the
+    estimator takes it, as from a camera exactly as fast as the estimator, not from when the
+    producer happened to read it. ``max_waiting`` stays 1: nothing ever queues up.
     """
 
     def __init__(self, *, lossless: bool) -> None:
         self.lossless = lossless
         self._cond = threading.Condition()
-        self._item: Arrival | None = None
-        self._busy = False
+        self._item: Any = None
         self._closed = False
         self.max_waiting = 0
 
     def put(self, item: Any, stop: threading.Event) -> Any:
         """Hand over ``item``; returns the frame it replaced (real time), else None.
-        With ``lossless``, returns ``item`` itself if ``stop`` was set while waiting, and the
-        frame's ``handed_over_s`` becomes the moment the slot takes it (the time the producer
-        waited for the estimator to be free is not the frame's latency: a camera as fast as the
-        estimator would deliver it then)."""
+        With ``lossless``, returns ``item`` itself if ``stop`` was set while waiting."""
         with self._cond:
             if self.lossless:
-                waited = False
-                while self._item is not None or self._busy:
+                while self._item is not None:
                     if stop.is_set():
                         return item
                     self._cond.wait(0.05)
-                    waited = True
-                if waited and isinstance(item, Arrival):
-                    item = replace(item, handed_over_s=time.perf_counter())
             old, self._item = self._item, item
             self.max_waiting = max(self.max_waiting, 1)
             self._cond.notify_all()
             return old
 
-    def take(self, timeout_s: float) -> Arrival | None:
+    def take(self, timeout_s: float) -> Any:
         """The frame waiting, or None after ``timeout_s`` (or once closed and empty)."""
         with self._cond:
             if self._item is None and not self._closed:
                 self._cond.wait(timeout_s)
             item, self._item = self._item, None
-            self._busy = item is not None
             self._cond.notify_all()
-            return item
+        if self.lossless and isinstance(item, Arrival):
+            item = replace(item, handed_over_s=time.perf_counter())
+        return item
 
     def done(self) -> None:
         """The estimator finished the frame it took."""
         with self._cond:
-            self._busy = False
             self._cond.notify_all()
 
     def serve(self, handle: Callable[[Any], None], between: Callable[[], None]) -> None:

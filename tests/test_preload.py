@@ -106,19 +106,21 @@ def test_preloading_a_live_source_is_a_clear_error(endpoint):
         Stream(_config("live-test", endpoint, preload=True))
 
 
-def test_a_fast_frame_is_handed_over_when_the_estimator_is_free(clip):
-    """--fast: the producer reads ahead and waits; the frame's latency starts when the slot takes
-    it (the estimator free), not when it was read."""
+def test_a_fast_frame_is_handed_over_when_the_estimator_takes_it(clip):
+    """--fast: the producer reads ahead and the frame waits, ready; its latency starts when the
+    estimator takes it, not when it was read."""
     stop = threading.Event()
     slot = LatestFrameSlot(lossless=True)
-    assert slot.put(Arrival(clip[0], time.perf_counter(), 0.0), stop) is None
-    assert slot.take(0.0) is not None                   # the estimator is busy with frame 0
     read_at = time.perf_counter()
+    assert slot.put(Arrival(clip[0], read_at, 0.0), stop) is None
     waiting = threading.Thread(target=slot.put, args=(Arrival(clip[1], read_at, 0.0), stop))
-    waiting.start()
+    waiting.start()                                     # the slot is full: this put waits
     time.sleep(0.05)
-    freed_at = time.perf_counter()
-    slot.done()
+    assert waiting.is_alive()
+    taken_at = time.perf_counter()
+    first = slot.take(0.0)
     waiting.join(10)
-    got = slot.take(10.0)
-    assert got.frame is clip[1] and got.handed_over_s >= freed_at > read_at
+    assert not waiting.is_alive()
+    assert first.frame is clip[0] and first.handed_over_s >= taken_at > read_at
+    second = slot.take(10.0)
+    assert second.frame is clip[1] and second.handed_over_s > first.handed_over_s

@@ -520,12 +520,13 @@ def test_latest_frame_slot_replaces_and_never_queues(clip):
     slot.close()
     assert slot.drained
     lossless = LatestFrameSlot(lossless=True)
+    c = Arrival(clip[2], 0.0, 0.0)
     assert lossless.put(a, stop) is None
-    assert lossless.take(0.0) is a           # taken: the estimator is busy with it
+    assert lossless.take(0.0).frame is a.frame   # taken: the estimator is busy with it
+    assert lossless.put(b, stop) is None         # the next one waits, ready
     stop.set()
-    assert lossless.put(b, stop) is b        # busy and stopping: handed back, not queued
-    lossless.done()
-    assert lossless.put(b, stop) is None     # free again
+    assert lossless.put(c, stop) is c            # full and stopping: handed back, not queued
+    assert lossless.take(0.0).frame is b.frame and lossless.max_waiting == 1
 
 
 def test_the_stream_never_imports_torch(endpoint):

@@ -82,9 +82,14 @@ def machine() -> dict[str, Any]:
 
 # -- the estimator's stages -------------------------------------------------------------------------
 
-def stage_latencies(estimator: Callable, frames: Iterable, *, warmup: int = 10) -> dict[str, list[float]]:
+GAP_MS = 1e3 / 30   # a 30 fps camera's frame period
+
+
+def stage_latencies(estimator: Callable, frames: Iterable, *, warmup: int = 10,
+                    gap_ms: float = 0.0) -> dict[str, list[float]]:
     """Run ``estimator`` on each frame (after ``warmup`` untimed calls on the first frames) and
-    collect ``Estimate.latency_ms``: stage name → ms per frame (a stage only where it ran)."""
+    collect ``Estimate.latency_ms``: stage name → ms per frame (a stage only where it ran).
+    ``gap_ms``: sleep this long before each timed frame, as between a camera's frames."""
     frames = iter(frames)
     lat: dict[str, list[float]] = {}
     head = []
@@ -95,13 +100,17 @@ def stage_latencies(estimator: Callable, frames: Iterable, *, warmup: int = 10) 
     for f in head:
         estimator(f.depth_mm, f.intrinsics)
     for f in (*head, *frames):
+        if gap_ms > 0:
+            time.sleep(gap_ms / 1e3)
         for k, ms in estimator(f.depth_mm, f.intrinsics).latency_ms.items():
             lat.setdefault(k, []).append(ms)
     return lat
 
 
 def _frames(source: str, n: int) -> Iterable:
-    """``n`` frames of ``source`` read one at a time (a replay cycles; a camera gives its next ``n``)."""
+    """``n`` frames of ``source``: a replay's read into memory first and cycled (decoding between
+    two estimates would time the estimator with the caches the decoder left), a camera's next ``n``
+    as they come."""
     from hhpe.replay.sources import IndexedSource, open_source
 
     with open_source(source) as src:
@@ -110,15 +119,17 @@ def _frames(source: str, n: int) -> Iterable:
             return
         if not len(src):
             raise BenchError(f"{source}: no frames")
-        for i in range(n):
-            yield src[i % len(src)]
+        held = [src[i] for i in range(min(n, len(src)))]
+    for i in range(n):
+        yield held[i % len(held)]
 
 
-def bench_stages(variant: str, *, source: str, frames: int, models: str | None = None) -> dict[str, dict]:
+def bench_stages(variant: str, *, source: str, frames: int, models: str | None = None,
+                 gap_ms: float = 0.0) -> dict[str, dict]:
     from hhpe.pipeline.estimator import ModelSet, create_estimator
 
     est = create_estimator(variant, ModelSet(models))
-    return {k: percentiles(v) for k, v in stage_latencies(est, _frames(source, frames)).items()}
+    return {k: percentiles(v) for k, v in stage_latencies(est, _frames(source, frames), gap_ms=gap_ms).items()}
 
 
 # -- the stream, end to end -------------------------------------------------------------------------
@@ -379,7 +390,7 @@ def soak(frames: int, *, variant: str, source: str, warmup_frames: int = 2000,
 def run_bench(*, variants: Sequence[str] = DEFAULT_VARIANTS, source: str = DEFAULT_SOURCE, frames: int = 300,
               e2e_frames: int = 1000, peers: Sequence[str] | None = None, peer_repeats: int = 10,
               threads: Sequence[int] = (1,), cold_start: bool = True, cold_frames: int = 240,
-              models: str | None = None, decoding: bool = True,
+              models: str | None = None, decoding: bool = True, gap_frames: int = 150,
               log: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
     """The whole benchmark as a JSON-ready dict (see the module docstring)."""
     out: dict[str, Any] = {"variant": variants[0], "source": source, "machine": machine(),
@@ -400,6 +411,11 @@ def run_bench(*, variants: Sequence[str] = DEFAULT_VARIANTS, source: str = DEFAU
             out["variants"][v]["end_to_end_decoding"] = bench_end_to_end(v, source=source, frames=e2e_frames,
                                                                          models=models, preload=False)
     out["stages"] = out["variants"][variants[0]]["stages"]
+    if gap_frames:
+        log(f"{variants[0]}: per-stage latency over {gap_frames} frames, {GAP_MS:.1f} ms apart (a 30 fps camera's gaps)")
+        out["stages_with_gap"] = {"gap_ms": round(GAP_MS, 3), "frames": gap_frames, "variant": variants[0],
+                                  "stages": bench_stages(variants[0], source=source, frames=gap_frames, models=models,
+                                                         gap_ms=GAP_MS)}
     out["end_to_end"] = out["variants"][variants[0]]["end_to_end"]
     if "end_to_end_decoding" in out["variants"][variants[0]]:
         out["end_to_end_decoding"] = out["variants"][variants[0]]["end_to_end_decoding"]
@@ -447,6 +463,12 @@ def print_table(r: dict[str, Any], out=sys.stdout) -> None:
                               ("publish", "publish (encode + ZeroMQ send)")):
                 if e.get(key):
                     print(f"    {what}: p50 {e[key]['p50_ms']:.3f}  p99 {e[key]['p99_ms']:.3f} ms", file=out)
+    g = r.get("stages_with_gap")
+    if g:
+        t, t0 = g["stages"]["total"], r["variants"][g["variant"]]["stages"]["total"]
+        print(f"\n{g['variant']} with {g['gap_ms']:.1f} ms of idle before each frame (a 30 fps camera's gaps): "
+              f"p50 {t['p50_ms']:.2f}  p99 {t['p99_ms']:.2f} ms (back to back: p50 {t0['p50_ms']:.2f}  "
+              f"p99 {t0['p99_ms']:.2f} ms)", file=out)
     c = r.get("cold_start_s") or {}
     if c:
         print(f"\ncold start to the first published pose: {c['cold_s']:.2f} s with an empty numba cache, "
@@ -497,6 +519,8 @@ def bench_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--peers", default=None, help="comma-separated peers (default: a2j,v2v,deepprior); '' for none")
     p.add_argument("--peer-repeats", type=int, default=10, help="timed runs per peer (default 10)")
     p.add_argument("--threads", type=_ints, default=[1], help="intra-op threads for the peers, e.g. 1,2 (default 1)")
+    p.add_argument("--gap-frames", type=int, default=150,
+                   help="frames timed with a 30 fps camera's idle gap before each (default 150; 0: skip)")
     p.add_argument("--no-cold-start", action="store_true", help="skip the cold/warm start processes")
     p.add_argument("--cold-frames", type=int, default=240, help="frames the cold-start processes stream (default 240)")
     p.add_argument("--soak", type=int, default=None, metavar="N",
@@ -509,6 +533,8 @@ def bench_main(argv: Sequence[str] | None = None) -> int:
         for name in ("frames", "e2e_frames", "peer_repeats", "cold_frames"):
             if getattr(args, name) < 1:
                 raise BenchError(f"--{name.replace('_', '-')} must be >= 1")
+        if args.gap_frames < 0:
+            raise BenchError("--gap-frames must be >= 0")
         if args.json and not Path(args.json).resolve().parent.is_dir():
             raise BenchError(f"--json {args.json}: directory {Path(args.json).resolve().parent} does not exist")
         variants = [v for v in args.variants.split(",") if v]
@@ -537,7 +563,7 @@ def bench_main(argv: Sequence[str] | None = None) -> int:
             result = run_bench(variants=variants, source=args.source, frames=args.frames, e2e_frames=args.e2e_frames,
                                peers=peers, peer_repeats=args.peer_repeats, threads=args.threads,
                                cold_start=not args.no_cold_start, cold_frames=args.cold_frames, models=args.models,
-                               log=log)
+                               gap_frames=args.gap_frames, log=log)
             print_table(result)
             code = 0
         if args.json:

@@ -117,19 +117,24 @@ def bench_estimator_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--source", default="synthetic:nyu-test?frames=300")
     p.add_argument("--variants", default=None, help="comma-separated (default: every variant with models)")
     p.add_argument("--models", default=None, help="model folder (default: the shipped models)")
+    p.add_argument("--gap-ms", type=float, default=0.0, metavar="MS",
+                   help="sleep this long before each frame, as between a camera's frames (default 0: back to back)")
     p.add_argument("--json", metavar="PATH")
 
     def main(args: argparse.Namespace) -> int:
-        from hhpe.pipeline.bench import stage_latencies
+        from hhpe.pipeline.bench import BenchError, stage_latencies
         from hhpe.pipeline.estimator import ModelSet, available_variants, create_estimator
         from hhpe.replay.sources import open_source
+
+        if not (np.isfinite(args.gap_ms) and 0 <= args.gap_ms <= 10_000):
+            raise BenchError(f"--gap-ms must be between 0 and 10000, got {args.gap_ms}")
 
         src = open_source(args.source)
         frames = [src[i] for i in range(len(src))]
         models = ModelSet(args.models)
         results = {}
         for v in args.variants.split(",") if args.variants else available_variants(models):
-            lat = stage_latencies(create_estimator(v, models), frames, warmup=10)
+            lat = stage_latencies(create_estimator(v, models), frames, warmup=10, gap_ms=args.gap_ms)
             results[v] = {k: {"p50_ms": round(float(np.median(x)), 3), "p90_ms": round(float(np.percentile(x, 90)), 3),
                               "frames": len(x)} for k, x in lat.items()}
             print(f"{v}:")
@@ -137,7 +142,7 @@ def bench_estimator_main(argv: Sequence[str] | None = None) -> int:
                 print(f"  {k:<14} p50 {r['p50_ms']:7.3f} ms   p90 {r['p90_ms']:7.3f} ms   ({r['frames']} frames)")
         if args.json:
             with open(args.json, "w") as fh:
-                json.dump({"source": args.source, "results": results}, fh, indent=2)
+                json.dump({"source": args.source, "gap_ms": args.gap_ms, "results": results}, fh, indent=2)
         return 0
 
     return run_cli(main, p, argv)

@@ -68,7 +68,7 @@ def test_short_bench_writes_the_documented_json_without_torch_or_onnx(tmp_path):
     code = ("import sys; sys.modules['torch'] = None; sys.modules['onnx'] = None; "
             "from hhpe.pipeline.bench import bench_main; raise SystemExit(bench_main(sys.argv[1:]))")
     p = subprocess.run([sys.executable, "-c", code, "--frames", "3", "--e2e-frames", "12", "--peers", "deepprior",
-                        "--peer-repeats", "1", "--no-cold-start", "--quiet", "--json", str(out)],
+                        "--peer-repeats", "1", "--gap-frames", "3", "--no-cold-start", "--quiet", "--json", str(out)],
                        capture_output=True, text=True, timeout=240, cwd=tmp_path)
     assert p.returncode == 0, p.stderr
     r = json.loads(out.read_text())
@@ -81,6 +81,8 @@ def test_short_bench_writes_the_documented_json_without_torch_or_onnx(tmp_path):
     e = r["end_to_end"]
     assert {"p50_ms", "p99_ms", "fps"} <= set(e) and e["published"] == 12 and e["fps"] > 0
     assert e["publish"]["p50_ms"] >= 0 and e["preload"] is True
+    g = r["stages_with_gap"]
+    assert g["gap_ms"] == pytest.approx(1e3 / 30, abs=1e-3) and g["frames"] == 3 and "total" in g["stages"]
     d = r["end_to_end_decoding"]          # the same stream decoding each frame as it is read
     assert d["preload"] is False and d["published"] == 12 and d["read"]["p50_ms"] > 0
     assert r["peers"]["deepprior"]["p50_ms"] > 0 and r["peers"]["deepprior"]["ratio_vs_ours_e2e_p50"] > 0
@@ -111,3 +113,16 @@ def test_a_short_soak_accounts_for_every_frame(tmp_path, capsys):
     assert s["frames"] == 60 and s["unaccounted"] == 0 and s["published"] + sum(s["dropped"].values()) == 60
     assert s["rss_end_mb"] > 0 and s["rss_after_warmup_mb"] > 0 and "rss_growth_pct" in s
     assert "unaccounted 0" in capsys.readouterr().out
+
+
+def test_bench_estimator_times_stages_back_to_back_or_with_a_cameras_gaps(tmp_path, capsys):
+    from hhpe.pipeline.cli import bench_estimator_main
+
+    out = tmp_path / "est.json"
+    assert bench_estimator_main(["--source", "replay:nyu", "--variants", "hier_sa", "--gap-ms", "2",
+                                 "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["gap_ms"] == 2.0 and r["results"]["hier_sa"]["total"]["frames"] == 240
+    assert "layer3.onnx" in r["results"]["hier_sa"] and "hier_sa:" in capsys.readouterr().out
+    assert bench_estimator_main(["--source", "replay:nyu", "--gap-ms", "-1"]) == 2
+    assert "--gap-ms must be between 0 and 10000" in capsys.readouterr().err

@@ -412,7 +412,8 @@ def run_bench(*, variants: Sequence[str] = DEFAULT_VARIANTS, source: str = DEFAU
                                                                          models=models, preload=False)
     out["stages"] = out["variants"][variants[0]]["stages"]
     if gap_frames:
-        log(f"{variants[0]}: per-stage latency over {gap_frames} frames, {GAP_MS:.1f} ms apart (a 30 fps camera's gaps)")
+        log(f"{variants[0]}: per-stage latency over {gap_frames} frames, {GAP_MS:.1f} ms apart "
+            "(a 30 fps camera's gaps)")
         out["stages_with_gap"] = {"gap_ms": round(GAP_MS, 3), "frames": gap_frames, "variant": variants[0],
                                   "stages": bench_stages(variants[0], source=source, frames=gap_frames, models=models,
                                                          gap_ms=GAP_MS)}

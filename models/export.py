@@ -152,7 +152,8 @@ def export_cascade(c: Cascade, val: Dataset, out_dir: Path, *, workdir: Path, ke
         print(f"export {name}: int8 vs fp32 mean |Δoutput| {models[name]['int8_vs_fp32_mean_abs_output']:.5f}",
               file=sys.stderr)
     manifest = {
-        "format": "hhpe-models", "version": 1, "opset": OPSET, "quantisation": "static INT8 QDQ, per channel (uint8 activations, int8 weights)",
+        "format": "hhpe-models", "version": 1, "opset": OPSET,
+        "quantisation": "static INT8 QDQ, per channel (uint8 activations, int8 weights)",
         "crop": {"size": nets.IMAGE, "cube_mm": 300.0}, "lambda": nets.LAMBDA, "lambda_crop": nets.LAMBDA_CROP,
         "patch": nets.PATCH, "b": c.b, "models": models,
         "training": {k: meta.get(k) for k in ("train_frames", "val_frames", "data")},

@@ -93,7 +93,8 @@ def quantize(fp32: Path, int8: Path, calib: np.ndarray) -> None:
     pre = fp32.with_suffix(".pre.onnx")
     quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=True)
     # uint8 activations, int8 weights (U8S8): onnxruntime's fast path on x86 (VNNI and AVX2). With
-    # int8 activations (S8S8) the shipped initialiser ran 0.93 ms against 0.55 ms, the same outputs.
+    # int8 activations (S8S8) the initialiser's first convolutions and poolings stayed fp32 around
+    # QDQ pairs and ran markedly slower, for the same outputs.
     quantize_static(str(pre), str(int8), _Reader(calib), quant_format=QuantFormat.QDQ, per_channel=True,
                     activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8)
     pre.unlink()

@@ -582,7 +582,14 @@ class Stream:
                     raise StreamError(f"--preload: {config.source} is not a replay with random access "
                                       "(datasets, recordings, the bundled clip); it cannot be preloaded")
                 t = time.perf_counter()
-                self.source = PreloadedSource(self.source)
+                shown = [0]
+
+                def progress(k: int, n: int) -> None:   # a line every 10 % of a long preload
+                    if n >= 1000 and 10 * k // n > shown[0]:
+                        shown[0] = 10 * k // n
+                        notify(f"preloading {config.source}: {k} of {n} frames")
+
+                self.source = PreloadedSource(self.source, progress=progress)
                 self._closers[-1] = self.source.close
                 notify(f"preloaded {len(self.source)} frames ({self.source.nbytes / 2**20:.0f} MB) "
                        f"in {time.perf_counter() - t:.1f} s")

@@ -102,9 +102,11 @@ class PreloadedSource(IndexedSource):
         self.name = source.name
         self.fps = source.fps
         self.notice = getattr(source, "notice", None)
+        why = "allowed"
         if max_bytes is None:
             avail = available_memory_bytes()
             max_bytes = avail // 2 if avail is not None else 2 << 30
+            why = "allowed (half the memory available)" if avail is not None else "allowed"
         n = len(source)
         self._items: list[Frame | DatasetFormatError | DatasetNotFoundError] = []
         self.nbytes = 0
@@ -122,8 +124,7 @@ class PreloadedSource(IndexedSource):
                 need = self.nbytes / readable * n
                 if need > max_bytes:
                     raise SourceError(f"{source.name}: preloading its {n} frames needs about {need / 2**20:.0f} MB, "
-                                      f"more than the {max_bytes / 2**20:.0f} MB allowed (half the memory "
-                                      f"available); play it without --preload")
+                                      f"more than the {max_bytes / 2**20:.0f} MB {why}; play it without --preload")
                 self._items.append(frame)
                 if progress is not None and (i % 64 == 63 or i == n - 1):
                     progress(i + 1, n)

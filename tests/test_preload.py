@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from test_stream import _accounted, _config, _ipc, _write_recording
 
+from hhpe.models.camera import Intrinsics
 from hhpe.pipeline.stream import Arrival, LatestFrameSlot, Stream, StreamError, run_stream
 from hhpe.replay.errors import DatasetFormatError, SourceError
 from hhpe.replay.frame import Frame
@@ -124,3 +125,30 @@ def test_a_fast_frame_is_handed_over_when_the_estimator_takes_it(clip):
     assert first.frame is clip[0] and first.handed_over_s >= taken_at > read_at
     second = slot.take(10.0)
     assert second.frame is clip[1] and second.handed_over_s > first.handed_over_s
+
+
+class _Tiny(IndexedSource):
+    """1000 blank 8×8 frames: a long replay that costs nothing to hold."""
+
+    name, fps = "tiny-test", 30.0
+    K = Intrinsics(fx=10.0, fy=10.0, cx=3.5, cy=3.5, width=8, height=8)
+
+    def __len__(self) -> int:
+        return 1000
+
+    def read(self, index: int) -> Frame:
+        return Frame(depth_mm=np.zeros((8, 8), np.uint16), intrinsics=self.K, capture_ns=index * 33_333_333,
+                     source=self.name, index=index)
+
+
+register_source("tiny-test")(lambda spec: _Tiny())
+
+
+def test_a_long_preload_reports_its_progress_and_streams(endpoint):
+    notices: list[str] = []
+    s = run_stream(Stream(_config("tiny-test", endpoint, fast=True, frames=3, preload=True), notify=notices.append))
+    steps = [n for n in notices if n.startswith("preloading tiny-test:")]
+    assert len(steps) == 10 and steps[-1] == "preloading tiny-test: 1000 of 1000 frames"
+    assert any(n.startswith("preloaded 1000 frames") for n in notices)
+    _accounted(s)
+    assert s["frames_in"] == 3 and s["statuses"]["no_hand"] == 3

@@ -156,13 +156,6 @@ def _diag(heads: np.ndarray) -> np.ndarray:
     return heads[k, k % heads.shape[1]]
 
 
-def _apply(A: np.ndarray, b: float, prev: np.ndarray, res: np.ndarray) -> np.ndarray:
-    out = np.empty_like(prev)
-    out[:, :2] = from_attention(A, np.column_stack([res[:, :2], np.zeros(len(res))])[:, None])[:, 0, :2]
-    out[:, 2] = prev[:, 2] + b * res[:, 2]
-    return out
-
-
 class Estimator:
     """Base of the variants: localisation and crop, then ``_pose`` in crop coordinates."""
 
@@ -348,6 +341,7 @@ class HoliSA(Estimator):
         super().__init__(*args, **kwargs)
         c = self.models.manifest["lambda_crop"]
         self._lam = np.empty((21, 48, c, c), dtype=np.float32)
+        self._A21 = np.empty((21, 2, 3))
 
     def _pose(self, x: np.ndarray, lat: dict[str, float]) -> np.ndarray:
         t = time.perf_counter()
@@ -355,12 +349,12 @@ class HoliSA(Estimator):
         s = j.reshape(21, 3).astype(np.float64)
         t = _timed(lat, "holistic", t)
         b = self.models.b["holi_sa.ref"]
-        A = attention_matrix(np.full(21, float(in_plane_angle(s[0, :2], s[3, :2]))), s[:, :2], b)
-        warp(lam, np.zeros(21, dtype=np.int64), A, 0.0, self._lam)
+        attend(lam, float(in_plane_angle(s[0, :2], s[3, :2])), s, b, 0.0, self._A21, self._lam, 0)
         res = _diag(self._run("holi_sa.ref", self._lam)[0])
-        s = _apply(A, b, s, res)
+        out = np.empty_like(s)
+        from_attended(self._A21, b, s, res, out)
         _timed(lat, "refine", t)
-        return s
+        return out
 
 
 class HoliDerot(Estimator):

@@ -105,8 +105,7 @@ class PreloadedSource(IndexedSource):
         why = "allowed"
         if max_bytes is None:
             avail = available_memory_bytes()
-            max_bytes = avail // 2 if avail is not None else 2 << 30
-            why = "allowed (half the memory available)" if avail is not None else "allowed"
+            max_bytes, why = (2 << 30, why) if avail is None else (avail // 2, "allowed (half the memory available)")
         n = len(source)
         self._items: list[Frame | DatasetFormatError | DatasetNotFoundError] = []
         self.nbytes = 0

@@ -256,14 +256,9 @@ class LatestFrameSlot:
             item = replace(item, handed_over_s=time.perf_counter())
         return item
 
-    def done(self) -> None:
-        """The estimator finished the frame it took."""
-        with self._cond:
-            self._cond.notify_all()
-
     def serve(self, handle: Callable[[Any], None], between: Callable[[], None]) -> None:
-        """The consumer's loop: ``handle`` each item (then :meth:`done`) until closed and empty,
-        calling ``between`` before each wait and at the end."""
+        """The consumer's loop: ``handle`` each item until closed and empty, calling ``between``
+        before each wait and at the end."""
         while True:
             between()
             item = self.take(0.1)
@@ -271,10 +266,7 @@ class LatestFrameSlot:
                 if self.drained:
                     break
                 continue
-            try:
-                handle(item)
-            finally:
-                self.done()
+            handle(item)
         between()
 
     @property

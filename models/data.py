@@ -3,6 +3,7 @@
 Each chunk is a folder of ``.npy`` files (no pickle) with, per frame:
 
 - ``image``   (N, S, S) uint8   the normalised cube crop, ``(x + 1) / 2 · 255`` (255 = background)
+- ``fine``    (N, 2S, 2S) uint8  the same cube at twice the resolution (the finger layers' finest level)
 - ``centre``  (N, 3) float32    the *detected* hand centre, mm, camera frame
 - ``camera``  (N, 4) float32    fx, fy, cx, cy of the frame
 - ``joints``  (N, 21, 3) float32 ground truth in crop coordinates (see hhpe.pipeline.segment)
@@ -28,7 +29,8 @@ import numpy as np
 from hhpe.pipeline.segment import DEFAULT_LOCATE, HandLocator
 
 CROP_SIZE = 64
-FIELDS = ("image", "centre", "camera", "joints", "joints_mm", "located")
+FINE_SIZE = 2 * CROP_SIZE
+FIELDS = ("image", "fine", "centre", "camera", "joints", "joints_mm", "located")
 
 
 @dataclass(frozen=True)
@@ -55,13 +57,14 @@ def decode_image(q: np.ndarray) -> np.ndarray:
 
 
 def render_chunk(spec: ChunkSpec, out_dir: Path) -> Path:
-    """Render, localise and crop one chunk into ``out_dir/spec.name`` (skipped if it exists)."""
+    """Render, localise and crop one chunk into ``out_dir/spec.name`` (skipped if it exists with
+    every field; a chunk from before the ``fine`` crops is rendered again)."""
     from dataclasses import replace
 
     from hhpe.replay.synthetic import PRESETS, SyntheticSource
 
     final = out_dir / spec.name
-    if (final / "done.json").is_file():
+    if _complete(final):
         return final
     config = replace(PRESETS[spec.preset], hand_scale=spec.hand_scale)
     src = SyntheticSource(config, seed=spec.seed, frames=spec.start + spec.count, mode="iid")
@@ -69,6 +72,7 @@ def render_chunk(spec: ChunkSpec, out_dir: Path) -> Path:
     n = spec.count
     data = {
         "image": np.full((n, CROP_SIZE, CROP_SIZE), 255, np.uint8),
+        "fine": np.full((n, FINE_SIZE, FINE_SIZE), 255, np.uint8),
         "centre": np.zeros((n, 3), np.float32),
         "camera": np.zeros((n, 4), np.float32),
         "joints": np.zeros((n, 21, 3), np.float32),
@@ -76,6 +80,7 @@ def render_chunk(spec: ChunkSpec, out_dir: Path) -> Path:
         "located": np.zeros(n, bool),
     }
     buf = np.empty((CROP_SIZE, CROP_SIZE), np.float32)
+    fine = np.empty((FINE_SIZE, FINE_SIZE), np.float32)
     for k in range(n):
         f = src.read(spec.start + k)
         K = f.intrinsics
@@ -86,6 +91,7 @@ def render_chunk(spec: ChunkSpec, out_dir: Path) -> Path:
             continue
         crop = loc.crop(f.depth_mm, K, centre, out=buf)
         data["image"][k] = encode_image(crop.image)
+        data["fine"][k] = encode_image(loc.crop(f.depth_mm, K, centre, out=fine).image)
         data["centre"][k] = centre
         data["joints"][k] = crop.to_crop(f.joints_mm)
         data["located"][k] = True
@@ -100,9 +106,13 @@ def render_chunk(spec: ChunkSpec, out_dir: Path) -> Path:
     return final
 
 
+def _complete(chunk: Path) -> bool:
+    return (chunk / "done.json").is_file() and all((chunk / f"{k}.npy").is_file() for k in FIELDS)
+
+
 def render_chunks(specs: list[ChunkSpec], out_dir: Path, *, workers: int = 2, progress=None) -> list[Path]:
     """Render every chunk (in ``workers`` processes), skipping those already done."""
-    todo = [s for s in specs if not (out_dir / s.name / "done.json").is_file()]
+    todo = [s for s in specs if not _complete(out_dir / s.name)]
     done = [out_dir / s.name for s in specs if s not in todo]
     if progress:
         progress(len(done), len(specs))
@@ -120,6 +130,7 @@ class Dataset:
     """Chunks concatenated in memory."""
 
     image: np.ndarray
+    fine: np.ndarray
     centre: np.ndarray
     camera: np.ndarray
     joints: np.ndarray
@@ -142,4 +153,5 @@ class Dataset:
         return len(self.image)
 
 
-__all__ = ["CROP_SIZE", "ChunkSpec", "Dataset", "decode_image", "encode_image", "render_chunk", "render_chunks"]
+__all__ = ["CROP_SIZE", "FINE_SIZE", "ChunkSpec", "Dataset", "decode_image", "encode_image", "render_chunk",
+           "render_chunks"]

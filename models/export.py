@@ -44,6 +44,7 @@ def stage_inputs(c: Cascade, val: Dataset, n: int = 256) -> dict[str, np.ndarray
     """Representative inputs of every network, made by running the torch cascade on ``n`` frames."""
     idx = np.arange(min(n, len(val)))
     x = torch.from_numpy(decode_image(val.image[idx]))[:, None]
+    fine = torch.from_numpy(decode_image(val.fine[idx]))[:, None]
     out: dict[str, np.ndarray] = {}
     with torch.no_grad():
         for name, m in c.nets.items():
@@ -55,12 +56,12 @@ def stage_inputs(c: Cascade, val: Dataset, n: int = 256) -> dict[str, np.ndarray
             out["hier_sa.ref0"] = lambda_crops(lam, in_plane_angle(s0), s0, c.b["hier_sa.ref0"])[0].numpy()
             truth = torch.from_numpy(val.joints[idx])
             th = in_plane_angle(s0)
-            # Layers 1-3: patches around the true previous layer (representative for calibration).
+            # Layers 1-3: patches around the true previous layer, and for a layer's refinement
+            # stages around its own true joints (representative for calibration).
             for layer in (1, 2, 3):
-                name = f"hier_sa.l{layer}"
-                if name in c.b:
-                    prev = truth[:, 5 * layer - 4: 5 * layer + 1]
-                    out[name] = patches(x, th, prev, c.b[name])[0].numpy()
+                for name in (n for n in c.nets if n.startswith(f"hier_sa.l{layer}")):
+                    j0 = 5 * layer - 4 if name == f"hier_sa.l{layer}" else 5 * layer + 1
+                    out[name] = patches(x, fine, th, truth[:, j0:j0 + 5], c.b[name])[0].numpy()
         if "holi_sa.ref" in c.nets:
             j, lam = c.nets["holi"](x)
             s = j.view(-1, 21, 3)
@@ -155,8 +156,9 @@ def export_cascade(c: Cascade, val: Dataset, out_dir: Path, *, workdir: Path, ke
     manifest = {
         "format": "hhpe-models", "version": 1, "opset": OPSET,
         "quantisation": "static INT8 QDQ, per channel (uint8 activations, int8 weights)",
-        "crop": {"size": nets.IMAGE, "cube_mm": 300.0}, "lambda": nets.LAMBDA, "lambda_crop": nets.LAMBDA_CROP,
-        "patch": nets.PATCH, "b": c.b, "models": models,
+        "crop": {"size": nets.IMAGE, "fine": nets.FINE, "cube_mm": 300.0}, "lambda": nets.LAMBDA,
+        "lambda_crop": nets.LAMBDA_CROP, "patch": nets.PATCH, "patch_levels": list(nets.PATCH_LEVELS), "b": c.b,
+        "models": models,
         "training": {k: meta.get(k) for k in ("train_frames", "val_frames", "data")},
         "evaluation": {},
     }

@@ -2,7 +2,8 @@
 
 Inputs are the normalised 64×64 cube crop (hhpe.pipeline.segment); the multi-resolution inputs
 of the paper (full, /2, /4) are made inside the networks by 2×2 average pooling, so the
-exported models take the one crop. Joint outputs are crop coordinates (layer-0 initialisers and
+exported models take the one crop. The finger layers' patches (``PATCH_LEVELS``) add a finer
+level from the same cube cropped at 128×128. Joint outputs are crop coordinates (layer-0 initialisers and
 holistic nets) or offsets/residuals in the attended space of Φ (refinement and layer nets).
 """
 
@@ -17,6 +18,12 @@ IMAGE = 64          # crop size
 LAMBDA = 16         # side of the feature maps Λ given to refinement stages
 LAMBDA_CROP = 8     # side of Φ's crops of Λ
 PATCH = 24          # side of the per-finger multi-resolution patches of layers 1–3
+FINE = 2 * IMAGE    # side of the fine crop (the same cube, twice the resolution)
+#: The channels of the layer 1–3 patches, as the multiple of the layer's Φ scale b each samples at:
+#: the crop at b, its /2 and /4 means at 2b and 4b (the paper's levels), and the fine crop at b/2
+#: (the same 24 pixels over half the extent: the crop's pixels are ~4.7 mm, the fine crop's ~2.3).
+PATCH_LEVELS = (1.0, 2.0, 4.0, 0.5)
+MAX_REFINE = 2      # refinement stages a finger layer may have (K_l)
 
 
 def _conv(cin: int, cout: int, k: int = 3) -> nn.Sequential:
@@ -91,9 +98,12 @@ def parameter_count(*modules: nn.Module) -> int:
 STAGES: dict[str, Callable[[int], nn.Module]] = {
     "hier_sa.init": lambda h: Regressor(18),
     "hier_sa.ref0": lambda h: HeadsNet(MultiRes().lambda_channels, LAMBDA_CROP, 6),
-    "hier_sa.l1": lambda h: HeadsNet(3, PATCH, 5),
-    "hier_sa.l2": lambda h: HeadsNet(3, PATCH, 5),
-    "hier_sa.l3": lambda h: HeadsNet(3, PATCH, 5),
+    "hier_sa.l1": lambda h: HeadsNet(len(PATCH_LEVELS), PATCH, 5),
+    "hier_sa.l2": lambda h: HeadsNet(len(PATCH_LEVELS), PATCH, 5),
+    "hier_sa.l3": lambda h: HeadsNet(len(PATCH_LEVELS), PATCH, 5),
+    # K_l refinement stages of layers 1–3 (hhpe-train --refine), the same network as the layer's
+    **{f"hier_sa.l{layer}.ref{k}": (lambda h: HeadsNet(len(PATCH_LEVELS), PATCH, 5))
+       for layer in (1, 2, 3) for k in range(1, MAX_REFINE + 1)},
     "holi": lambda h: Regressor(63, hidden=h),
     "holi_sa.ref": lambda h: HeadsNet(MultiRes().lambda_channels, LAMBDA_CROP, 21),
     "holi_derot.rot": lambda h: Regressor(2),

@@ -82,18 +82,36 @@ def save_state(path: Path, model: nn.Module, opt: torch.optim.Optimizer | None, 
     js.write_text(json.dumps(meta, indent=2) + "\n")
 
 
+def _grown(saved: torch.Tensor, like: torch.Tensor, what: str) -> torch.Tensor:
+    """``saved`` for a parameter of shape ``like``: as it is, or, where the network's input gained
+    channels since (dimension 1 larger, the rest equal: a convolution's input), zero-padded so the
+    new channels start with no weight and the network computes what it did."""
+    if saved.shape == like.shape:
+        return saved
+    if (saved.dim() == like.dim() >= 2 and saved.shape[0] == like.shape[0] and saved.shape[2:] == like.shape[2:]
+            and saved.shape[1] < like.shape[1]):
+        out = torch.zeros(like.shape, dtype=saved.dtype)
+        out[:, :saved.shape[1]] = saved
+        return out
+    raise ValueError(f"{what}: saved shape {tuple(saved.shape)}, the network's is {tuple(like.shape)}")
+
+
 def load_state(path: Path, model: nn.Module, opt: torch.optim.Optimizer | None) -> dict:
     npz, js = _files(path)
     with np.load(npz, allow_pickle=False) as z:
-        model.load_state_dict({k[6:]: torch.from_numpy(z[k]) for k in z.files if k.startswith("model/")})
+        target = model.state_dict()
+        model.load_state_dict({k[6:]: _grown(torch.from_numpy(z[k]), target[k[6:]], f"{npz} {k}")
+                               for k in z.files if k.startswith("model/")})
         if opt is not None:
+            params = list(model.parameters())
             sd = opt.state_dict()
             state: dict[int, dict] = {}
             for k in z.files:
                 if k.startswith("opt/"):
                     _, i, name = k.split("/", 2)
                     v = z[k]
-                    state.setdefault(int(i), {})[name] = torch.tensor(v) if name == "step" else torch.from_numpy(v)
+                    state.setdefault(int(i), {})[name] = (torch.tensor(v) if name == "step" else
+                                                          _grown(torch.from_numpy(v), params[int(i)], f"{npz} {k}"))
             sd["state"] = state
             opt.load_state_dict(sd)
     return json.loads(js.read_text())
@@ -122,15 +140,16 @@ def pyramid(img: torch.Tensor) -> list[torch.Tensor]:
     return [img, x2, nn.functional.avg_pool2d(x2, 2)]
 
 
-def patches(img: torch.Tensor, theta: torch.Tensor, centres: torch.Tensor,
+def patches(img: torch.Tensor, fine: torch.Tensor, theta: torch.Tensor, centres: torch.Tensor,
             b: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Multi-resolution patches (N·K, 3, PATCH, PATCH) around ``centres`` (N, K, 3) and their Φ."""
+    """Multi-resolution patches (N·K, len(PATCH_LEVELS), PATCH, PATCH) around ``centres`` (N, K, 3)
+    of crops ``img`` (N, 1, 64, 64) and ``fine`` (N, 1, 128, 128), and their Φ (at scale b)."""
     N, K = centres.shape[:2]
     th = theta[:, None].expand(N, K).reshape(-1)
     t = centres[..., :2].reshape(-1, 2)
     out = []
-    for level, src in enumerate(pyramid(img)):
-        A = TA.attention_matrix(th, t, b * 2**level)
+    for level, src in zip(nets.PATCH_LEVELS, (*pyramid(img), fine), strict=True):
+        A = TA.attention_matrix(th, t, b * level)
         src_k = src.repeat_interleave(K, dim=0)
         out.append(TA.warp(src_k, A, (nets.PATCH, nets.PATCH), pad=1.0))
     return torch.cat(out, dim=1), TA.attention_matrix(th, t, b)
@@ -165,6 +184,9 @@ class Trainer:
 
     def images(self, d: Dataset, idx: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(decode_image(d.image[idx]))[:, None]
+
+    def fine(self, d: Dataset, idx: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(decode_image(d.fine[idx]))[:, None]
 
     def fit(self, name: str, model: nn.Module, step: Callable[[Dataset, np.ndarray], torch.Tensor],
             resume: bool) -> nn.Module:
@@ -237,7 +259,9 @@ def _scale_from_offsets(offsets_xy: torch.Tensor, floor: float) -> float:
     return float(max(2.0 * m, floor))
 
 
-def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade) -> None:
+def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, int] | None = None) -> None:
+    """Hier_SA's stages in order; ``refine`` {layer: K_l} adds refinement stages to layers 1–3."""
+    refine = refine or {}
     init = nets.build("hier_sa.init")
 
     def step_init(d, idx):
@@ -286,34 +310,41 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade) -> None:
     prev = {k: v[:, 1:6] for k, v in pred.items()}  # finger roots
     split_of = {id(t.train): "train", id(t.val): "val"}
     for layer in (1, 2, 3):
-        name = f"hier_sa.l{layer}"
         joints = list(LAYER_JOINTS[layer])
-        # b: offsets of this layer's truth from the previous layer's estimate, rotated, b = 1.
-        th = theta["val"][:, None].expand(-1, 5).reshape(-1)
-        A1 = TA.attention_matrix(th, prev["val"][..., :2].reshape(-1, 2), 1.0)
-        off = TA.to_attention(A1, torch.from_numpy(t.val.joints[:, joints]).reshape(-1, 1, 3))[:, 0, :2]
-        b_l = _scale_from_offsets(off, 2.0 / nets.IMAGE * 4)
-        cascade.b[name] = b_l
-        model = nets.build(name)
+        # The layer's initialiser, then its K_l refinement stages: each the same kind of network on
+        # patches around the joints so far, predicting this layer's joints in the rotated space.
+        for name in layer_stages(layer, refine):
+            # b: offsets of this layer's truth from the joints so far, rotated, b = 1.
+            th = theta["val"][:, None].expand(-1, 5).reshape(-1)
+            A1 = TA.attention_matrix(th, prev["val"][..., :2].reshape(-1, 2), 1.0)
+            off = TA.to_attention(A1, torch.from_numpy(t.val.joints[:, joints]).reshape(-1, 1, 3))[:, 0, :2]
+            b_l = _scale_from_offsets(off, 2.0 / nets.IMAGE * 4)
+            cascade.b[name] = b_l
+            model = nets.build(name)
 
-        def forward(d, idx, model=model, b_l=b_l):
-            s = split_of[id(d)]
-            x = t.images(d, idx)
-            p, A = patches(x, theta[s][idx], prev[s][idx], b_l)
-            return A, select_heads(model(p), 5), prev[s][idx].reshape(-1, 3)
+            def forward(d, idx, model=model, b_l=b_l):
+                s = split_of[id(d)]
+                p, A = patches(t.images(d, idx), t.fine(d, idx), theta[s][idx], prev[s][idx], b_l)
+                return A, select_heads(model(p), 5), prev[s][idx].reshape(-1, 3)
 
-        def step_layer(d, idx, forward=forward, joints=joints, b_l=b_l):
-            A, r, pr = forward(d, idx)
-            truth = torch.from_numpy(d.joints[idx][:, joints]).reshape(-1, 3)
-            return mse(r, residual_targets(A, b_l, pr, truth))
+            def step_layer(d, idx, forward=forward, joints=joints, b_l=b_l):
+                A, r, pr = forward(d, idx)
+                truth = torch.from_numpy(d.joints[idx][:, joints]).reshape(-1, 3)
+                return mse(r, residual_targets(A, b_l, pr, truth))
 
-        t.fit(name, model, step_layer, resume)
-        cascade.nets[name] = model
-        for s, d in (("train", t.train), ("val", t.val)):
-            def fn(i, d=d, forward=forward, b_l=b_l):
-                A, r, pr = forward(d, i)
-                return apply_residual(A, b_l, pr, r).view(-1, 5, 3)
-            prev[s] = _batched(fn, len(d))
+            t.fit(name, model, step_layer, resume)
+            cascade.nets[name] = model
+            for s, d in (("train", t.train), ("val", t.val)):
+                def fn(i, d=d, forward=forward, b_l=b_l):
+                    A, r, pr = forward(d, i)
+                    return apply_residual(A, b_l, pr, r).view(-1, 5, 3)
+                prev[s] = _batched(fn, len(d))
+
+
+def layer_stages(layer: int, refine: dict[int, int]) -> list[str]:
+    """The networks of finger layer ``layer`` in order: its initialiser ``hier_sa.l<L>`` and
+    ``refine.get(L, 0)`` refinement stages ``hier_sa.l<L>.ref<k>``."""
+    return [f"hier_sa.l{layer}"] + [f"hier_sa.l{layer}.ref{k}" for k in range(1, refine.get(layer, 0) + 1)]
 
 
 def train_holi(t: Trainer, resume: bool, cascade: Cascade, hidden: int) -> None:
@@ -395,6 +426,17 @@ def data_specs(frames: int, val_frames: int, chunk: int = 2000) -> tuple[list[Ch
     return train, val
 
 
+def parse_refine(spec: str, parser: argparse.ArgumentParser) -> dict[int, int]:
+    """``"3=1,2=1"`` → {3: 1, 2: 1}; anything else is a usage error naming the item."""
+    out: dict[int, int] = {}
+    for item in filter(None, spec.split(",")):
+        layer, _, k = item.partition("=")
+        if layer not in ("1", "2", "3") or not k.isdigit() or not 0 <= int(k) <= nets.MAX_REFINE:
+            parser.error(f"--refine: {item!r} is not L=K with L in 1-3 and K in 0-{nets.MAX_REFINE}")
+        out[int(layer)] = int(k)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="hhpe-train", description=__doc__.split("\n\n")[0])
     p.add_argument("--workdir", type=Path, required=True, help="data, checkpoints and exports go here")
@@ -406,12 +448,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch", type=int, default=128)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--workers", type=int, default=2, help="processes that render the data")
+    p.add_argument("--refine", default="", metavar="L=K,...",
+                   help=f"refinement stages K_l (at most {nets.MAX_REFINE}) of finger layers L, e.g. 3=1; "
+                        "none by default")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoints in --workdir")
     p.add_argument("--export", type=Path, default=None, help="export ONNX + INT8 models to this folder")
     args = p.parse_args(argv)
     torch.manual_seed(0)
     torch.set_num_threads(args.threads)
     epochs = {k: int(v) for k, v in (item.split("=") for item in args.epochs.split(","))}
+    refine = parse_refine(args.refine, p)
     train_specs, val_specs = data_specs(args.frames, args.val_frames)
     data_dir = args.workdir / "data"
     bar = Progress("render data", len(train_specs) + len(val_specs))
@@ -427,16 +473,18 @@ def main(argv: list[str] | None = None) -> int:
     cascade = Cascade()
     variants = args.variants.split(",")
     if "hier_sa" in variants:
-        train_hier_sa(t, args.resume, cascade)
+        train_hier_sa(t, args.resume, cascade, refine)
     hier_params = nets.parameter_count(*[m for k, m in cascade.nets.items() if k.startswith("hier_sa")])
     # Baselines with about Hier_SA's parameter budget: widen Holi's hidden layer to match.
     hidden = 256
     previous = args.workdir / "cascade.json"
-    if hier_params:
+    resumed_holi = args.resume and _files(args.workdir / "ckpt" / "holi")[1].is_file() and previous.is_file()
+    if hier_params and not resumed_holi:
         base = nets.parameter_count(nets.Regressor(63, hidden=1)) - 64
         hidden = max(256, int((hier_params - base) / (nets.MultiRes().features + 64)))
     elif previous.is_file():
-        # Baselines trained on their own: keep the width the earlier run matched to Hier_SA.
+        # Baselines trained on their own, or resumed: keep the width the earlier run matched to
+        # Hier_SA (a checkpoint fixes it).
         hidden = int(json.loads(previous.read_text()).get("holi_hidden", hidden))
     if "holi" in variants or "holi_sa" in variants:
         train_holi(t, args.resume, cascade, hidden)
@@ -445,7 +493,8 @@ def main(argv: list[str] | None = None) -> int:
     if "holi_derot" in variants:
         train_holi_derot(t, args.resume, cascade)
     (args.workdir / "cascade.json").write_text(json.dumps(
-        {"b": cascade.b, "holi_hidden": hidden, "params": {k: nets.parameter_count(m) for k, m in cascade.nets.items()},
+        {"b": cascade.b, "holi_hidden": hidden, "refine": {str(k): v for k, v in refine.items()},
+         "params": {k: nets.parameter_count(m) for k, m in cascade.nets.items()},
          "train_frames": len(train), "val_frames": len(val),
          "data": [s.__dict__ for s in train_specs + val_specs]}, indent=2, default=list) + "\n")
     if args.export:
@@ -457,9 +506,19 @@ def main(argv: list[str] | None = None) -> int:
 
 
 
-def torch_hier_sa(c: Cascade, x: torch.Tensor) -> torch.Tensor:
-    """The whole Hier_SA cascade in torch on crops ``x`` (N, 1, 64, 64) → (N, 21, 3) crop
-    coordinates: the reference the ONNX run time is tested against."""
+def refine_of(names) -> dict[int, int]:
+    """{layer: K_l} of the refinement stages among stage names ``names``."""
+    out: dict[int, int] = {}
+    for n in names:
+        if n.startswith("hier_sa.l") and ".ref" in n:
+            layer, k = int(n[len("hier_sa.l")]), int(n.rsplit(".ref", 1)[1])
+            out[layer] = max(out.get(layer, 0), k)
+    return out
+
+
+def torch_hier_sa(c: Cascade, x: torch.Tensor, fine: torch.Tensor) -> torch.Tensor:
+    """The whole Hier_SA cascade in torch on crops ``x`` (N, 1, 64, 64) and ``fine`` (N, 1, 128,
+    128) → (N, 21, 3) crop coordinates: the reference the ONNX run time is tested against."""
     with torch.no_grad():
         out, lam = c.nets["hier_sa.init"](x)
         s0 = out.view(-1, 6, 3)
@@ -470,10 +529,11 @@ def torch_hier_sa(c: Cascade, x: torch.Tensor) -> torch.Tensor:
         joints = [s0]
         prev = s0[:, 1:6]
         for layer in (1, 2, 3):
-            b = c.b[f"hier_sa.l{layer}"]
-            p, A = patches(x, th, prev, b)
-            r = select_heads(c.nets[f"hier_sa.l{layer}"](p), 5)
-            prev = apply_residual(A, b, prev.reshape(-1, 3), r).view(-1, 5, 3)
+            for name in layer_stages(layer, refine_of(c.nets)):
+                b = c.b[name]
+                p, A = patches(x, fine, th, prev, b)
+                r = select_heads(c.nets[name](p), 5)
+                prev = apply_residual(A, b, prev.reshape(-1, 3), r).view(-1, 5, 3)
             joints.append(prev)
         return torch.cat(joints, dim=1)
 

@@ -4,7 +4,9 @@ Variants (a registry, so ``--variant hier_sa`` is a lookup):
 
 - ``hier_sa``     the paper's Hier_SA: layer 0 (initialiser + K0 = 1 spatial-attention
                   refinement on Λ), then layers 1–3 on rotated multi-resolution patches centred
-                  on the previous layer's joints, the five fingers of a layer in one call.
+                  on the previous layer's joints, the five fingers of a layer in one call, and
+                  the K_l refinement stages ``hier_sa.l<L>.ref<k>`` the models have (patches
+                  around the layer's own estimate).
 - ``holi``        one CNN for the whole pose.
 - ``holi_derot``  a CNN for the in-plane rotation, then a CNN on the de-rotated crop.
 - ``holi_sa``     Holi's pose refined joint by joint with spatial attention on its Λ.
@@ -161,6 +163,7 @@ class Estimator:
 
     name = "estimator"
     required: tuple[str, ...] = ()
+    uses_fine = False   # whether the variant's networks read the fine crop (when the models have one)
 
     def __init__(self, models: ModelSet | None = None, locate: LocateConfig = DEFAULT_LOCATE) -> None:
         self.models = models or ModelSet()
@@ -172,6 +175,8 @@ class Estimator:
         for name in self.required:
             self.models.session(name)  # verify and load up front: errors at start, not mid-stream
         self._img = np.empty((self.size, self.size), dtype=np.float32)
+        fine = int(crop.get("fine", 0)) if self.uses_fine else 0
+        self._fine = np.empty((fine, fine), dtype=np.float32) if fine else None
 
     def __call__(self, depth_mm: np.ndarray, intrinsics: Intrinsics, deadline: float | None = None) -> Estimate:
         """The hand pose in ``depth_mm``; ``deadline`` (``time.perf_counter()`` s) applies the
@@ -185,7 +190,7 @@ class Estimator:
             lat["total"] = (now - t0) * 1e3
             return Estimate("no_hand", NO_JOINTS, self.name, lat)
         t = now
-        crop = self.locator.crop(depth_mm, intrinsics, centre, out=self._img)
+        crop = self.locator.crop(depth_mm, intrinsics, centre, out=self._img, fine=self._fine)
         now = time.perf_counter()
         lat["crops"] = (now - t) * 1e3
         degraded: list[str] = []
@@ -227,13 +232,27 @@ def _timed(lat: dict[str, float], key: str, t: float) -> float:
 class HierSA(Estimator):
     name = "hier_sa"
     required = ("hier_sa.init", "hier_sa.ref0", "hier_sa.l1", "hier_sa.l2", "hier_sa.l3")
+    uses_fine = True
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         m = self.models.manifest
         n = self.size
         self._lam = np.empty((6, 48, m["lambda_crop"], m["lambda_crop"]), dtype=np.float32)
-        self._patch = np.empty((5, 3, m["patch"], m["patch"]), dtype=np.float32)   # the 3 levels as channels
+        # The layer patches' channels: the Φ scale (× b) each samples at; models from before the
+        # fine crop have the paper's three. The scale-1 level goes last: it leaves A holding Φ at
+        # scale b, the one the residuals are in.
+        levels = [float(v) for v in m.get("patch_levels", (1.0, 2.0, 4.0))]
+        if 0.5 in levels and self._fine is None:
+            raise ModelError(f"{self.models.directory / MANIFEST}: patch level 0.5 needs crop.fine")
+        self._levels = sorted(enumerate(levels), key=lambda cl: cl[1] == 1.0)
+        self._patch = np.empty((5, len(levels), m["patch"], m["patch"]), dtype=np.float32)
+        # Layer L's networks: its initialiser and the K_L refinement stages the models have.
+        self._stages = {layer: [f"hier_sa.l{layer}"] for layer in (1, 2, 3)}
+        for layer, names in self._stages.items():
+            while self.models.has(f"hier_sa.l{layer}.ref{len(names)}"):
+                names.append(f"hier_sa.l{layer}.ref{len(names)}")
+                self.models.session(names[-1])
         self._half = np.empty((1, 1, n // 2, n // 2), dtype=np.float32)
         self._quarter = np.empty((1, 1, n // 4, n // 4), dtype=np.float32)
         self._A6 = np.empty((6, 2, 3))
@@ -257,15 +276,17 @@ class HierSA(Estimator):
 
     def _estimate(self, crop: HandCrop, lat: dict[str, float], deadline: float | None,
                   degraded: list[str]) -> np.ndarray:
-        out = self._layers(crop.image[None, None], lat, crop, deadline, degraded)
+        fine = None if crop.fine is None else crop.fine[None, None]
+        out = self._layers(crop.image[None, None], fine, lat, crop, deadline, degraded)
         return self._finish(out, crop, any(d.startswith("layers_") for d in degraded))
 
-    def _pose(self, x: np.ndarray, lat: dict[str, float]) -> np.ndarray:
-        """The raw cascade on crop image ``x``, crop coordinates (what the torch reference gives)."""
-        return self._layers(x, lat, None, None, [])
+    def _pose(self, x: np.ndarray, lat: dict[str, float], fine: np.ndarray | None = None) -> np.ndarray:
+        """The raw cascade on crop image ``x`` (and its ``fine`` crop), crop coordinates (what the
+        torch reference gives)."""
+        return self._layers(x, fine, lat, None, None, [])
 
-    def _layers(self, x: np.ndarray, lat: dict[str, float], crop: HandCrop | None, deadline: float | None,
-                degraded: list[str]) -> np.ndarray:
+    def _layers(self, x: np.ndarray, fine: np.ndarray | None, lat: dict[str, float], crop: HandCrop | None,
+                deadline: float | None, degraded: list[str]) -> np.ndarray:
         s0, theta = self._layer0(x, lat)
         s0 = self._constrain(0, s0, crop, lat, deadline, degraded)
         out = np.empty((21, 3))
@@ -273,24 +294,25 @@ class HierSA(Estimator):
         t = time.perf_counter()
         x = np.ascontiguousarray(x, dtype=np.float32)
         pyramid(x, self._half, self._quarter)
+        sources = {1.0: x, 2.0: self._half, 4.0: self._quarter, 0.5: fine}
         t = _timed(lat, "layer1.crops", t)
         prev = np.ascontiguousarray(s0[1:6])
         A = self._A5
         for layer in (1, 2, 3):
             if deadline is not None and time.perf_counter() > deadline and self._cut(layer, out, crop, degraded):
                 break
-            t = time.perf_counter()
-            b = self.models.b[f"hier_sa.l{layer}"]
-            # levels /4 and /2 first: A is left holding Φ at scale b, the one the residuals are in
-            attend(self._quarter, theta, prev, 4 * b, 1.0, A, self._patch, 2)
-            attend(self._half, theta, prev, 2 * b, 1.0, A, self._patch, 1)
-            attend(x, theta, prev, b, 1.0, A, self._patch, 0)
-            t = _timed(lat, f"layer{layer}.crops", t)
-            res = _diag(self._run(f"hier_sa.l{layer}", self._patch)[0])
-            t = _timed(lat, f"layer{layer}.onnx", t)
-            nxt = np.empty((5, 3))
-            from_attended(A, b, prev, res, nxt)
-            prev = np.ascontiguousarray(self._constrain(layer, nxt, crop, lat, deadline, degraded))
+            for name in self._stages[layer]:   # the initialiser, then its refinement stages
+                t = time.perf_counter()
+                b = self.models.b[name]
+                for channel, level in self._levels:
+                    attend(sources[level], theta, prev, level * b, 1.0, A, self._patch, channel)
+                t = _timed(lat, f"layer{layer}.crops", t)
+                res = _diag(self._run(name, self._patch)[0])
+                t = _timed(lat, f"layer{layer}.onnx", t)
+                nxt = np.empty((5, 3))
+                from_attended(A, b, prev, res, nxt)
+                prev = nxt
+            prev = np.ascontiguousarray(self._constrain(layer, prev, crop, lat, deadline, degraded))
             out[5 * layer + 1: 5 * layer + 6] = prev
         return out
 

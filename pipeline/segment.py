@@ -205,13 +205,15 @@ class HandCrop:
     """Where the hand is and how the crop maps to the camera.
 
     ``centre_mm``: (3,) camera frame; ``image``: (S, S) float32 normalised depth;
-    ``cube_mm``: side of the cube; intrinsics of the frame.
+    ``cube_mm``: side of the cube; intrinsics of the frame; ``fine``: the same cube at another
+    (finer) resolution when asked for, else None.
     """
 
     centre_mm: np.ndarray
     image: np.ndarray
     cube_mm: float
     intrinsics: Intrinsics
+    fine: np.ndarray | None = None
 
     def to_crop(self, joints_mm: np.ndarray) -> np.ndarray:
         """(..., 3) camera-frame points → normalised crop coordinates."""
@@ -277,14 +279,17 @@ class HandLocator:
         return centre
 
     def crop(self, depth_mm: np.ndarray, intrinsics: Intrinsics, centre_mm: np.ndarray,
-             out: np.ndarray | None = None) -> HandCrop:
-        """The normalised cube crop around ``centre_mm``."""
+             out: np.ndarray | None = None, fine: np.ndarray | None = None) -> HandCrop:
+        """The normalised cube crop around ``centre_mm`` (into ``out``, else a new ``size``² array);
+        with ``fine`` (an (F, F) float32 array), the same cube also at F×F, as ``HandCrop.fine``."""
         if out is None:
             out = np.empty((self.size, self.size), dtype=np.float32)
         K = intrinsics
-        crop_cube(depth_mm, K.fx, K.fy, K.cx, K.cy, np.asarray(centre_mm, dtype=np.float64),
-                  self.config.cube_mm / 2, out)
-        return HandCrop(np.asarray(centre_mm, dtype=np.float64), out, self.config.cube_mm, K)
+        c = np.asarray(centre_mm, dtype=np.float64)
+        crop_cube(depth_mm, K.fx, K.fy, K.cx, K.cy, c, self.config.cube_mm / 2, out)
+        if fine is not None:
+            crop_cube(depth_mm, K.fx, K.fy, K.cx, K.cy, c, self.config.cube_mm / 2, fine)
+        return HandCrop(c, out, self.config.cube_mm, K, fine)
 
     def __call__(self, depth_mm: np.ndarray, intrinsics: Intrinsics) -> HandCrop | None:
         centre = self.locate(depth_mm, intrinsics)

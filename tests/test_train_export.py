@@ -27,7 +27,7 @@ def tiny(tmp_path_factory):
     torch.manual_seed(0)
     t = Trainer(work, train, val, batch=16, samples_per_epoch=32, epochs={"default": 1})
     c = Cascade()
-    train_hier_sa(t, False, c)
+    train_hier_sa(t, False, c, refine={3: 1})   # layer 3 with one refinement stage (K_3 = 1)
     (work / "cascade.json").write_text(json.dumps({"b": c.b, "holi_hidden": 256}))
     out = work / "export"
     manifest = export_cascade(c, val, out, workdir=work, keep_fp32=True)
@@ -36,7 +36,10 @@ def tiny(tmp_path_factory):
 
 def test_tiny_training_exports_int8_models_that_load(tiny):
     work, _, _, out, manifest = tiny
-    assert set(manifest["models"]) == {"hier_sa.init", "hier_sa.ref0", "hier_sa.l1", "hier_sa.l2", "hier_sa.l3"}
+    assert set(manifest["models"]) == {"hier_sa.init", "hier_sa.ref0", "hier_sa.l1", "hier_sa.l2", "hier_sa.l3",
+                                       "hier_sa.l3.ref1"}
+    assert manifest["models"]["hier_sa.l1"]["inputs"][0]["shape"][1:] == [4, 24, 24]   # the 4 patch levels
+    assert manifest["patch_levels"] == [1.0, 2.0, 4.0, 0.5] and manifest["crop"]["fine"] == 128
     for name, entry in manifest["models"].items():
         path = out / entry["file"]
         assert hashlib.sha256(path.read_bytes()).hexdigest() == entry["sha256"]
@@ -44,7 +47,7 @@ def test_tiny_training_exports_int8_models_that_load(tiny):
         ops = {n.op_type for n in __import__("onnx").load(str(path)).graph.node}
         assert "QuantizeLinear" in ops and "DequantizeLinear" in ops, name  # static QDQ
         assert s.get_providers() == ["CPUExecutionProvider"]
-    assert set(manifest["b"]) == {"hier_sa.ref0", "hier_sa.l1", "hier_sa.l2", "hier_sa.l3"}
+    assert set(manifest["b"]) == {"hier_sa.ref0", "hier_sa.l1", "hier_sa.l2", "hier_sa.l3", "hier_sa.l3.ref1"}
     assert all(0 < b < 2 for b in manifest["b"].values())
     # Checkpoints are numpy archives (no pickle) marked done.
     assert json.loads((work / "ckpt" / "hier_sa.l3.json").read_text())["done"]
@@ -63,10 +66,12 @@ def test_onnx_run_time_reproduces_the_torch_cascade(tiny, tmp_path):
         entry["sha256"] = hashlib.sha256(src.read_bytes()).hexdigest()
     (fp32 / "manifest.json").write_text(json.dumps(m))
     est = HierSA(ModelSet(fp32))
+    assert est._stages[3] == ["hier_sa.l3", "hier_sa.l3.ref1"] and est._stages[1] == ["hier_sa.l1"]
     x = torch.from_numpy(D.decode_image(val.image[:4]))[:, None]
-    ref = torch_hier_sa(c, x).numpy()
+    fine = torch.from_numpy(D.decode_image(val.fine[:4]))[:, None]
+    ref = torch_hier_sa(c, x, fine).numpy()
     for i in range(4):
-        got = est._pose(x[i:i + 1].numpy(), {})
+        got = est._pose(x[i:i + 1].numpy(), {}, fine[i:i + 1].numpy())
         np.testing.assert_allclose(got, ref[i], atol=2e-3)
 
 
@@ -106,3 +111,44 @@ def test_a_finished_stage_asked_for_more_epochs_continues(tiny, tmp_path):
         assert len(meta["history"]) == epochs
         # Loaded as trained for 1 epoch; asked for 2, it trains one more (2 batches + validation).
         assert (len([c for c in calls if c == 8]) == 2) == trains
+
+
+def test_a_checkpoint_from_fewer_input_channels_continues_with_the_new_ones_at_zero(tmp_path):
+    """A layer network saved with the paper's three patch levels loads into one with the fine
+    level added: the new channel's weights (and Adam moments) start at zero, so it computes what it
+    did whatever the new channel holds, and a shape that differs otherwise is refused by name."""
+    from hhpe.models import nets
+    from hhpe.models.train import load_state, save_state
+
+    torch.manual_seed(1)
+    old = nets.HeadsNet(3, nets.PATCH, 5)
+    opt = torch.optim.Adam(old.parameters())
+    x = torch.randn(4, 3, nets.PATCH, nets.PATCH)
+    old(x).square().mean().backward()
+    opt.step()
+    save_state(tmp_path / "l1", old, opt, {"epoch": 0, "history": [], "done": True})
+    new = nets.build("hier_sa.l1")
+    new_opt = torch.optim.Adam(new.parameters())
+    load_state(tmp_path / "l1", new, new_opt)
+    x4 = torch.cat([x, torch.randn(4, 1, nets.PATCH, nets.PATCH)], dim=1)
+    with torch.no_grad():
+        np.testing.assert_allclose(new(x4).numpy(), old(x).numpy(), atol=1e-6)
+    w = new.body[0][0].weight
+    assert w.shape[1] == len(nets.PATCH_LEVELS) and not w[:, 3:].any()
+    moment = new_opt.state_dict()["state"][0]["exp_avg"]
+    assert moment.shape == w.shape and not moment[:, 3:].any() and moment[:, :3].any()
+    new(x4).square().mean().backward()
+    new_opt.step()
+    assert w[:, 3:].abs().sum() > 0   # the new level trains
+    with pytest.raises(ValueError, match=r"l1\.npz model/head"):
+        load_state(tmp_path / "l1", nets.HeadsNet(3, nets.PATCH, 6), None)
+
+
+@pytest.mark.parametrize("spec", ["4=1", "3=9", "3", "x=1"])
+def test_a_bad_refine_spec_is_a_usage_error_naming_it(spec, tmp_path, capsys):
+    from hhpe.models.train import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--workdir", str(tmp_path), "--refine", spec])
+    assert e.value.code == 2 and repr(spec) in capsys.readouterr().err
+    assert not (tmp_path / "data").exists()   # refused before rendering anything

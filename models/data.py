@@ -89,9 +89,9 @@ def render_chunk(spec: ChunkSpec, out_dir: Path) -> Path:
         centre = loc.locate(f.depth_mm, K)
         if centre is None:
             continue
-        crop = loc.crop(f.depth_mm, K, centre, out=buf)
+        crop = loc.crop(f.depth_mm, K, centre, out=buf, fine=fine)
         data["image"][k] = encode_image(crop.image)
-        data["fine"][k] = encode_image(loc.crop(f.depth_mm, K, centre, out=fine).image)
+        data["fine"][k] = encode_image(crop.fine)
         data["centre"][k] = centre
         data["joints"][k] = crop.to_crop(f.joints_mm)
         data["located"][k] = True

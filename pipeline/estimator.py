@@ -243,8 +243,10 @@ class HierSA(Estimator):
         # fine crop have the paper's three. The scale-1 level goes last: it leaves A holding Φ at
         # scale b, the one the residuals are in.
         levels = [float(v) for v in m.get("patch_levels", (1.0, 2.0, 4.0))]
-        if 0.5 in levels and self._fine is None:
-            raise ModelError(f"{self.models.directory / MANIFEST}: patch level 0.5 needs crop.fine")
+        usable = {1.0, 2.0, 4.0} | ({0.5} if self._fine is not None else set())
+        if not set(levels) <= usable:
+            raise ModelError(f"{self.models.directory / MANIFEST}: patch_levels {levels}: this run time has "
+                             f"levels {sorted(usable)} (0.5 needs crop.fine)")
         self._levels = sorted(enumerate(levels), key=lambda cl: cl[1] == 1.0)
         self._patch = np.empty((5, len(levels), m["patch"], m["patch"]), dtype=np.float32)
         # Layer L's networks: its initialiser and the K_L refinement stages the models have.

@@ -47,3 +47,25 @@ def test_shipped_models_give_a_sane_pose_on_rendered_frames():
         assert np.median(errors) < 40.0, (variant, np.median(errors))
         # A hand-sized skeleton (raw CNN outputs do not keep bone lengths exactly).
         assert abs(np.median(bones) - np.median(reference_bone_lengths())) < 10, variant
+
+
+def test_a_manifest_with_patch_levels_this_run_time_cannot_make_is_refused(tmp_path):
+    """The shipped finger layers read a fine crop (level 0.5); a manifest asking for a level the
+    run time has no source for, or for level 0.5 without the fine crop, is a ModelError at load."""
+    import json
+    import shutil
+
+    import pytest
+
+    from hhpe.pipeline.estimator import HierSA, ModelError
+
+    shipped = ModelSet()
+    assert shipped.manifest["patch_levels"] == [1.0, 2.0, 4.0, 0.5] and shipped.manifest["crop"]["fine"] == 128
+    assert HierSA(shipped)._fine.shape == (128, 128)
+    for change in ({"patch_levels": [1.0, 2.0, 4.0, 3.0]}, {"crop": {"size": 64, "cube_mm": 300.0}}):
+        d = tmp_path / str(len(list(tmp_path.iterdir())))
+        shutil.copytree(shipped.directory, d)
+        m = {**shipped.manifest, **change}
+        (d / "manifest.json").write_text(json.dumps(m))
+        with pytest.raises(ModelError, match="patch_levels"):
+            HierSA(ModelSet(d))

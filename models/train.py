@@ -493,8 +493,7 @@ def main(argv: list[str] | None = None) -> int:
     if "holi_derot" in variants:
         train_holi_derot(t, args.resume, cascade)
     (args.workdir / "cascade.json").write_text(json.dumps(
-        {"b": cascade.b, "holi_hidden": hidden, "refine": {str(k): v for k, v in refine.items()},
-         "params": {k: nets.parameter_count(m) for k, m in cascade.nets.items()},
+        {"b": cascade.b, "holi_hidden": hidden, "params": {k: nets.parameter_count(m) for k, m in cascade.nets.items()},
          "train_frames": len(train), "val_frames": len(val),
          "data": [s.__dict__ for s in train_specs + val_specs]}, indent=2, default=list) + "\n")
     if args.export:

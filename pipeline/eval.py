@@ -18,10 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from hhpe.models.hand import BONES, reference_bone_lengths
+from hhpe.models.hand import BONES, FINGER_NAMES, JOINT_FINGER, JOINT_NAMES, reference_bone_lengths
 from hhpe.replay.errors import HhpeError
 
 THRESHOLDS_MM = tuple(range(10, 81, 10))
+#: A frame fails when its worst joint is further off than this (the issue's 30 mm target).
+FAIL_MM = 30.0
 
 
 def bone_length_error(joints: np.ndarray) -> float:
@@ -30,6 +32,40 @@ def bone_length_error(joints: np.ndarray) -> float:
     child = np.array([b[1] for b in BONES])
     lengths = np.linalg.norm(joints[..., child, :] - joints[..., parent, :], axis=-1)
     return float(np.nanmean(np.abs(lengths - reference_bone_lengths())))
+
+
+def failures(err: np.ndarray, pred: np.ndarray, truth: np.ndarray, found: np.ndarray) -> dict:
+    """Where the frames with a pose whose worst joint is beyond :data:`FAIL_MM` fail (frames
+    with no hand, failures too, have nothing to break down).
+
+    ``worst_joint``: the share of those frames each joint is the worst of (joints that never
+    are are left out). ``reach_error_mm``: per finger, the mean of predicted minus true
+    root → tip distance (mm) over the failing frames whose worst joint is on that finger
+    (``failing``; None when there are none) and over all frames with a pose (``all``); negative
+    means the finger is estimated more curled than it is. A finger the source does not label is None.
+    """
+    e = err[found]
+    has = ~np.isnan(e)
+    worst = np.where(has, e, -np.inf).max(axis=1) if e.size else np.zeros(0)
+    fail = worst > FAIL_MM
+    wj = np.where(has, e, -np.inf).argmax(axis=1) if e.size else np.zeros(0, int)
+    counts = np.bincount(wj[fail], minlength=len(JOINT_NAMES))
+    reach: dict[str, dict | None] = {}
+    for f, name in enumerate(FINGER_NAMES, start=1):
+        root, tip = f, 15 + f
+        d = (np.linalg.norm(pred[found, tip] - pred[found, root], axis=-1)
+             - np.linalg.norm(truth[found, tip] - truth[found, root], axis=-1))
+        ok = ~np.isnan(d)
+        mine = ok & fail & (JOINT_FINGER[wj] == f)
+        reach[name] = None if not ok.any() else {
+            "failing": float(np.mean(d[mine])) if mine.any() else None,
+            "all": float(np.mean(d[ok]))}
+    return {
+        "threshold_mm": FAIL_MM,
+        "frames": int(fail.sum()),
+        "worst_joint": {JOINT_NAMES[j]: float(c / fail.sum()) for j, c in enumerate(counts) if c},
+        "reach_error_mm": reach,
+    }
 
 
 def metrics(pred: np.ndarray, truth: np.ndarray, found: np.ndarray, ms: np.ndarray) -> dict:
@@ -49,6 +85,7 @@ def metrics(pred: np.ndarray, truth: np.ndarray, found: np.ndarray, ms: np.ndarr
         "ms_per_frame": float(np.mean(ms)),
         "ms_p50": float(np.median(ms)),
         "no_hand_frames": int((~found).sum()),
+        "failures": failures(err, pred, truth, found),
     }
 
 
@@ -157,6 +194,15 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
                 bones = f"{m['bone_length_error_mm']:.2f}" if m["bone_length_error_mm"] is not None else "-"
                 print(f"  {v:<12} {mean:>8} {fw['20'] * 100:5.1f}% {fw['30'] * 100:5.1f}% {fw['40'] * 100:5.1f}% "
                       f"{bones:>8} {m['ms_per_frame']:6.2f} {m['no_hand_frames']:7d}")
+            print(f"  frames with a joint beyond {FAIL_MM:.0f} mm: their worst joints, and the reach error of the "
+                  f"finger that holds it (predicted - true root-to-tip distance, mm; - = estimated more curled):")
+            for v, m in r["variants"].items():
+                fl = m["failures"]
+                top = sorted(fl["worst_joint"].items(), key=lambda kv: -kv[1])[:4]
+                reach = " ".join(f"{n} {x['failing']:+.1f}" if x and x["failing"] is not None else f"{n} -"
+                                 for n, x in fl["reach_error_mm"].items())
+                print(f"  {v:<12} {fl['frames']:5d} frames: " + ", ".join(f"{j} {100 * x:.0f}%" for j, x in top)
+                      + f"; reach {reach}")
         if args.json:
             Path(args.json).write_text(json.dumps(results[0] if len(results) == 1 else results, indent=2) + "\n")
         if args.plot:

@@ -11,11 +11,16 @@ from hhpe.pipeline.estimator import available_variants
 from hhpe.pipeline.eval import eval_main, metrics
 
 
-def test_metrics_on_known_errors():
+def _hands(n: int) -> np.ndarray:
+    """``n`` copies of the model hand in its rest pose, 500 mm in front of the camera."""
     pose = np.zeros(52)
     pose[0] = 1.0
     pose[4:7] = [0, 0, 500]
-    truth = np.broadcast_to(forward_kinematics(pose, DEFAULT_SHAPE), (3, 21, 3)).copy()
+    return np.broadcast_to(forward_kinematics(pose, DEFAULT_SHAPE), (n, 21, 3)).copy()
+
+
+def test_metrics_on_known_errors():
+    truth = _hands(3)
     pred = truth.copy()
     pred[0, :, 0] += 5.0       # every joint 5 mm off
     pred[1, :, 0] += 25.0      # every joint 25 mm off
@@ -34,6 +39,28 @@ def test_metrics_on_known_errors():
     assert m["per_joint_error_mm"][12] is None and m["mean_error_mm"] == 15.0
 
 
+def test_failure_breakdown_names_the_worst_joint_and_the_curled_finger():
+    truth = _hands(4)
+    pred = truth.copy()
+    middle_root, middle_tip = 3, 18
+    reach = truth[0, middle_tip] - truth[0, middle_root]
+    pred[0, middle_tip] -= 40.0 * reach / np.linalg.norm(reach)   # middle tip 40 mm short of the true reach
+    pred[1, :, 0] += 10.0                                          # 10 mm off everywhere: not failing
+    pred[2, 0, 1] += 35.0                                          # the wrist 35 mm off: the palm root moves
+    pred[3] = np.nan                                               # no hand: not broken down
+    fl = metrics(pred, truth, np.array([True, True, True, False]), np.ones(4))["failures"]
+    assert fl["threshold_mm"] == 30.0 and fl["frames"] == 2
+    assert fl["worst_joint"] == {"wrist": 0.5, "middle_tip": 0.5}
+    r = fl["reach_error_mm"]
+    np.testing.assert_allclose(r["middle"]["failing"], -40.0, atol=1e-6)
+    np.testing.assert_allclose(r["middle"]["all"], -40.0 / 3, atol=1e-6)
+    assert r["index"]["failing"] is None and r["index"]["all"] == 0.0
+    # A finger the source does not label has no reach.
+    truth[:, 20] = np.nan
+    fl = metrics(pred, truth, np.array([True, True, True, False]), np.ones(4))["failures"]
+    assert fl["reach_error_mm"]["pinky"] is None and fl["frames"] == 2
+
+
 def test_eval_command_with_the_shipped_models(tmp_path):
     out, png = tmp_path / "r.json", tmp_path / "r.png"
     variants = available_variants()
@@ -45,7 +72,7 @@ def test_eval_command_with_the_shipped_models(tmp_path):
     for name in variants:
         v = r["variants"][name]
         assert set(v) >= {"mean_error_mm", "per_joint_error_mm", "frames_within_mm", "joints_within_mm",
-                          "bone_length_error_mm", "ms_per_frame"}
+                          "bone_length_error_mm", "ms_per_frame", "failures"}
         assert len(v["per_joint_error_mm"]) == 21
         assert list(v["frames_within_mm"]) == [str(d) for d in range(10, 81, 10)]
         assert 0 < v["mean_error_mm"] < 100

@@ -43,6 +43,8 @@ def failures(err: np.ndarray, pred: np.ndarray, truth: np.ndarray, found: np.nda
     root → tip distance (mm) over the failing frames whose worst joint is on that finger
     (``failing``; None when there are none) and over all frames with a pose (``all``); negative
     means the finger is estimated more curled than it is. A finger the source does not label is None.
+    ``finger_error_mm``: over the failing frames whose worst joint is a finger's, the mean error of
+    that finger's joints layer by layer (root, layer 1, 2, tip): where along the chain it goes wrong.
     """
     e = err[found]
     has = ~np.isnan(e)
@@ -60,11 +62,16 @@ def failures(err: np.ndarray, pred: np.ndarray, truth: np.ndarray, found: np.nda
         reach[name] = None if not ok.any() else {
             "failing": float(np.mean(d[mine])) if mine.any() else None,
             "all": float(np.mean(d[ok]))}
+    on_finger = fail & (JOINT_FINGER[wj] > 0)
+    chain = np.arange(4)[None, :] * 5 + JOINT_FINGER[wj[on_finger]][:, None]      # (M, 4) joint indices
+    along = np.take_along_axis(e[on_finger], chain, axis=1)
+    finger_error = [float(x) for x in np.nanmean(along, axis=0)] if len(along) else None
     return {
         "threshold_mm": FAIL_MM,
         "frames": int(fail.sum()),
         "worst_joint": {JOINT_NAMES[j]: float(c / fail.sum()) for j, c in enumerate(counts) if c},
         "reach_error_mm": reach,
+        "finger_error_mm": finger_error,
     }
 
 
@@ -201,8 +208,9 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
                 top = sorted(fl["worst_joint"].items(), key=lambda kv: -kv[1])[:4]
                 reach = " ".join(f"{n} {x['failing']:+.1f}" if x and x["failing"] is not None else f"{n} -"
                                  for n, x in fl["reach_error_mm"].items())
+                chain = "/".join(f"{x:.1f}" for x in fl["finger_error_mm"]) if fl["finger_error_mm"] else "-"
                 print(f"  {v:<12} {fl['frames']:5d} frames: " + ", ".join(f"{j} {100 * x:.0f}%" for j, x in top)
-                      + f"; reach {reach}")
+                      + f"; reach {reach}; that finger's error root/l1/l2/tip {chain} mm")
         if args.json:
             Path(args.json).write_text(json.dumps(results[0] if len(results) == 1 else results, indent=2) + "\n")
         if args.plot:

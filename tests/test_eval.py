@@ -55,6 +55,7 @@ def test_failure_breakdown_names_the_worst_joint_and_the_curled_finger():
     np.testing.assert_allclose(r["middle"]["failing"], -40.0, atol=1e-6)
     np.testing.assert_allclose(r["middle"]["all"], -40.0 / 3, atol=1e-6)
     assert r["index"]["failing"] is None and r["index"]["all"] == 0.0
+    np.testing.assert_allclose(fl["finger_error_mm"], [0, 0, 0, 40.0], atol=1e-6)  # only the middle tip's frame
     # A finger the source does not label has no reach.
     truth[:, 20] = np.nan
     fl = metrics(pred, truth, np.array([True, True, True, False]), np.ones(4))["failures"]

@@ -44,7 +44,8 @@ def failures(err: np.ndarray, pred: np.ndarray, truth: np.ndarray, found: np.nda
     (``failing``; None when there are none) and over all frames with a pose (``all``); negative
     means the finger is estimated more curled than it is. A finger the source does not label is None.
     ``finger_error_mm``: over the failing frames whose worst joint is a finger's, the mean error of
-    that finger's joints layer by layer (root, layer 1, 2, tip): where along the chain it goes wrong.
+    that finger's joints layer by layer (root, layer 1, 2, tip; None for a layer the source does not
+    label there): where along the chain it goes wrong.
     """
     e = err[found]
     has = ~np.isnan(e)
@@ -65,7 +66,8 @@ def failures(err: np.ndarray, pred: np.ndarray, truth: np.ndarray, found: np.nda
     on_finger = fail & (JOINT_FINGER[wj] > 0)
     chain = np.arange(4)[None, :] * 5 + JOINT_FINGER[wj[on_finger]][:, None]      # (M, 4) joint indices
     along = np.take_along_axis(e[on_finger], chain, axis=1)
-    finger_error = [float(x) for x in np.nanmean(along, axis=0)] if len(along) else None
+    n = (~np.isnan(along)).sum(axis=0)
+    finger_error = [float(x / k) if k else None for x, k in zip(np.nansum(along, axis=0), n)] if len(along) else None
     return {
         "threshold_mm": FAIL_MM,
         "frames": int(fail.sum()),
@@ -208,7 +210,7 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
                 top = sorted(fl["worst_joint"].items(), key=lambda kv: -kv[1])[:4]
                 reach = " ".join(f"{n} {x['failing']:+.1f}" if x and x["failing"] is not None else f"{n} -"
                                  for n, x in fl["reach_error_mm"].items())
-                chain = "/".join(f"{x:.1f}" for x in fl["finger_error_mm"]) if fl["finger_error_mm"] else "-"
+                chain = "/".join("-" if x is None else f"{x:.1f}" for x in fl["finger_error_mm"] or [None])
                 print(f"  {v:<12} {fl['frames']:5d} frames: " + ", ".join(f"{j} {100 * x:.0f}%" for j, x in top)
                       + f"; reach {reach}; that finger's error root/l1/l2/tip {chain} mm")
         if args.json:

@@ -60,6 +60,10 @@ def test_failure_breakdown_names_the_worst_joint_and_the_curled_finger():
     truth[:, 20] = np.nan
     fl = metrics(pred, truth, np.array([True, True, True, False]), np.ones(4))["failures"]
     assert fl["reach_error_mm"]["pinky"] is None and fl["frames"] == 2
+    truth[:, 13] = np.nan   # nor the middle DIP: that layer of the chain has no error to average
+    fl = metrics(pred, truth, np.array([True, True, True, False]), np.ones(4))["failures"]
+    assert fl["finger_error_mm"][2] is None and np.isclose(fl["finger_error_mm"][3], 40.0)
+    json.dumps(fl, allow_nan=False)
 
 
 def test_eval_command_with_the_shipped_models(tmp_path):

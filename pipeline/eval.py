@@ -67,7 +67,8 @@ def failures(err: np.ndarray, pred: np.ndarray, truth: np.ndarray, found: np.nda
     chain = np.arange(4)[None, :] * 5 + JOINT_FINGER[wj[on_finger]][:, None]      # (M, 4) joint indices
     along = np.take_along_axis(e[on_finger], chain, axis=1)
     n = (~np.isnan(along)).sum(axis=0)
-    finger_error = [float(x / k) if k else None for x, k in zip(np.nansum(along, axis=0), n, strict=True)] if len(along) else None
+    sums = np.nansum(along, axis=0)
+    finger_error = [float(x / k) if k else None for x, k in zip(sums, n, strict=True)] if len(along) else None
     return {
         "threshold_mm": FAIL_MM,
         "frames": int(fail.sum()),

@@ -18,12 +18,23 @@ from pathlib import Path
 
 import numpy as np
 
-from hhpe.models.hand import BONES, FINGER_NAMES, JOINT_FINGER, JOINT_NAMES, reference_bone_lengths
+from hhpe.models.hand import (
+    BONES,
+    FINGER_NAMES,
+    JOINT_FINGER,
+    JOINT_NAMES,
+    N_FINGERS,
+    N_LAYERS,
+    joint_index,
+    reference_bone_lengths,
+)
 from hhpe.replay.errors import HhpeError
 
 THRESHOLDS_MM = tuple(range(10, 81, 10))
 #: A frame fails when its worst joint is further off than this (the issue's 30 mm target).
 FAIL_MM = 30.0
+#: Each finger's joints from its root (layer 0) to its tip, (5, 4).
+FINGER_CHAINS = np.array([[joint_index(layer, f) for layer in range(N_LAYERS)] for f in range(1, N_FINGERS + 1)])
 
 
 def bone_length_error(joints: np.ndarray) -> float:
@@ -48,14 +59,13 @@ def failures(err: np.ndarray, pred: np.ndarray, truth: np.ndarray, found: np.nda
     label there): where along the chain it goes wrong.
     """
     e = err[found]
-    has = ~np.isnan(e)
-    worst = np.where(has, e, -np.inf).max(axis=1) if e.size else np.zeros(0)
-    fail = worst > FAIL_MM
-    wj = np.where(has, e, -np.inf).argmax(axis=1) if e.size else np.zeros(0, int)
+    scored = np.where(np.isnan(e), -np.inf, e)
+    wj = scored.argmax(axis=1) if e.size else np.zeros(0, int)      # each frame's worst joint
+    fail = scored.max(axis=1) > FAIL_MM if e.size else np.zeros(0, bool)
     counts = np.bincount(wj[fail], minlength=len(JOINT_NAMES))
     reach: dict[str, dict | None] = {}
     for f, name in enumerate(FINGER_NAMES, start=1):
-        root, tip = f, 15 + f
+        root, tip = FINGER_CHAINS[f - 1, 0], FINGER_CHAINS[f - 1, -1]
         d = (np.linalg.norm(pred[found, tip] - pred[found, root], axis=-1)
              - np.linalg.norm(truth[found, tip] - truth[found, root], axis=-1))
         ok = ~np.isnan(d)
@@ -64,7 +74,7 @@ def failures(err: np.ndarray, pred: np.ndarray, truth: np.ndarray, found: np.nda
             "failing": float(np.mean(d[mine])) if mine.any() else None,
             "all": float(np.mean(d[ok]))}
     on_finger = fail & (JOINT_FINGER[wj] > 0)
-    chain = np.arange(4)[None, :] * 5 + JOINT_FINGER[wj[on_finger]][:, None]      # (M, 4) joint indices
+    chain = FINGER_CHAINS[JOINT_FINGER[wj[on_finger]] - 1]       # (M, 4) joint indices, root to tip
     along = np.take_along_axis(e[on_finger], chain, axis=1)
     n = (~np.isnan(along)).sum(axis=0)
     sums = np.nansum(along, axis=0)

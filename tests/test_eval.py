@@ -46,7 +46,7 @@ def test_failure_breakdown_names_the_worst_joint_and_the_curled_finger():
     reach = truth[0, middle_tip] - truth[0, middle_root]
     pred[0, middle_tip] -= 40.0 * reach / np.linalg.norm(reach)   # middle tip 40 mm short of the true reach
     pred[1, :, 0] += 10.0                                          # 10 mm off everywhere: not failing
-    pred[2, 0, 1] += 35.0                                          # the wrist 35 mm off: the palm root moves
+    pred[2, 0, 1] += 35.0                                          # the wrist 35 mm off: on no finger
     pred[3] = np.nan                                               # no hand: not broken down
     fl = metrics(pred, truth, np.array([True, True, True, False]), np.ones(4))["failures"]
     assert fl["threshold_mm"] == 30.0 and fl["frames"] == 2

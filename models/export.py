@@ -28,13 +28,13 @@ MANIFEST = "manifest.json"
 def load_cascade(workdir: Path) -> Cascade:
     """The trained nets of ``workdir`` (checkpoints marked done) with their Φ scales."""
     meta = json.loads((workdir / "cascade.json").read_text())
-    hidden = int(meta["holi_hidden"])
-    c = Cascade(b=dict(meta["b"]))
+    c = Cascade(b=dict(meta["b"]), hidden={k: int(v) for k, v in meta.get("hidden", {}).items()})
+    widths = {**c.hidden, "holi": int(meta["holi_hidden"])}
     for name in nets.STAGES:
         ckpt = workdir / "ckpt" / name
         js = Path(f"{ckpt}.json")
         if js.is_file() and json.loads(js.read_text()).get("done"):
-            m = nets.build(name, holi_hidden=hidden)
+            m = nets.build(name, hidden=widths.get(name))
             load_state(ckpt, m, None)
             c.nets[name] = m.eval()
     return c

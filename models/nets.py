@@ -24,6 +24,7 @@ FINE = 2 * IMAGE    # side of the fine crop (the same cube, twice the resolution
 #: (the same 24 pixels over half the extent: the crop's pixels are ~4.7 mm, the fine crop's ~2.3).
 PATCH_LEVELS = (1.0, 2.0, 4.0, 0.5)
 MAX_REFINE = 2      # refinement stages a finger layer may have (K_l)
+HIDDEN = 256        # the hidden layer of the regressors' and the crop networks' heads, by default
 
 
 def _conv(cin: int, cout: int, k: int = 3) -> nn.Sequential:
@@ -57,7 +58,7 @@ class MultiRes(nn.Module):
 class Regressor(nn.Module):
     """MultiRes → FC → FC: ``n_out`` values (and Λ)."""
 
-    def __init__(self, n_out: int, hidden: int = 256, widths: tuple[int, int, int] = (16, 32, 48)) -> None:
+    def __init__(self, n_out: int, hidden: int = HIDDEN, widths: tuple[int, int, int] = (16, 32, 48)) -> None:
         super().__init__()
         self.body = MultiRes(*widths)
         self.head = nn.Sequential(nn.Linear(self.body.features, hidden), nn.ReLU(inplace=True),
@@ -74,7 +75,7 @@ class HeadsNet(nn.Module):
     The caller keeps head k for crop k (the crops of a frame are batched together).
     """
 
-    def __init__(self, cin: int, size: int, heads: int, width: int = 64, hidden: int = 256) -> None:
+    def __init__(self, cin: int, size: int, heads: int, width: int = 64, hidden: int = HIDDEN) -> None:
         super().__init__()
         layers = [_conv(cin, width // 2), nn.MaxPool2d(2), _conv(width // 2, width)]
         s = size // 2
@@ -94,23 +95,30 @@ def parameter_count(*modules: nn.Module) -> int:
     return sum(p.numel() for m in modules for p in m.parameters())
 
 
-#: The stage networks by name (``holi`` takes its hidden width, sized to Hier_SA's budget).
+#: The stage networks by name, each built from the width of its head's hidden layer. Two may be
+#: given another: ``holi`` (widened to Hier_SA's parameter budget) and the finger layers'
+#: refinement stages (``hhpe-train --refine L=K:H``: the layer's network, narrower where the
+#: budget asks); the rest always have ``HIDDEN``.
 STAGES: dict[str, Callable[[int], nn.Module]] = {
     "hier_sa.init": lambda h: Regressor(18),
     "hier_sa.ref0": lambda h: HeadsNet(MultiRes().lambda_channels, LAMBDA_CROP, 6),
     "hier_sa.l1": lambda h: HeadsNet(len(PATCH_LEVELS), PATCH, 5),
     "hier_sa.l2": lambda h: HeadsNet(len(PATCH_LEVELS), PATCH, 5),
     "hier_sa.l3": lambda h: HeadsNet(len(PATCH_LEVELS), PATCH, 5),
-    # K_l refinement stages of layers 1–3 (hhpe-train --refine), the same network as the layer's
-    **{f"hier_sa.l{layer}.ref{k}": (lambda h: HeadsNet(len(PATCH_LEVELS), PATCH, 5))
+    # K_l refinement stages of layers 1–3 (hhpe-train --refine), the layer's kind of network
+    **{f"hier_sa.l{layer}.ref{k}": (lambda h: HeadsNet(len(PATCH_LEVELS), PATCH, 5, hidden=h))
        for layer in (1, 2, 3) for k in range(1, MAX_REFINE + 1)},
     "holi": lambda h: Regressor(63, hidden=h),
     "holi_sa.ref": lambda h: HeadsNet(MultiRes().lambda_channels, LAMBDA_CROP, 21),
     "holi_derot.rot": lambda h: Regressor(2),
     "holi_derot.pose": lambda h: Regressor(63),
 }
+SIZED = frozenset(n for n in STAGES if n == "holi" or (n.startswith("hier_sa.l") and ".ref" in n))
 
 
-def build(name: str, holi_hidden: int = 256) -> nn.Module:
-    """A fresh network of stage ``name`` (one definition for training and export)."""
-    return STAGES[name](holi_hidden)
+def build(name: str, hidden: int | None = None) -> nn.Module:
+    """A fresh network of stage ``name`` (one definition for training and export); ``hidden``: the
+    width of its head's hidden layer, for the stages in ``SIZED`` (None: ``HIDDEN``)."""
+    if hidden is not None and name not in SIZED:
+        raise ValueError(f"stage {name!r} has a fixed hidden width ({HIDDEN}); only {sorted(SIZED)} take one")
+    return STAGES[name](HIDDEN if hidden is None else hidden)

@@ -246,6 +246,8 @@ class Cascade:
 
     nets: dict[str, nn.Module] = field(default_factory=dict)
     b: dict[str, float] = field(default_factory=dict)
+    #: the hidden width of the stages built with one other than nets.HIDDEN (``--refine L=K:H``)
+    hidden: dict[str, int] = field(default_factory=dict)
 
 
 def _batched(fn: Callable[[np.ndarray], torch.Tensor], n: int, size: int = 512) -> torch.Tensor:
@@ -259,9 +261,11 @@ def _scale_from_offsets(offsets_xy: torch.Tensor, floor: float) -> float:
     return float(max(2.0 * m, floor))
 
 
-def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, int] | None = None) -> None:
-    """Hier_SA's stages in order; ``refine`` {layer: K_l} adds refinement stages to layers 1–3."""
-    refine = refine or {}
+def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, int] | None = None,
+                  hidden: dict[int, int] | None = None) -> None:
+    """Hier_SA's stages in order; ``refine`` {layer: K_l} adds refinement stages to layers 1–3,
+    ``hidden`` {layer: H} gives a layer's refinement stages a hidden layer of H (default nets.HIDDEN)."""
+    refine, hidden = refine or {}, hidden or {}
     init = nets.build("hier_sa.init")
 
     def step_init(d, idx):
@@ -320,7 +324,10 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, 
             off = TA.to_attention(A1, torch.from_numpy(t.val.joints[:, joints]).reshape(-1, 1, 3))[:, 0, :2]
             b_l = _scale_from_offsets(off, 2.0 / nets.IMAGE * 4)
             cascade.b[name] = b_l
-            model = nets.build(name)
+            width = hidden.get(layer) if name != f"hier_sa.l{layer}" else None
+            if width is not None:
+                cascade.hidden[name] = width
+            model = nets.build(name, hidden=width)
 
             def forward(d, idx, model=model, b_l=b_l):
                 s = split_of[id(d)]
@@ -348,7 +355,7 @@ def layer_stages(layer: int, refine: dict[int, int]) -> list[str]:
 
 
 def train_holi(t: Trainer, resume: bool, cascade: Cascade, hidden: int) -> None:
-    holi = nets.build("holi", holi_hidden=hidden)
+    holi = nets.build("holi", hidden=hidden)
 
     def step(d, idx):
         out, _ = holi(t.images(d, idx))
@@ -426,14 +433,32 @@ def data_specs(frames: int, val_frames: int, chunk: int = 2000) -> tuple[list[Ch
     return train, val
 
 
-def parse_refine(spec: str, parser: argparse.ArgumentParser) -> dict[int, int]:
-    """``"3=1,2=1"`` → {3: 1, 2: 1}; anything else is a usage error naming the item."""
+def parse_refine(spec: str, parser: argparse.ArgumentParser) -> tuple[dict[int, int], dict[int, int]]:
+    """``"1=1:64,3=1"`` → ({1: 1, 3: 1}, {1: 64}): each layer's K_l, and the hidden width of the
+    layers whose refinement stages are given one; anything else is a usage error naming the item."""
     out: dict[int, int] = {}
+    widths: dict[int, int] = {}
     for item in filter(None, spec.split(",")):
-        layer, _, k = item.partition("=")
-        if layer not in ("1", "2", "3") or not k.isdigit() or not 0 <= int(k) <= nets.MAX_REFINE:
-            parser.error(f"--refine: {item!r} is not L=K with L in 1-3 and K in 0-{nets.MAX_REFINE}")
+        layer, _, rest = item.partition("=")
+        k, colon, h = rest.partition(":")
+        if (layer not in ("1", "2", "3") or not k.isdigit() or not 0 <= int(k) <= nets.MAX_REFINE
+                or (colon and not (h.isdigit() and 8 <= int(h) <= 4096))):
+            parser.error(f"--refine: {item!r} is not L=K or L=K:H with L in 1-3, K in 0-{nets.MAX_REFINE} "
+                         "and H (the stages' hidden width) in 8-4096")
         out[int(layer)] = int(k)
+        if colon:
+            widths[int(layer)] = int(h)
+    return out, widths
+
+
+def resumed_widths(given: dict[int, int], earlier: dict) -> dict[int, int]:
+    """{layer: H} for a resumed run: the widths given, and for the other layers the ones their
+    refinement stages were trained with (the earlier run's cascade.json). A checkpoint of another
+    width than the network built is refused by name when it loads."""
+    out = dict(given)
+    for stage, h in earlier.get("hidden", {}).items():
+        if stage.startswith("hier_sa.l") and ".ref" in stage:
+            out.setdefault(int(stage[len("hier_sa.l")]), int(h))
     return out
 
 
@@ -450,6 +475,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=2, help="processes that render the data")
     p.add_argument("--refine", default="", metavar="L=K,...",
                    help=f"refinement stages K_l (at most {nets.MAX_REFINE}) of finger layers L, e.g. 3=1; "
+                        f"L=K:H gives them a hidden layer of H (default {nets.HIDDEN}), e.g. 1=1:64; "
                         "none by default")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoints in --workdir")
     p.add_argument("--export", type=Path, default=None, help="export ONNX + INT8 models to this folder")
@@ -457,7 +483,10 @@ def main(argv: list[str] | None = None) -> int:
     torch.manual_seed(0)
     torch.set_num_threads(args.threads)
     epochs = {k: int(v) for k, v in (item.split("=") for item in args.epochs.split(","))}
-    refine = parse_refine(args.refine, p)
+    refine, widths = parse_refine(args.refine, p)
+    previous = args.workdir / "cascade.json"
+    if args.resume and previous.is_file():
+        widths = resumed_widths(widths, json.loads(previous.read_text()))
     train_specs, val_specs = data_specs(args.frames, args.val_frames)
     data_dir = args.workdir / "data"
     bar = Progress("render data", len(train_specs) + len(val_specs))
@@ -473,11 +502,10 @@ def main(argv: list[str] | None = None) -> int:
     cascade = Cascade()
     variants = args.variants.split(",")
     if "hier_sa" in variants:
-        train_hier_sa(t, args.resume, cascade, refine)
+        train_hier_sa(t, args.resume, cascade, refine, widths)
     hier_params = nets.parameter_count(*[m for k, m in cascade.nets.items() if k.startswith("hier_sa")])
     # Baselines with about Hier_SA's parameter budget: widen Holi's hidden layer to match.
-    hidden = 256
-    previous = args.workdir / "cascade.json"
+    hidden = nets.HIDDEN
     resumed_holi = args.resume and _files(args.workdir / "ckpt" / "holi")[1].is_file() and previous.is_file()
     if hier_params and not resumed_holi:
         base = nets.parameter_count(nets.Regressor(63, hidden=1)) - 64
@@ -493,7 +521,8 @@ def main(argv: list[str] | None = None) -> int:
     if "holi_derot" in variants:
         train_holi_derot(t, args.resume, cascade)
     (args.workdir / "cascade.json").write_text(json.dumps(
-        {"b": cascade.b, "holi_hidden": hidden, "params": {k: nets.parameter_count(m) for k, m in cascade.nets.items()},
+        {"b": cascade.b, "holi_hidden": hidden, "hidden": cascade.hidden,
+         "params": {k: nets.parameter_count(m) for k, m in cascade.nets.items()},
          "train_frames": len(train), "val_frames": len(val),
          "data": [s.__dict__ for s in train_specs + val_specs]}, indent=2, default=list) + "\n")
     if args.export:

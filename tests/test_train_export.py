@@ -27,8 +27,9 @@ def tiny(tmp_path_factory):
     torch.manual_seed(0)
     t = Trainer(work, train, val, batch=16, samples_per_epoch=32, epochs={"default": 1})
     c = Cascade()
-    train_hier_sa(t, False, c, refine={3: 1})   # layer 3 with one refinement stage (K_3 = 1)
-    (work / "cascade.json").write_text(json.dumps({"b": c.b, "holi_hidden": 256}))
+    # Layer 3 with one refinement stage (K_3 = 1), and layer 1 with one of a narrower network.
+    train_hier_sa(t, False, c, refine={1: 1, 3: 1}, hidden={1: 16})
+    (work / "cascade.json").write_text(json.dumps({"b": c.b, "holi_hidden": 256, "hidden": c.hidden}))
     out = work / "export"
     manifest = export_cascade(c, val, out, workdir=work, keep_fp32=True)
     return work, c, val, out, manifest
@@ -36,8 +37,8 @@ def tiny(tmp_path_factory):
 
 def test_tiny_training_exports_int8_models_that_load(tiny):
     work, _, _, out, manifest = tiny
-    assert set(manifest["models"]) == {"hier_sa.init", "hier_sa.ref0", "hier_sa.l1", "hier_sa.l2", "hier_sa.l3",
-                                       "hier_sa.l3.ref1"}
+    assert set(manifest["models"]) == {"hier_sa.init", "hier_sa.ref0", "hier_sa.l1", "hier_sa.l1.ref1",
+                                       "hier_sa.l2", "hier_sa.l3", "hier_sa.l3.ref1"}
     assert manifest["models"]["hier_sa.l1"]["inputs"][0]["shape"][1:] == [4, 24, 24]   # the 4 patch levels
     assert manifest["patch_levels"] == [1.0, 2.0, 4.0, 0.5] and manifest["crop"]["fine"] == 128
     for name, entry in manifest["models"].items():
@@ -47,7 +48,12 @@ def test_tiny_training_exports_int8_models_that_load(tiny):
         ops = {n.op_type for n in __import__("onnx").load(str(path)).graph.node}
         assert "QuantizeLinear" in ops and "DequantizeLinear" in ops, name  # static QDQ
         assert s.get_providers() == ["CPUExecutionProvider"]
-    assert set(manifest["b"]) == {"hier_sa.ref0", "hier_sa.l1", "hier_sa.l2", "hier_sa.l3", "hier_sa.l3.ref1"}
+    assert set(manifest["b"]) == {"hier_sa.ref0", "hier_sa.l1", "hier_sa.l1.ref1", "hier_sa.l2", "hier_sa.l3",
+                                  "hier_sa.l3.ref1"}
+    # The narrower stage: a hidden layer of 16 against the layer network's 256.
+    params = {k: v["parameters"] for k, v in manifest["models"].items()}
+    assert params["hier_sa.l3.ref1"] == params["hier_sa.l1"] > params["hier_sa.l1.ref1"]
+    assert manifest["models"]["hier_sa.l1.ref1"]["inputs"][0]["shape"][1:] == [4, 24, 24]
     assert all(0 < b < 2 for b in manifest["b"].values())
     # Checkpoints are numpy archives (no pickle) marked done.
     assert json.loads((work / "ckpt" / "hier_sa.l3.json").read_text())["done"]
@@ -66,7 +72,8 @@ def test_onnx_run_time_reproduces_the_torch_cascade(tiny, tmp_path):
         entry["sha256"] = hashlib.sha256(src.read_bytes()).hexdigest()
     (fp32 / "manifest.json").write_text(json.dumps(m))
     est = HierSA(ModelSet(fp32))
-    assert est._stages[3] == ["hier_sa.l3", "hier_sa.l3.ref1"] and est._stages[1] == ["hier_sa.l1"]
+    assert est._stages == {1: ["hier_sa.l1", "hier_sa.l1.ref1"], 2: ["hier_sa.l2"],
+                           3: ["hier_sa.l3", "hier_sa.l3.ref1"]}
     x = torch.from_numpy(D.decode_image(val.image[:4]))[:, None]
     fine = torch.from_numpy(D.decode_image(val.fine[:4]))[:, None]
     ref = torch_hier_sa(c, x, fine).numpy()
@@ -144,7 +151,45 @@ def test_a_checkpoint_from_fewer_input_channels_continues_with_the_new_ones_at_z
         load_state(tmp_path / "l1", nets.HeadsNet(3, nets.PATCH, 6), None)
 
 
-@pytest.mark.parametrize("spec", ["4=1", "3=9", "3", "x=1"])
+def test_the_checkpoints_rebuild_with_their_widths(tiny):
+    """load_cascade (re-exporting a work folder) builds each stage with the width it was trained
+    with, from cascade.json; the same checkpoint in a network of another width is refused by name."""
+    from hhpe.models import nets
+    from hhpe.models.export import load_cascade
+    from hhpe.models.train import load_state
+
+    work, c, _, _, _ = tiny
+    again = load_cascade(work)
+    assert set(again.nets) == set(c.nets) and again.hidden == {"hier_sa.l1.ref1": 16} and again.b == c.b
+    x = torch.randn(5, len(nets.PATCH_LEVELS), nets.PATCH, nets.PATCH)
+    with torch.no_grad():
+        np.testing.assert_allclose(again.nets["hier_sa.l1.ref1"](x).numpy(), c.nets["hier_sa.l1.ref1"](x).numpy())
+    with pytest.raises(ValueError, match=r"hier_sa\.l1\.ref1\.npz model/head"):
+        load_state(work / "ckpt" / "hier_sa.l1.ref1", nets.build("hier_sa.l1.ref1"), None)
+
+
+def test_refinement_widths_are_parsed_and_kept_on_resume():
+    import argparse
+
+    from hhpe.models.train import parse_refine, resumed_widths
+
+    assert parse_refine("1=1:64,2=2,3=1:128", argparse.ArgumentParser()) == ({1: 1, 2: 2, 3: 1}, {1: 64, 3: 128})
+    earlier = {"hidden": {"hier_sa.l1.ref1": 64, "hier_sa.l2.ref1": 32, "holi": 999}}
+    assert resumed_widths({2: 48}, earlier) == {1: 64, 2: 48}   # given wins; the rest as trained
+    assert resumed_widths({}, {}) == {}
+
+
+def test_only_the_sized_stages_take_a_width():
+    from hhpe.models import nets
+
+    layer = nets.parameter_count(nets.build("hier_sa.l2"))
+    assert nets.parameter_count(nets.build("hier_sa.l2.ref1", hidden=64)) < layer
+    assert nets.parameter_count(nets.build("hier_sa.l2.ref1")) == layer
+    with pytest.raises(ValueError, match=r"'hier_sa\.l2' has a fixed hidden width"):
+        nets.build("hier_sa.l2", hidden=64)
+
+
+@pytest.mark.parametrize("spec", ["4=1", "3=9", "3", "x=1", "1=1:", "1=1:4", "1=1:x", "2=1:64:1"])
 def test_a_bad_refine_spec_is_a_usage_error_naming_it(spec, tmp_path, capsys):
     from hhpe.models.train import main
 

@@ -181,6 +181,8 @@ class Trainer:
     epochs: dict[str, int] = field(default_factory=dict)
     samples_per_epoch: int = 40000
     seed: int = 0
+    #: Φ scales of the previous run (its cascade.json), for stages whose checkpoints predate keeping b
+    previous_b: dict[str, float] = field(default_factory=dict)
 
     def images(self, d: Dataset, idx: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(decode_image(d.image[idx]))[:, None]
@@ -188,12 +190,33 @@ class Trainer:
     def fine(self, d: Dataset, idx: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(decode_image(d.fine[idx]))[:, None]
 
+    def _epochs(self, name: str) -> int:
+        return self.epochs.get(name, self.epochs.get("default", 4))
+
+    def trained(self, name: str, resume: bool) -> dict | None:
+        """The checkpoint's record of stage ``name`` when ``fit`` will load it as trained (done,
+        with the epochs asked for), else None."""
+        js = _files(self.workdir / "ckpt" / name)[1]
+        if not (resume and js.is_file()):
+            return None
+        meta = json.loads(js.read_text())
+        return meta if meta.get("done") and meta["epoch"] + 1 >= self._epochs(name) else None
+
+    def scale(self, name: str, resume: bool, measure: Callable[[], float]) -> float:
+        """Φ's scale b of stage ``name``: for a stage loaded as trained, the b it was trained with
+        (its checkpoint's, or the previous run's), so that a stage inserted before it, or other
+        data, leaves its inputs as they were; otherwise ``measure()`` (Sec. 4.3), as when it trains."""
+        meta = self.trained(name, resume)
+        held = None if meta is None else meta.get("b", self.previous_b.get(name))
+        return float(held) if held is not None else measure()
+
     def fit(self, name: str, model: nn.Module, step: Callable[[Dataset, np.ndarray], torch.Tensor],
-            resume: bool) -> nn.Module:
-        """Train ``model`` minimising ``step(dataset, batch_indices)`` (a loss), with checkpoints."""
+            resume: bool, record: dict | None = None) -> nn.Module:
+        """Train ``model`` minimising ``step(dataset, batch_indices)`` (a loss), with checkpoints
+        (``record``, e.g. the stage's b, is kept in each)."""
         ckpt = self.workdir / "ckpt" / name
         ckpt.parent.mkdir(parents=True, exist_ok=True)
-        epochs = self.epochs.get(name, self.epochs.get("default", 4))
+        epochs = self._epochs(name)
         opt = torch.optim.Adam(model.parameters(), lr=self.lr)
         start, history = 0, []
         if resume and _files(ckpt)[1].is_file():
@@ -231,7 +254,8 @@ class Trainer:
                         for i in range(0, min(len(self.val), 2048), 256)]
             history.append({"epoch": epoch, "train_loss": running, "val_loss": float(np.mean(vals))})
             print(f"{name}: epoch {epoch + 1} val loss {history[-1]['val_loss']:.5f}", file=sys.stderr)
-            save_state(ckpt, model, opt, {"epoch": epoch, "history": history, "done": epoch == epochs - 1})
+            save_state(ckpt, model, opt, {**(record or {}), "epoch": epoch, "history": history,
+                                          "done": epoch == epochs - 1})
         model.eval()
         return model
 
@@ -278,12 +302,15 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, 
     def predict_init(d):
         return _batched(lambda i: init(t.images(d, i))[0].view(-1, 6, 3), len(d))
 
-    # b of the refinement: residuals of the initial stage in the rotated space (b = 1).
-    p0 = predict_init(t.val)
-    th = in_plane_angle(p0)
-    A1 = TA.attention_matrix(th[:, None].expand(-1, 6).reshape(-1), p0[..., :2].reshape(-1, 2), 1.0)
-    res = TA.to_attention(A1, torch.from_numpy(t.val.joints[:, :6]).reshape(-1, 1, 3))[:, 0, :2]
-    b_ref = _scale_from_offsets(res, nets.LAMBDA_CROP / nets.LAMBDA)
+    def measure_ref0():
+        # b of the refinement: residuals of the initial stage in the rotated space (b = 1).
+        p0 = predict_init(t.val)
+        th = in_plane_angle(p0)
+        A1 = TA.attention_matrix(th[:, None].expand(-1, 6).reshape(-1), p0[..., :2].reshape(-1, 2), 1.0)
+        res = TA.to_attention(A1, torch.from_numpy(t.val.joints[:, :6]).reshape(-1, 1, 3))[:, 0, :2]
+        return _scale_from_offsets(res, nets.LAMBDA_CROP / nets.LAMBDA)
+
+    b_ref = t.scale("hier_sa.ref0", resume, measure_ref0)
     cascade.b["hier_sa.ref0"] = b_ref
     ref = nets.build("hier_sa.ref0")
 
@@ -300,7 +327,7 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, 
         truth = torch.from_numpy(d.joints[idx, :6]).reshape(-1, 3)
         return mse(r, residual_targets(A, b_ref, prev, truth))
 
-    t.fit("hier_sa.ref0", ref, step_ref, resume)
+    t.fit("hier_sa.ref0", ref, step_ref, resume, {"b": b_ref})
     cascade.nets["hier_sa.ref0"] = ref
 
     def predict_layer0(d):
@@ -318,11 +345,14 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, 
         # The layer's initialiser, then its K_l refinement stages: each the same kind of network on
         # patches around the joints so far, predicting this layer's joints in the rotated space.
         for name in layer_stages(layer, refine):
-            # b: offsets of this layer's truth from the joints so far, rotated, b = 1.
-            th = theta["val"][:, None].expand(-1, 5).reshape(-1)
-            A1 = TA.attention_matrix(th, prev["val"][..., :2].reshape(-1, 2), 1.0)
-            off = TA.to_attention(A1, torch.from_numpy(t.val.joints[:, joints]).reshape(-1, 1, 3))[:, 0, :2]
-            b_l = _scale_from_offsets(off, 2.0 / nets.IMAGE * 4)
+            def measure(joints=joints):
+                # b: offsets of this layer's truth from the joints so far, rotated, b = 1.
+                th = theta["val"][:, None].expand(-1, 5).reshape(-1)
+                A1 = TA.attention_matrix(th, prev["val"][..., :2].reshape(-1, 2), 1.0)
+                off = TA.to_attention(A1, torch.from_numpy(t.val.joints[:, joints]).reshape(-1, 1, 3))[:, 0, :2]
+                return _scale_from_offsets(off, 2.0 / nets.IMAGE * 4)
+
+            b_l = t.scale(name, resume, measure)
             cascade.b[name] = b_l
             width = hidden.get(layer) if name != f"hier_sa.l{layer}" else None
             if width is not None:
@@ -339,7 +369,7 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, 
                 truth = torch.from_numpy(d.joints[idx][:, joints]).reshape(-1, 3)
                 return mse(r, residual_targets(A, b_l, pr, truth))
 
-            t.fit(name, model, step_layer, resume)
+            t.fit(name, model, step_layer, resume, {"b": b_l})
             cascade.nets[name] = model
             for s, d in (("train", t.train), ("val", t.val)):
                 def fn(i, d=d, forward=forward, b_l=b_l):
@@ -367,11 +397,15 @@ def train_holi(t: Trainer, resume: bool, cascade: Cascade, hidden: int) -> None:
 
 def train_holi_sa(t: Trainer, resume: bool, cascade: Cascade) -> None:
     holi = cascade.nets["holi"]
-    p = _batched(lambda i: holi(t.images(t.val, i))[0].view(-1, 21, 3), len(t.val))
-    th = in_plane_angle(p)[:, None].expand(-1, 21).reshape(-1)
-    A1 = TA.attention_matrix(th, p[..., :2].reshape(-1, 2), 1.0)
-    res = TA.to_attention(A1, torch.from_numpy(t.val.joints).reshape(-1, 1, 3))[:, 0, :2]
-    b_ref = _scale_from_offsets(res, nets.LAMBDA_CROP / nets.LAMBDA)
+
+    def measure():
+        p = _batched(lambda i: holi(t.images(t.val, i))[0].view(-1, 21, 3), len(t.val))
+        th = in_plane_angle(p)[:, None].expand(-1, 21).reshape(-1)
+        A1 = TA.attention_matrix(th, p[..., :2].reshape(-1, 2), 1.0)
+        res = TA.to_attention(A1, torch.from_numpy(t.val.joints).reshape(-1, 1, 3))[:, 0, :2]
+        return _scale_from_offsets(res, nets.LAMBDA_CROP / nets.LAMBDA)
+
+    b_ref = t.scale("holi_sa.ref", resume, measure)
     cascade.b["holi_sa.ref"] = b_ref
     ref = nets.build("holi_sa.ref")
 
@@ -384,7 +418,7 @@ def train_holi_sa(t: Trainer, resume: bool, cascade: Cascade) -> None:
         truth = torch.from_numpy(d.joints[idx]).reshape(-1, 3)
         return mse(r, residual_targets(A, b_ref, s.reshape(-1, 3), truth))
 
-    t.fit("holi_sa.ref", ref, step, resume)
+    t.fit("holi_sa.ref", ref, step, resume, {"b": b_ref})
     cascade.nets["holi_sa.ref"] = ref
 
 
@@ -485,8 +519,8 @@ def main(argv: list[str] | None = None) -> int:
     epochs = {k: int(v) for k, v in (item.split("=") for item in args.epochs.split(","))}
     refine, widths = parse_refine(args.refine, p)
     previous = args.workdir / "cascade.json"
-    if args.resume and previous.is_file():
-        widths = resumed_widths(widths, json.loads(previous.read_text()))
+    earlier = json.loads(previous.read_text()) if args.resume and previous.is_file() else {}
+    widths = resumed_widths(widths, earlier)
     train_specs, val_specs = data_specs(args.frames, args.val_frames)
     data_dir = args.workdir / "data"
     bar = Progress("render data", len(train_specs) + len(val_specs))
@@ -498,7 +532,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"data: {len(train)} training and {len(val)} validation frames with a located hand",
           file=sys.stderr)
     t = Trainer(args.workdir, train, val, batch=args.batch, epochs=epochs,
-                samples_per_epoch=args.samples_per_epoch)
+                samples_per_epoch=args.samples_per_epoch, previous_b=earlier.get("b", {}))
     cascade = Cascade()
     variants = args.variants.split(",")
     if "hier_sa" in variants:

@@ -151,6 +151,34 @@ def test_a_checkpoint_from_fewer_input_channels_continues_with_the_new_ones_at_z
         load_state(tmp_path / "l1", nets.HeadsNet(3, nets.PATCH, 6), None)
 
 
+def test_a_stage_loaded_as_trained_keeps_its_b_and_one_trained_on_measures_it_again(tiny, tmp_path):
+    """Resuming, a trained stage keeps the Φ scale it was trained with (its checkpoint's, or for an
+    older checkpoint without one the previous run's cascade.json's) whatever changed before it; a
+    stage asked for more epochs measures b again from its new inputs and records it."""
+    work, c, val, _, _ = tiny
+    shutil.copytree(work / "ckpt", tmp_path / "ckpt")
+
+    def edit(name, fn):
+        js = tmp_path / "ckpt" / f"{name}.json"
+        meta = json.loads(js.read_text())
+        fn(meta)
+        js.write_text(json.dumps(meta))
+
+    assert json.loads((work / "ckpt" / "hier_sa.l2.json").read_text())["b"] == c.b["hier_sa.l2"]
+    edit("hier_sa.l2", lambda m: m.update(b=0.777))
+    edit("hier_sa.l1.ref1", lambda m: m.pop("b"))
+    edit("hier_sa.l3", lambda m: m.update(b=0.555))
+    t = Trainer(tmp_path, val, val, batch=8, samples_per_epoch=8, epochs={"default": 1, "hier_sa.l3": 2},
+                previous_b={"hier_sa.l1.ref1": 0.666})
+    again = Cascade()
+    train_hier_sa(t, True, again, refine={1: 1, 3: 1}, hidden={1: 16})
+    assert again.b["hier_sa.l2"] == 0.777 and again.b["hier_sa.l1.ref1"] == 0.666
+    for name in ("hier_sa.ref0", "hier_sa.l1", "hier_sa.l3.ref1"):
+        assert again.b[name] == c.b[name], name
+    l3 = json.loads((tmp_path / "ckpt" / "hier_sa.l3.json").read_text())
+    assert l3["epoch"] == 1 and l3["done"] and 0 < again.b["hier_sa.l3"] == l3["b"] != 0.555
+
+
 def test_the_checkpoints_rebuild_with_their_widths(tiny):
     """load_cascade (re-exporting a work folder) builds each stage with the width it was trained
     with, from cascade.json; the same checkpoint in a network of another width is refused by name."""

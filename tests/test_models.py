@@ -23,7 +23,7 @@ def test_shipped_models_match_their_manifest():
         assert [i.name for i in s.get_inputs()] == ["input"]
         if name.startswith("hier_sa"):
             total += entry["fp32_bytes"]
-    assert total <= 20 * 1024 * 1024  # Hier_SA's networks together: at most 20 MB of fp32 weights
+    assert total <= 20_000_000  # Hier_SA's networks together: at most 20 MB (10^6 bytes) of fp32 weights
     assert m["evaluation"], "the manifest records the evaluation the models reached"
 
 

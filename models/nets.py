@@ -113,7 +113,16 @@ STAGES: dict[str, Callable[[int], nn.Module]] = {
     "holi_derot.rot": lambda h: Regressor(2),
     "holi_derot.pose": lambda h: Regressor(63),
 }
-SIZED = frozenset(n for n in STAGES if n == "holi" or (n.startswith("hier_sa.l") and ".ref" in n))
+
+
+def refinement_of(name: str) -> tuple[int, int] | None:
+    """(L, k) of a finger layer's refinement stage ``hier_sa.l<L>.ref<k>``; None for any other stage."""
+    if not (name.startswith("hier_sa.l") and ".ref" in name):
+        return None
+    return int(name[len("hier_sa.l")]), int(name.rsplit(".ref", 1)[1])
+
+
+SIZED = frozenset(n for n in STAGES if n == "holi" or refinement_of(n))
 
 
 def build(name: str, hidden: int | None = None) -> nn.Module:

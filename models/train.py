@@ -491,8 +491,8 @@ def resumed_widths(given: dict[int, int], earlier: dict) -> dict[int, int]:
     width than the network built is refused by name when it loads."""
     out = dict(given)
     for stage, h in earlier.get("hidden", {}).items():
-        if stage.startswith("hier_sa.l") and ".ref" in stage:
-            out.setdefault(int(stage[len("hier_sa.l")]), int(h))
+        if (lk := nets.refinement_of(stage)) is not None:
+            out.setdefault(lk[0], int(h))
     return out
 
 
@@ -572,9 +572,8 @@ def refine_of(names) -> dict[int, int]:
     """{layer: K_l} of the refinement stages among stage names ``names``."""
     out: dict[int, int] = {}
     for n in names:
-        if n.startswith("hier_sa.l") and ".ref" in n:
-            layer, k = int(n[len("hier_sa.l")]), int(n.rsplit(".ref", 1)[1])
-            out[layer] = max(out.get(layer, 0), k)
+        if (lk := nets.refinement_of(n)) is not None:
+            out[lk[0]] = max(out.get(lk[0], 0), lk[1])
     return out
 
 

@@ -507,7 +507,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch", type=int, default=128)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--workers", type=int, default=2, help="processes that render the data")
-    p.add_argument("--refine", default="", metavar="L=K,...",
+    p.add_argument("--refine", default="", metavar="L=K[:H],...",
                    help=f"refinement stages K_l (at most {nets.MAX_REFINE}) of finger layers L, e.g. 3=1; "
                         f"L=K:H gives them a hidden layer of H (default {nets.HIDDEN}), e.g. 1=1:64; "
                         "none by default")

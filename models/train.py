@@ -193,6 +193,10 @@ class Trainer:
     def _epochs(self, name: str) -> int:
         return self.epochs.get(name, self.epochs.get("default", 4))
 
+    def _complete(self, name: str, meta: dict) -> bool:
+        """A checkpoint's record that needs no more training: done, with the epochs asked for."""
+        return bool(meta.get("done")) and meta["epoch"] + 1 >= self._epochs(name)
+
     def trained(self, name: str, resume: bool) -> dict | None:
         """The checkpoint's record of stage ``name`` when ``fit`` will load it as trained (done,
         with the epochs asked for), else None."""
@@ -200,7 +204,7 @@ class Trainer:
         if not (resume and js.is_file()):
             return None
         meta = json.loads(js.read_text())
-        return meta if meta.get("done") and meta["epoch"] + 1 >= self._epochs(name) else None
+        return meta if self._complete(name, meta) else None
 
     def scale(self, name: str, resume: bool, measure: Callable[[], float]) -> float:
         """Φ's scale b of stage ``name``: for a stage loaded as trained, the b it was trained with
@@ -222,7 +226,7 @@ class Trainer:
         if resume and _files(ckpt)[1].is_file():
             meta = load_state(ckpt, model, opt)
             start, history = meta["epoch"] + 1, meta["history"]
-            if meta.get("done") and start >= epochs:
+            if self._complete(name, meta):
                 print(f"{name}: trained ({start} epochs), loaded", file=sys.stderr)
                 model.eval()
                 return model

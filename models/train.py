@@ -183,6 +183,12 @@ class Trainer:
     seed: int = 0
     #: Φ scales of the previous run (its cascade.json), for stages whose checkpoints predate keeping b
     previous_b: dict[str, float] = field(default_factory=dict)
+    #: the loss of every joint regression trained in this run (a name in LOSSES)
+    loss: str = "mse"
+
+    def joint_loss(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """``a`` against ``b``, points on the last axis, with this run's loss."""
+        return LOSSES[self.loss](a, b)
 
     def images(self, d: Dataset, idx: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(decode_image(d.image[idx]))[:, None]
@@ -256,7 +262,8 @@ class Trainer:
             with torch.no_grad():
                 vals = [float(step(self.val, np.arange(i, min(i + 256, len(self.val)))))
                         for i in range(0, min(len(self.val), 2048), 256)]
-            history.append({"epoch": epoch, "train_loss": running, "val_loss": float(np.mean(vals))})
+            history.append({"epoch": epoch, "loss": self.loss, "train_loss": running,
+                            "val_loss": float(np.mean(vals))})
             print(f"{name}: epoch {epoch + 1} val loss {history[-1]['val_loss']:.5f}", file=sys.stderr)
             save_state(ckpt, model, opt, {**(record or {}), "epoch": epoch, "history": history,
                                           "done": epoch == epochs - 1})
@@ -266,6 +273,17 @@ class Trainer:
 
 def mse(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a - b).square().mean()
+
+
+def distance(a: torch.Tensor, b: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
+    """The mean Euclidean distance of the points on the last axis (``sqrt(d² + eps²) - eps``, so
+    the gradient is finite at 0): the metric itself, in the stage's space. Where the regression is
+    uncertain it moves to the geometric median of the targets, not to their mean."""
+    return ((a - b).square().sum(-1) + eps * eps).sqrt().mean() - eps
+
+
+#: the losses of the joint regressions, by the name ``--loss`` takes
+LOSSES: dict[str, Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = {"mse": mse, "distance": distance}
 
 
 @dataclass
@@ -298,7 +316,7 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, 
 
     def step_init(d, idx):
         out, _ = init(t.images(d, idx))
-        return mse(out.view(-1, 6, 3), torch.from_numpy(d.joints[idx, :6]))
+        return t.joint_loss(out.view(-1, 6, 3), torch.from_numpy(d.joints[idx, :6]))
 
     t.fit("hier_sa.init", init, step_init, resume)
     cascade.nets["hier_sa.init"] = init
@@ -329,7 +347,7 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, 
     def step_ref(d, idx):
         prev, A, r = refine0(d, idx)
         truth = torch.from_numpy(d.joints[idx, :6]).reshape(-1, 3)
-        return mse(r, residual_targets(A, b_ref, prev, truth))
+        return t.joint_loss(r, residual_targets(A, b_ref, prev, truth))
 
     t.fit("hier_sa.ref0", ref, step_ref, resume, {"b": b_ref})
     cascade.nets["hier_sa.ref0"] = ref
@@ -371,7 +389,7 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, 
             def step_layer(d, idx, forward=forward, joints=joints, b_l=b_l):
                 A, r, pr = forward(d, idx)
                 truth = torch.from_numpy(d.joints[idx][:, joints]).reshape(-1, 3)
-                return mse(r, residual_targets(A, b_l, pr, truth))
+                return t.joint_loss(r, residual_targets(A, b_l, pr, truth))
 
             t.fit(name, model, step_layer, resume, {"b": b_l})
             cascade.nets[name] = model
@@ -393,7 +411,7 @@ def train_holi(t: Trainer, resume: bool, cascade: Cascade, hidden: int) -> None:
 
     def step(d, idx):
         out, _ = holi(t.images(d, idx))
-        return mse(out.view(-1, 21, 3), torch.from_numpy(d.joints[idx]))
+        return t.joint_loss(out.view(-1, 21, 3), torch.from_numpy(d.joints[idx]))
 
     t.fit("holi", holi, step, resume)
     cascade.nets["holi"] = holi
@@ -420,7 +438,7 @@ def train_holi_sa(t: Trainer, resume: bool, cascade: Cascade) -> None:
             crops, A = lambda_crops(lam, in_plane_angle(s), s, b_ref)
         r = select_heads(ref(crops), 21)
         truth = torch.from_numpy(d.joints[idx]).reshape(-1, 3)
-        return mse(r, residual_targets(A, b_ref, s.reshape(-1, 3), truth))
+        return t.joint_loss(r, residual_targets(A, b_ref, s.reshape(-1, 3), truth))
 
     t.fit("holi_sa.ref", ref, step, resume, {"b": b_ref})
     cascade.nets["holi_sa.ref"] = ref
@@ -450,7 +468,7 @@ def train_holi_derot(t: Trainer, resume: bool, cascade: Cascade) -> None:
             xd = TA.warp(x, A, (nets.IMAGE, nets.IMAGE), pad=1.0)
         out, _ = pose(xd)
         truth = TA.to_attention(A, torch.from_numpy(d.joints[idx]))
-        return mse(out.view(-1, 21, 3), truth)
+        return t.joint_loss(out.view(-1, 21, 3), truth)
 
     t.fit("holi_derot.pose", pose, step_pose, resume)
     cascade.nets["holi_derot.pose"] = pose
@@ -515,6 +533,10 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"refinement stages K_l (at most {nets.MAX_REFINE}) of finger layers L, e.g. 3=1; "
                         f"L=K:H gives them a hidden layer of H (default {nets.HIDDEN}), e.g. 1=1:64; "
                         "none by default")
+    p.add_argument("--loss", choices=sorted(LOSSES), default="mse",
+                   help="the loss of the joint regressions trained in this run: mse (the mean squared "
+                        "error) or distance (the mean Euclidean distance, the evaluation's metric); "
+                        "default mse")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoints in --workdir")
     p.add_argument("--export", type=Path, default=None, help="export ONNX + INT8 models to this folder")
     args = p.parse_args(argv)
@@ -536,7 +558,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"data: {len(train)} training and {len(val)} validation frames with a located hand",
           file=sys.stderr)
     t = Trainer(args.workdir, train, val, batch=args.batch, epochs=epochs,
-                samples_per_epoch=args.samples_per_epoch, previous_b=earlier.get("b", {}))
+                samples_per_epoch=args.samples_per_epoch, previous_b=earlier.get("b", {}),
+                loss=args.loss)
     cascade = Cascade()
     variants = args.variants.split(",")
     if "hier_sa" in variants:

@@ -225,3 +225,51 @@ def test_a_bad_refine_spec_is_a_usage_error_naming_it(spec, tmp_path, capsys):
         main(["--workdir", str(tmp_path), "--refine", spec])
     assert e.value.code == 2 and repr(spec) in capsys.readouterr().err
     assert not (tmp_path / "data").exists()   # refused before rendering anything
+
+
+def test_the_distance_loss_is_the_mean_euclidean_distance_and_moves_to_the_median():
+    """`--loss distance` is the evaluation's metric: its value is the mean distance of the points,
+    and where the targets disagree (an uncertain finger: three bent, one straight) it settles at
+    their geometric median, where mse settles at the mean, between the two."""
+    from hhpe.models.train import distance, mse
+
+    a = torch.zeros(2, 3)
+    b = torch.tensor([[3.0, 4.0, 0.0], [0.0, 0.0, 2.0]])
+    assert abs(float(distance(a, b)) - 3.5) < 1e-3 and abs(float(mse(a, b)) - 29 / 6) < 1e-6
+    targets = torch.tensor([[0.0, 0.0, 0.0]] * 3 + [[1.0, 0.0, 0.0]])
+    found = {}
+    for name, fn in (("mse", mse), ("distance", distance)):
+        x = torch.full((1, 3), 0.5, requires_grad=True)
+        opt = torch.optim.Adam([x], lr=0.01)
+        for _ in range(1500):
+            opt.zero_grad()
+            fn(x.expand(4, 3), targets).backward()
+            opt.step()
+        found[name] = x.detach()[0]
+    np.testing.assert_allclose(found["mse"], [0.25, 0, 0], atol=0.01)
+    np.testing.assert_allclose(found["distance"], [0, 0, 0], atol=0.01)
+
+
+def test_a_stage_continued_with_another_loss_records_each_epochs_loss(tiny, tmp_path):
+    work, _, val, _, _ = tiny
+    from hhpe.models.export import _stage_history
+    from hhpe.models.train import train_hier_sa
+
+    shutil.copytree(work / "ckpt", tmp_path / "ckpt")
+    t = Trainer(tmp_path, val, val, batch=8, samples_per_epoch=8, epochs={"default": 1, "hier_sa.l2": 2},
+                loss="distance")
+    train_hier_sa(t, True, Cascade(), refine={1: 1, 3: 1}, hidden={1: 16})
+    meta = json.loads((tmp_path / "ckpt" / "hier_sa.l2.json").read_text())
+    assert [e["loss"] for e in meta["history"]] == ["mse", "distance"] and meta["done"]
+    assert _stage_history(tmp_path, "hier_sa.l2")["loss_epochs"] == {"mse": 1, "distance": 1}
+    # The stages loaded as trained are untouched: one epoch of mse.
+    assert _stage_history(tmp_path, "hier_sa.l1")["loss_epochs"] == {"mse": 1}
+
+
+def test_an_unknown_loss_is_a_usage_error(tmp_path, capsys):
+    from hhpe.models.train import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--workdir", str(tmp_path), "--loss", "huber"])
+    assert e.value.code == 2 and "'huber'" in capsys.readouterr().err
+    assert not (tmp_path / "data").exists()

@@ -614,6 +614,7 @@ def torch_hier_sa(c: Cascade, x: torch.Tensor, fine: torch.Tensor) -> torch.Tens
         b = c.b["hier_sa.ref0"]
         crops, A = lambda_crops(lam, th, s0, b)
         s0 = apply_residual(A, b, s0.reshape(-1, 3), select_heads(c.nets["hier_sa.ref0"](crops), 6)).view(-1, 6, 3)
+        th = in_plane_angle(s0)   # the finger layers attend at the refined palm's angle, as in training
         joints = [s0]
         prev = s0[:, 1:6]
         for layer in (1, 2, 3):

@@ -274,7 +274,8 @@ class HierSA(Estimator):
         t = _timed(lat, "layer0.onnx", t)
         out = np.empty_like(s0)
         from_attended(self._A6, b, s0, res, out)
-        return out, theta
+        # The finger layers attend at the angle of the refined palm, as they were trained.
+        return out, float(in_plane_angle(out[0, :2], out[3, :2]))
 
     def _estimate(self, crop: HandCrop, lat: dict[str, float], deadline: float | None,
                   degraded: list[str]) -> np.ndarray:

@@ -14,16 +14,21 @@ Stages, in order (each trained on the previous stage's *predicted* outputs, as t
 
 The scale b of every Φ comes from training statistics (Sec. 4.3): twice the mean absolute offset
 (or residual) in the rotated space, and never below what the feature-map resolution allows.
-Checkpoints (``.npz`` state, no pickle) after every epoch; ``--resume`` continues.
+Checkpoints (``.npz`` state, no pickle) after every epoch; ``--resume`` continues. Each Hier_SA
+stage's predictions on the training and validation frames are kept beside its checkpoint
+(``<stage>.pred.npz``), keyed by a digest of the data, that stage's and every earlier stage's
+weights and b, so a resumed run loads them instead of predicting again.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import sys
 import time
+import zipfile
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -67,6 +72,34 @@ class Progress:
 def _files(path: Path) -> tuple[Path, Path]:
     # Stage names contain dots ("hier_sa.init"): append suffixes, never replace them.
     return Path(f"{path}.npz"), Path(f"{path}.json")
+
+
+def digest(*parts: object) -> str:
+    """A sha256 of ``parts``: modules by their weights and buffers, arrays by their bytes, the rest
+    by ``repr``; the key of cached predictions."""
+    h = hashlib.sha256()
+    for p in parts:
+        if isinstance(p, nn.Module):
+            for k, v in sorted(p.state_dict().items()):
+                h.update(k.encode())
+                h.update(v.detach().cpu().contiguous().numpy().tobytes())
+        elif isinstance(p, np.ndarray):
+            h.update(repr((p.dtype.str, p.shape)).encode())
+            h.update(np.ascontiguousarray(p).tobytes())
+        else:
+            h.update(repr(p).encode())
+        h.update(b"|")
+    return h.hexdigest()
+
+
+def data_digest(d: Dataset) -> str:
+    """What identifies a dataset's frames for cached predictions: every frame's joints and centre,
+    and every 97th crop (sampled: hashing every crop of 358 k frames costs seconds)."""
+    return digest(len(d), d.joints, d.centre, d.image[::97], d.fine[::97])
+
+
+#: bumped when what a stage's cached predictions mean changes
+PREDICTIONS_VERSION = 1
 
 
 def save_state(path: Path, model: nn.Module, opt: torch.optim.Optimizer | None, meta: dict) -> None:
@@ -211,6 +244,28 @@ class Trainer:
             return None
         meta = json.loads(js.read_text())
         return meta if self._complete(name, meta) else None
+
+    def predictions(self, name: str, key: str,
+                    compute: Callable[[], dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+        """Stage ``name``'s predictions ``{"train": …, "val": …}``: from ``ckpt/<name>.pred.npz``
+        when it was written under the same ``key`` (a digest of the data and of this and every
+        earlier stage), else ``compute()``, then written there. A stale or unreadable file is
+        computed again and replaced, never trusted."""
+        path = self.workdir / "ckpt" / f"{name}.pred.npz"
+        if path.is_file():
+            try:
+                with np.load(path, allow_pickle=False) as z:
+                    if str(z["key"]) == key:
+                        print(f"{name}: predictions loaded", file=sys.stderr)
+                        return {"train": torch.from_numpy(z["train"]), "val": torch.from_numpy(z["val"])}
+            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+                print(f"{name}: {path} is unreadable; predicting again", file=sys.stderr)
+        out = compute()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(f"{path}.tmp.npz")
+        np.savez(tmp, key=np.array(key), train=out["train"].numpy(), val=out["val"].numpy())
+        tmp.replace(path)
+        return out
 
     def scale(self, name: str, resume: bool, measure: Callable[[], float]) -> float:
         """Φ's scale b of stage ``name``: for a stage loaded as trained, the b it was trained with
@@ -358,7 +413,9 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, 
             return apply_residual(A, b_ref, prev, r).view(-1, 6, 3)
         return _batched(fn, len(d))
 
-    pred = {"train": predict_layer0(t.train), "val": predict_layer0(t.val)}
+    key = digest(PREDICTIONS_VERSION, nets.IMAGE, nets.FINE, nets.PATCH, nets.PATCH_LEVELS,
+                 data_digest(t.train), data_digest(t.val), init, b_ref, ref)
+    pred = t.predictions("hier_sa.ref0", key, lambda: {"train": predict_layer0(t.train), "val": predict_layer0(t.val)})
     theta = {k: in_plane_angle(v) for k, v in pred.items()}
     prev = {k: v[:, 1:6] for k, v in pred.items()}  # finger roots
     split_of = {id(t.train): "train", id(t.val): "val"}
@@ -393,11 +450,17 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, 
 
             t.fit(name, model, step_layer, resume, {"b": b_l})
             cascade.nets[name] = model
-            for s, d in (("train", t.train), ("val", t.val)):
-                def fn(i, d=d, forward=forward, b_l=b_l):
-                    A, r, pr = forward(d, i)
-                    return apply_residual(A, b_l, pr, r).view(-1, 5, 3)
-                prev[s] = _batched(fn, len(d))
+
+            def predict(forward=forward, b_l=b_l):
+                def fn(d):
+                    def one(i):
+                        A, r, pr = forward(d, i)
+                        return apply_residual(A, b_l, pr, r).view(-1, 5, 3)
+                    return _batched(one, len(d))
+                return {"train": fn(t.train), "val": fn(t.val)}
+
+            key = digest(key, name, b_l, model)
+            prev.update(t.predictions(name, key, predict))
 
 
 def layer_stages(layer: int, refine: dict[int, int]) -> list[str]:

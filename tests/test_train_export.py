@@ -273,3 +273,36 @@ def test_an_unknown_loss_is_a_usage_error(tmp_path, capsys):
         main(["--workdir", str(tmp_path), "--loss", "huber"])
     assert e.value.code == 2 and "'huber'" in capsys.readouterr().err
     assert not (tmp_path / "data").exists()
+
+
+def test_a_resumed_run_loads_the_predictions_of_the_stages_it_does_not_train(tiny, tmp_path, capsys):
+    """Each stage's predictions are cached beside its checkpoint under a digest of the data and of
+    every stage up to it: resuming, the stages before the first one that trains load theirs (the
+    same numbers the cascade computes); from that stage on they are predicted again; an unreadable
+    cache file is predicted again and replaced."""
+    work, c, val, _, _ = tiny
+    cache = {n: np.load(work / "ckpt" / f"{n}.pred.npz", allow_pickle=False) for n in
+             ("hier_sa.ref0", "hier_sa.l1", "hier_sa.l1.ref1", "hier_sa.l2", "hier_sa.l3", "hier_sa.l3.ref1")}
+    x = torch.from_numpy(D.decode_image(val.image[:4]))[:, None]
+    fine = torch.from_numpy(D.decode_image(val.fine[:4]))[:, None]
+    ref = torch_hier_sa(c, x, fine).numpy()
+    np.testing.assert_allclose(cache["hier_sa.ref0"]["val"][:4], ref[:, :6], atol=1e-4)
+    np.testing.assert_allclose(cache["hier_sa.l1.ref1"]["val"][:4], ref[:, 6:11], atol=1e-4)
+    np.testing.assert_allclose(cache["hier_sa.l3.ref1"]["val"][:4], ref[:, 16:21], atol=1e-4)
+
+    shutil.copytree(work / "ckpt", tmp_path / "ckpt")
+    (tmp_path / "ckpt" / "hier_sa.l1.pred.npz").write_bytes(b"not an npz")
+    capsys.readouterr()
+    train = D.Dataset.load([D.render_chunk(D.ChunkSpec("nyu", 7, 0, 48), work / "data")])   # already there
+    t = Trainer(tmp_path, train, val, batch=8, samples_per_epoch=8, epochs={"default": 1, "hier_sa.l2": 2})
+    train_hier_sa(t, True, Cascade(), refine={1: 1, 3: 1}, hidden={1: 16})
+    err = capsys.readouterr().err
+    loaded = {n for n in cache if f"{n}: predictions loaded" in err}
+    assert loaded == {"hier_sa.ref0", "hier_sa.l1.ref1"}, err
+    assert "hier_sa.l1.pred.npz is unreadable" in err
+    again = np.load(tmp_path / "ckpt" / "hier_sa.l1.pred.npz", allow_pickle=False)
+    assert str(again["key"]) == str(cache["hier_sa.l1"]["key"])
+    np.testing.assert_allclose(again["val"], cache["hier_sa.l1"]["val"], atol=1e-6)
+    # l2 trained one more epoch: its key, and every later stage's, changed.
+    for n in ("hier_sa.l2", "hier_sa.l3", "hier_sa.l3.ref1"):
+        assert str(np.load(tmp_path / "ckpt" / f"{n}.pred.npz")["key"]) != str(cache[n]["key"]), n

@@ -450,6 +450,8 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, 
 
             t.fit(name, model, step_layer, resume, {"b": b_l})
             cascade.nets[name] = model
+            if layer == 3 and name == layer_stages(3, refine)[-1]:
+                break   # the last stage: no stage trains on its predictions
 
             def predict(forward=forward, b_l=b_l):
                 def fn(d):

@@ -282,13 +282,14 @@ def test_a_resumed_run_loads_the_predictions_of_the_stages_it_does_not_train(tin
     cache file is predicted again and replaced."""
     work, c, val, _, _ = tiny
     cache = {n: np.load(work / "ckpt" / f"{n}.pred.npz", allow_pickle=False) for n in
-             ("hier_sa.ref0", "hier_sa.l1", "hier_sa.l1.ref1", "hier_sa.l2", "hier_sa.l3", "hier_sa.l3.ref1")}
+             ("hier_sa.ref0", "hier_sa.l1", "hier_sa.l1.ref1", "hier_sa.l2", "hier_sa.l3")}
+    assert not (work / "ckpt" / "hier_sa.l3.ref1.pred.npz").exists()   # the last stage: nothing trains on it
     x = torch.from_numpy(D.decode_image(val.image[:4]))[:, None]
     fine = torch.from_numpy(D.decode_image(val.fine[:4]))[:, None]
     ref = torch_hier_sa(c, x, fine).numpy()
     np.testing.assert_allclose(cache["hier_sa.ref0"]["val"][:4], ref[:, :6], atol=1e-4)
     np.testing.assert_allclose(cache["hier_sa.l1.ref1"]["val"][:4], ref[:, 6:11], atol=1e-4)
-    np.testing.assert_allclose(cache["hier_sa.l3.ref1"]["val"][:4], ref[:, 16:21], atol=1e-4)
+    np.testing.assert_allclose(cache["hier_sa.l2"]["val"][:4], ref[:, 11:16], atol=1e-4)
 
     shutil.copytree(work / "ckpt", tmp_path / "ckpt")
     (tmp_path / "ckpt" / "hier_sa.l1.pred.npz").write_bytes(b"not an npz")
@@ -304,5 +305,5 @@ def test_a_resumed_run_loads_the_predictions_of_the_stages_it_does_not_train(tin
     assert str(again["key"]) == str(cache["hier_sa.l1"]["key"])
     np.testing.assert_allclose(again["val"], cache["hier_sa.l1"]["val"], atol=1e-6)
     # l2 trained one more epoch: its key, and every later stage's, changed.
-    for n in ("hier_sa.l2", "hier_sa.l3", "hier_sa.l3.ref1"):
+    for n in ("hier_sa.l2", "hier_sa.l3"):
         assert str(np.load(tmp_path / "ckpt" / f"{n}.pred.npz")["key"]) != str(cache[n]["key"]), n

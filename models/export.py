@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import sys
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -120,10 +121,8 @@ def _stage_history(workdir: Path, name: str) -> dict:
     if not js.is_file():
         return {}
     h = json.loads(js.read_text()).get("history", [])
-    losses: dict[str, int] = {}
-    for e in h:   # epochs recorded before --loss existed were mse
-        losses[e.get("loss", "mse")] = losses.get(e.get("loss", "mse"), 0) + 1
-    return {"epochs": len(h), "final_val_loss": h[-1]["val_loss"] if h else None, "loss_epochs": losses}
+    losses = Counter(e.get("loss", "mse") for e in h)   # epochs recorded before --loss existed were mse
+    return {"epochs": len(h), "final_val_loss": h[-1]["val_loss"] if h else None, "loss_epochs": dict(losses)}
 
 
 def export_cascade(c: Cascade, val: Dataset, out_dir: Path, *, workdir: Path, keep_fp32: bool = False) -> dict:

@@ -346,18 +346,37 @@ def _crop_around_hand(frames: list[Frame], width: int = 320, height: int = 240) 
                                 intrinsics=kc) for f in frames]
 
 
+class _Slowed:
+    """The real estimator, then ``extra_s`` of sleep: an estimator slower than the source by a
+    margin no machine's speed changes (asked to hurry, the real one alone can keep pace with the
+    reads of a replay on a fast machine, and then nothing has to be dropped)."""
+
+    def __init__(self, estimator, extra_s: float):
+        self.estimator, self.extra_s = estimator, extra_s
+
+    def __call__(self, depth, k, deadline=None):
+        est = self.estimator(depth, k, deadline=deadline)
+        time.sleep(self.extra_s)
+        return est
+
+
+def _slowed(stream: Stream, extra_s: float = 0.004) -> Stream:
+    stream.estimator = _Slowed(stream.estimator, extra_s)
+    return stream
+
+
 def test_overload_drops_frames_instead_of_queueing(tmp_path, clip, endpoint):
     """A replay recorded at 2000 fps, paced: far faster than the estimator. Frames are dropped,
     never queued: the hand-off never holds more than one, and every frame is accounted for."""
     uri = _write_recording(tmp_path / "fast", _crop_around_hand(clip) * 4, fps=2000.0)
-    s = run_stream(Stream(_config(uri, endpoint)))
+    s = run_stream(_slowed(Stream(_config(uri, endpoint))))
     assert s["budget_total_ms"] == pytest.approx(0.5)      # one frame period at 2000 fps
     _accounted(s)
     assert s["frames_in"] == 48
     assert s["dropped"]["superseded"] + s["dropped"]["stale"] > 0 and 0 < s["published"] < s["frames_in"]
     assert s["handoff_max_waiting"] == 1
     # With a budget of 30 fps the estimator is not asked to hurry, and frames still go, not queue.
-    s = run_stream(Stream(_config(uri, endpoint, budget_ms=1e3 / 30)))
+    s = run_stream(_slowed(Stream(_config(uri, endpoint, budget_ms=1e3 / 30))))
     _accounted(s)
     assert s["dropped"]["superseded"] > 0
 

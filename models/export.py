@@ -91,14 +91,33 @@ class _Reader(CalibrationDataReader):
         return self.items[self.i - 1]
 
 
-def quantize(fp32: Path, int8: Path, calib: np.ndarray) -> None:
+#: The weights' 8-bit format per kind of network, both free of int16 saturation on x86 without
+#: VNNI (AVX2, AVX-512F/BW), where onnxruntime's U8S8 kernels add pairs of uint8 × int8 products
+#: in int16 (VPMADDUBSW): with full-range int8 weights (127 × 255 × 2 > 32767) models that were
+#: right on a VNNI machine gave a median error of 60 mm on one without it, where torch with the
+#: same (dequantised) weights was right. ``uint8`` (U8U8, no saturation) for the networks on the
+#: whole crop (one frame a call: as fast as int8 there, and 7-bit weights cost the initialiser the
+#: most accuracy); ``int7`` (int8 on 7 bits, -64…64: 64 × 255 × 2 fits) for the crop networks,
+#: whose batched calls U8S8 runs markedly faster than U8U8. Measured with hhpe-eval and
+#: hhpe-bench; README, "Quantisation".
+WEIGHTS = {"whole_crop": "uint8", "crops": "int7"}
+
+
+def weight_format(model: torch.nn.Module) -> str:
+    return WEIGHTS["whole_crop" if isinstance(model, nets.Regressor) else "crops"]
+
+
+def quantize(fp32: Path, int8: Path, calib: np.ndarray, weights: str = "int7") -> None:
+    """Static QDQ, per channel, uint8 activations; ``weights`` ``uint8`` or ``int7`` (see WEIGHTS).
+    With int8 activations (S8S8) the initialiser's first convolutions and poolings stayed fp32
+    around QDQ pairs and ran markedly slower, for the same outputs."""
+    if weights not in ("uint8", "int7"):
+        raise ValueError(f"weights {weights!r}: uint8 or int7")
     pre = fp32.with_suffix(".pre.onnx")
     quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=True)
-    # uint8 activations, int8 weights (U8S8): onnxruntime's fast path on x86 (VNNI and AVX2). With
-    # int8 activations (S8S8) the initialiser's first convolutions and poolings stayed fp32 around
-    # QDQ pairs and ran markedly slower, for the same outputs.
     quantize_static(str(pre), str(int8), _Reader(calib), quant_format=QuantFormat.QDQ, per_channel=True,
-                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8)
+                    reduce_range=weights == "int7", activation_type=QuantType.QUInt8,
+                    weight_type=QuantType.QUInt8 if weights == "uint8" else QuantType.QInt8)
     pre.unlink()
 
 
@@ -138,7 +157,8 @@ def export_cascade(c: Cascade, val: Dataset, out_dir: Path, *, workdir: Path, ke
         f32 = fp32_dir / f"{name}.onnx"
         i8 = out_dir / f"{name}.int8.onnx"
         export_onnx(m, x, f32)
-        quantize(f32, i8, x)
+        weights = weight_format(m)
+        quantize(f32, i8, x, weights)
         a, b = session(f32), session(i8)
         ya, yb = a.run(None, {"input": x})[0], b.run(None, {"input": x})[0]
         if keep_fp32:
@@ -150,6 +170,7 @@ def export_cascade(c: Cascade, val: Dataset, out_dir: Path, *, workdir: Path, ke
             "outputs": [{"name": o.name, "shape": o.shape, "type": o.type} for o in b.get_outputs()],
             "parameters": nets.parameter_count(m),
             "fp32_bytes": 4 * nets.parameter_count(m),
+            "weights": weights,
             "int8_vs_fp32_mean_abs_output": float(np.abs(ya - yb).mean()),
             "training": _stage_history(workdir, name),
         }
@@ -157,7 +178,8 @@ def export_cascade(c: Cascade, val: Dataset, out_dir: Path, *, workdir: Path, ke
               file=sys.stderr)
     manifest = {
         "format": "hhpe-models", "version": 1, "opset": OPSET,
-        "quantisation": "static INT8 QDQ, per channel (uint8 activations, int8 weights)",
+        "quantisation": "static INT8 QDQ, per channel (uint8 activations; weights uint8, or int8 on 7 bits: "
+                        "each model's 'weights')",
         "crop": {"size": nets.IMAGE, "fine": nets.FINE, "cube_mm": 300.0}, "lambda": nets.LAMBDA,
         "lambda_crop": nets.LAMBDA_CROP, "patch": nets.PATCH, "patch_levels": list(nets.PATCH_LEVELS), "b": c.b,
         "models": models,

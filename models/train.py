@@ -367,6 +367,14 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, 
     """Hier_SA's stages in order; ``refine`` {layer: K_l} adds refinement stages to layers 1–3,
     ``hidden`` {layer: H} gives a layer's refinement stages a hidden layer of H (default nets.HIDDEN)."""
     refine, hidden = refine or {}, hidden or {}
+    # A stage's predictions are what the stages after it train on: none are made after the last
+    # stage that trains in this run.
+    order = stage_names(["hier_sa"], refine)
+    last_training = max((i for i, n in enumerate(order) if t.trained(n, resume) is None), default=-1)
+
+    def needed(name: str) -> bool:
+        return order.index(name) < last_training
+
     init = nets.build("hier_sa.init")
 
     def step_init(d, idx):
@@ -413,11 +421,15 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, 
             return apply_residual(A, b_ref, prev, r).view(-1, 6, 3)
         return _batched(fn, len(d))
 
+    theta: dict[str, torch.Tensor] = {}
+    prev: dict[str, torch.Tensor] = {}
     key = digest(PREDICTIONS_VERSION, nets.IMAGE, nets.FINE, nets.PATCH, nets.PATCH_LEVELS,
                  data_digest(t.train), data_digest(t.val), init, b_ref, ref)
-    pred = t.predictions("hier_sa.ref0", key, lambda: {"train": predict_layer0(t.train), "val": predict_layer0(t.val)})
-    theta = {k: in_plane_angle(v) for k, v in pred.items()}
-    prev = {k: v[:, 1:6] for k, v in pred.items()}  # finger roots
+    if needed("hier_sa.ref0"):
+        pred = t.predictions("hier_sa.ref0", key,
+                             lambda: {"train": predict_layer0(t.train), "val": predict_layer0(t.val)})
+        theta = {k: in_plane_angle(v) for k, v in pred.items()}
+        prev = {k: v[:, 1:6] for k, v in pred.items()}  # finger roots
     split_of = {id(t.train): "train", id(t.val): "val"}
     for layer in (1, 2, 3):
         joints = list(LAYER_JOINTS[layer])
@@ -450,8 +462,8 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, 
 
             t.fit(name, model, step_layer, resume, {"b": b_l})
             cascade.nets[name] = model
-            if layer == 3 and name == layer_stages(3, refine)[-1]:
-                break   # the last stage: no stage trains on its predictions
+            if not needed(name):
+                continue   # no stage after it trains on its predictions in this run
 
             def predict(forward=forward, b_l=b_l):
                 def fn(d):
@@ -463,6 +475,20 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, 
 
             key = digest(key, name, b_l, model)
             prev.update(t.predictions(name, key, predict))
+
+
+def stage_names(variants: list[str], refine: dict[int, int]) -> list[str]:
+    """The networks that training ``variants`` trains or loads, in order."""
+    out: list[str] = []
+    if "hier_sa" in variants:
+        out += ["hier_sa.init", "hier_sa.ref0", *(n for layer in (1, 2, 3) for n in layer_stages(layer, refine))]
+    if "holi" in variants or "holi_sa" in variants:
+        out.append("holi")
+    if "holi_sa" in variants:
+        out.append("holi_sa.ref")
+    if "holi_derot" in variants:
+        out += ["holi_derot.rot", "holi_derot.pose"]
+    return out
 
 
 def layer_stages(layer: int, refine: dict[int, int]) -> list[str]:
@@ -586,7 +612,9 @@ def resumed_widths(given: dict[int, int], earlier: dict) -> dict[int, int]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="hhpe-train", description=__doc__.split("\n\n")[0])
     p.add_argument("--workdir", type=Path, required=True, help="data, checkpoints and exports go here")
-    p.add_argument("--frames", type=int, default=60000, help="training frames to render")
+    p.add_argument("--frames", type=int, default=60000,
+                   help="training frames to render; 0: none, only export (every stage of --variants "
+                        "must be trained already, e.g. with --from-models)")
     p.add_argument("--val-frames", type=int, default=2000)
     p.add_argument("--variants", default="hier_sa,holi,holi_sa,holi_derot")
     p.add_argument("--epochs", default="default=4", help="e.g. default=4,hier_sa.init=6")
@@ -603,30 +631,57 @@ def main(argv: list[str] | None = None) -> int:
                         "error) or distance (the mean Euclidean distance, the evaluation's metric); "
                         "default mse")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoints in --workdir")
+    p.add_argument("--from-models", type=Path, default=None, metavar="DIR",
+                   help="start from the networks of a model folder (its manifest.json and ONNX files, "
+                        "e.g. the shipped models/weights): each becomes a checkpoint in --workdir, "
+                        "trained for the epochs its manifest gives, unless one is there already; "
+                        "implies --resume, and --refine defaults to the folder's refinement stages")
     p.add_argument("--export", type=Path, default=None, help="export ONNX + INT8 models to this folder")
     args = p.parse_args(argv)
     torch.manual_seed(0)
     torch.set_num_threads(args.threads)
     epochs = {k: int(v) for k, v in (item.split("=") for item in args.epochs.split(","))}
     refine, widths = parse_refine(args.refine, p)
+    if args.frames < 0 or args.val_frames < 2:
+        p.error(f"--frames {args.frames} --val-frames {args.val_frames}: at least 0 and 2")
+    source_training = None
+    if args.from_models is not None:
+        from hhpe.models.from_onnx import checkpoints_from_models
+        from hhpe.pipeline.estimator import ModelError, ModelSet
+
+        try:
+            checkpoints_from_models(args.from_models, args.workdir)
+            manifest = ModelSet(args.from_models).manifest
+            names, source_training = manifest["models"], manifest.get("training")
+        except ModelError as e:
+            p.error(f"--from-models: {e}")
+        refine = {**refine_of(names), **refine}
+        args.resume = True
     previous = args.workdir / "cascade.json"
     earlier = json.loads(previous.read_text()) if args.resume and previous.is_file() else {}
     widths = resumed_widths(widths, earlier)
+    variants = args.variants.split(",")
+    if args.frames == 0:
+        probe = Trainer(args.workdir, None, None, epochs=epochs)
+        pending = [n for n in stage_names(variants, refine) if probe.trained(n, args.resume) is None]
+        if pending:
+            p.error(f"--frames 0: nothing to train on, and {', '.join(pending)} not trained to the epochs "
+                    "asked in --workdir (--resume, --from-models)")
     train_specs, val_specs = data_specs(args.frames, args.val_frames)
     data_dir = args.workdir / "data"
     bar = Progress("render data", len(train_specs) + len(val_specs))
     paths = render_chunks(train_specs + val_specs, data_dir, workers=args.workers,
                           progress=lambda a, b: bar.update(a))
     names = {s.name for s in val_specs}
-    train = Dataset.load([q for q in paths if q.name not in names])
     val = Dataset.load([q for q in paths if q.name in names])
+    # --frames 0: nothing trains (checked above); the stages' predictions are keyed on val alone.
+    train = Dataset.load([q for q in paths if q.name not in names]) if train_specs else val
     print(f"data: {len(train)} training and {len(val)} validation frames with a located hand",
           file=sys.stderr)
     t = Trainer(args.workdir, train, val, batch=args.batch, epochs=epochs,
                 samples_per_epoch=args.samples_per_epoch, previous_b=earlier.get("b", {}),
                 loss=args.loss)
     cascade = Cascade()
-    variants = args.variants.split(",")
     if "hier_sa" in variants:
         train_hier_sa(t, args.resume, cascade, refine, widths)
     hier_params = nets.parameter_count(*[m for k, m in cascade.nets.items() if k.startswith("hier_sa")])
@@ -646,11 +701,15 @@ def main(argv: list[str] | None = None) -> int:
         train_holi_sa(t, args.resume, cascade)
     if "holi_derot" in variants:
         train_holi_derot(t, args.resume, cascade)
+    record = {"train_frames": len(train), "val_frames": len(val), "data": [s.__dict__ for s in train_specs + val_specs]}
+    if not train_specs and source_training:
+        # Nothing trained here: the models' training data is the folder's they came from.
+        record = {"train_frames": source_training.get("train_frames"), "val_frames": len(val),
+                  "data": source_training.get("data")}
     (args.workdir / "cascade.json").write_text(json.dumps(
         {"b": cascade.b, "holi_hidden": hidden, "hidden": cascade.hidden,
-         "params": {k: nets.parameter_count(m) for k, m in cascade.nets.items()},
-         "train_frames": len(train), "val_frames": len(val),
-         "data": [s.__dict__ for s in train_specs + val_specs]}, indent=2, default=list) + "\n")
+         "params": {k: nets.parameter_count(m) for k, m in cascade.nets.items()}, **record},
+        indent=2, default=list) + "\n")
     if args.export:
         from hhpe.models.export import export_cascade
 

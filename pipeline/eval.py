@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 import time
 from collections.abc import Sequence
@@ -188,6 +189,40 @@ def plot(results: list[dict], path: str | Path) -> None:
         raise HhpeError(f"{path}: cannot write the plot")
 
 
+def summary(m: dict) -> dict:
+    """What the manifest keeps of one variant's results."""
+    out = {"mean_error_mm": m["mean_error_mm"] if m["mean_error_mm"] is None else round(m["mean_error_mm"], 2),
+           "frames_within_mm": {d: round(m["frames_within_mm"][d], 4) for d in ("20", "30", "40")},
+           "bone_length_error_mm": None if m["bone_length_error_mm"] is None else round(m["bone_length_error_mm"], 5),
+           "no_hand_frames": m["no_hand_frames"]}
+    if "hand_scale" in m:
+        out["hand_scale"] = m["hand_scale"]
+    return out
+
+
+def record_in_manifest(models, key: str, command: str, results: list[dict]) -> Path:
+    """Write ``evaluation[key] = {command, results}`` into ``models``' manifest (a ModelSet),
+    replacing the file atomically; returns its path."""
+    import fcntl
+    import os
+
+    path = models.directory / "manifest.json"
+    entry = {"command": command, "frames": {r["source"]: r["frames"] for r in results},
+             "results": {r["source"]: {v: summary(m) for v, m in r["variants"].items()} for r in results}}
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        # Locked: two evaluations recording at once both land.
+        with open(path.with_name(f".{path.name}.lock"), "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            manifest = json.loads(path.read_text())
+            manifest.setdefault("evaluation", {})[key] = entry
+            tmp.write_text(json.dumps(manifest, indent=2) + "\n")
+            os.replace(tmp, path)
+    except OSError as e:
+        raise HhpeError(f"{path}: cannot record the evaluation ({e.strerror or e})") from None
+    return path
+
+
 def eval_main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="hhpe-eval", description="Evaluate estimator variants on sources with labels.")
     p.add_argument("--source", action="append", required=True,
@@ -198,7 +233,13 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--models", default=None, help="model folder (default: the shipped models)")
     p.add_argument("--json", help="write the results as JSON (one object, or a list for several sources)")
     p.add_argument("--plot", help="write the frames-within-D curves as PNG")
+    p.add_argument("--record", metavar="KEY", default=None,
+                   help="also write a summary into the model folder's manifest.json, as evaluation.KEY: "
+                        "this command, and per source and variant the mean error, the frames within "
+                        "20/30/40 mm, the bone-length error and the frames with no hand")
     args = p.parse_args(argv)
+    if args.record is not None and not args.record.replace("_", "").isalnum():
+        p.error(f"--record {args.record!r}: a key of letters, digits and _")
     try:
         from hhpe.pipeline.estimator import ModelSet, available_variants
 
@@ -228,6 +269,10 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
             Path(args.json).write_text(json.dumps(results[0] if len(results) == 1 else results, indent=2) + "\n")
         if args.plot:
             plot(results, args.plot)
+        if args.record is not None:
+            command = "hhpe-eval " + shlex.join(sys.argv[1:] if argv is None else list(argv))
+            path = record_in_manifest(ModelSet(args.models), args.record, command, results)
+            print(f"recorded as evaluation.{args.record} in {path}")
     except HhpeError as e:
         print(f"hhpe-eval: error: {e}", file=sys.stderr)
         return 2

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from hhpe.models.hand import DEFAULT_SHAPE, forward_kinematics
 from hhpe.pipeline.estimator import available_variants
@@ -87,3 +88,31 @@ def test_eval_command_with_the_shipped_models(tmp_path):
     assert r["variants"]["hier_sa"]["bone_length_error_mm"] > 0.5
     assert png.stat().st_size > 1000
     assert eval_main(["--source", "replay:nyu?split=train"]) == 2  # the bundled clip has no train split
+
+
+def test_eval_records_its_results_in_the_model_folders_manifest(tmp_path, capsys):
+    """`--record KEY`: the command and each variant's summary land in manifest.json's evaluation,
+    the rest of the manifest (and the models' check against it) as it was."""
+    import shutil
+
+    from hhpe.pipeline.estimator import ModelSet, default_models_dir
+
+    models = tmp_path / "m"
+    shutil.copytree(default_models_dir(), models)
+    before = json.loads((models / "manifest.json").read_text())
+    argv = ["--source", "synthetic:nyu-test?frames=4", "--variants", "hier_sa", "--models", str(models),
+            "--record", "smoke", "--json", str(tmp_path / "r.json")]
+    assert eval_main(argv) == 0
+    after = json.loads((models / "manifest.json").read_text())
+    got = after["evaluation"]["smoke"]
+    assert got["command"].startswith("hhpe-eval --source 'synthetic:nyu-test?frames=4'")
+    r = json.loads((tmp_path / "r.json").read_text())["variants"]["hier_sa"]
+    assert got["results"]["synthetic:nyu-test?frames=4"]["hier_sa"]["mean_error_mm"] == round(r["mean_error_mm"], 2)
+    assert got["frames"] == {"synthetic:nyu-test?frames=4": 4}
+    rest = {k: v for k, v in after.items() if k != "evaluation"}
+    assert rest == {k: v for k, v in before.items() if k != "evaluation"}
+    assert {k for k in after["evaluation"] if k != "smoke"} == set(before["evaluation"])
+    ModelSet(models).verify("hier_sa.init")
+    with pytest.raises(SystemExit):
+        eval_main(["--source", "synthetic:nyu-test?frames=4", "--record", "a/b"])
+    assert "'a/b'" in capsys.readouterr().err

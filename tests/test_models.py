@@ -69,3 +69,29 @@ def test_a_manifest_with_patch_levels_this_run_time_cannot_make_is_refused(tmp_p
         (d / "manifest.json").write_text(json.dumps(m))
         with pytest.raises(ModelError, match="patch_levels"):
             HierSA(ModelSet(d))
+
+
+def _weights_fit_every_x86_kernel(path) -> None:
+    """Every 8-bit weight of ``path`` uint8, or int8 within -64…64: onnxruntime's U8S8 kernels on
+    x86 without VNNI add pairs of uint8 × int8 products in int16, which saturates with full-range
+    int8 weights (2 × 255 × 64 = 32640 fits, 2 × 255 × 127 does not)."""
+    import onnx
+    from onnx import numpy_helper
+
+    model = onnx.load(str(path))
+    found = 0
+    for t in model.graph.initializer:
+        if t.name.endswith("weight_quantized"):
+            w = numpy_helper.to_array(t)
+            assert w.dtype == np.uint8 or (w.dtype == np.int8 and int(np.abs(w.astype(np.int16)).max()) <= 64), (
+                path, t.name, w.dtype, w.min(), w.max())
+            found += 1
+    assert found, f"{path}: no quantised weights"
+
+
+def test_shipped_int8_weights_fit_every_x86_kernel():
+    ms = ModelSet()
+    for name, entry in ms.manifest["models"].items():
+        _weights_fit_every_x86_kernel(ms.verify(name))
+        assert entry["weights"] == ("uint8" if name in ("hier_sa.init", "holi", "holi_derot.rot", "holi_derot.pose")
+                                    else "int7"), name

@@ -11,6 +11,7 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
+from test_models import _weights_fit_every_x86_kernel
 
 from hhpe.models import data as D
 from hhpe.models.export import export_cascade
@@ -47,6 +48,7 @@ def test_tiny_training_exports_int8_models_that_load(tiny):
         s = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
         ops = {n.op_type for n in __import__("onnx").load(str(path)).graph.node}
         assert "QuantizeLinear" in ops and "DequantizeLinear" in ops, name  # static QDQ
+        _weights_fit_every_x86_kernel(path)
         assert s.get_providers() == ["CPUExecutionProvider"]
     assert set(manifest["b"]) == {"hier_sa.ref0", "hier_sa.l1", "hier_sa.l1.ref1", "hier_sa.l2", "hier_sa.l3",
                                   "hier_sa.l3.ref1"}
@@ -295,7 +297,8 @@ def test_a_resumed_run_loads_the_predictions_of_the_stages_it_does_not_train(tin
     (tmp_path / "ckpt" / "hier_sa.l1.pred.npz").write_bytes(b"not an npz")
     capsys.readouterr()
     train = D.Dataset.load([D.render_chunk(D.ChunkSpec("nyu", 7, 0, 48), work / "data")])   # already there
-    t = Trainer(tmp_path, train, val, batch=8, samples_per_epoch=8, epochs={"default": 1, "hier_sa.l2": 2})
+    t = Trainer(tmp_path, train, val, batch=8, samples_per_epoch=8,
+                epochs={"default": 1, "hier_sa.l2": 2, "hier_sa.l3.ref1": 2})
     train_hier_sa(t, True, Cascade(), refine={1: 1, 3: 1}, hidden={1: 16})
     err = capsys.readouterr().err
     loaded = {n for n in cache if f"{n}: predictions loaded" in err}
@@ -307,3 +310,118 @@ def test_a_resumed_run_loads_the_predictions_of_the_stages_it_does_not_train(tin
     # l2 trained one more epoch: its key, and every later stage's, changed.
     for n in ("hier_sa.l2", "hier_sa.l3"):
         assert str(np.load(tmp_path / "ckpt" / f"{n}.pred.npz")["key"]) != str(cache[n]["key"]), n
+
+
+def test_no_predictions_are_made_after_the_last_stage_that_trains(tiny, tmp_path, capsys):
+    """Only the initialiser trains: no stage's predictions are needed, none are made or read."""
+    work, _, val, _, _ = tiny
+    shutil.copytree(work / "ckpt", tmp_path / "ckpt")
+    for f in (tmp_path / "ckpt").glob("*.pred.npz"):
+        f.unlink()
+    capsys.readouterr()
+    t = Trainer(tmp_path, val, val, batch=8, samples_per_epoch=8, epochs={"default": 1, "hier_sa.init": 2})
+    c = Cascade()
+    train_hier_sa(t, True, c, refine={1: 1, 3: 1}, hidden={1: 16})
+    err = capsys.readouterr().err
+    assert "hier_sa.init: epoch 2" in err and "predictions" not in err
+    assert not list((tmp_path / "ckpt").glob("*.pred.npz"))
+    assert len(c.nets) == 7   # every stage is still in the cascade (loaded), for the export
+
+
+def _tolerance(w: torch.Tensor) -> float:
+    """Half a step of the export's coarsest grid (int7: -64…64; uint8's over the channel's range is
+    finer) over ``w``'s range: the most, per tensor (per-channel grids are finer), dequantised
+    weights may differ from fp32 ones."""
+    return 0.5 * float(w.abs().max()) / 64 + 1e-6
+
+
+def test_checkpoints_from_exported_models_give_back_the_networks(tiny, tmp_path, capsys):
+    """`--from-models`: the fp32 export's networks come back exactly, the INT8 ones within half a
+    quantisation step; b, the sized stages' widths and the epochs come from the manifest, and a
+    stage asked for more epochs continues from the imported weights."""
+    from hhpe.models import nets
+    from hhpe.models.from_onnx import checkpoints_from_models
+    from hhpe.models.train import load_state
+
+    work, c, val, out, manifest = tiny
+    for folder, exact in ((work / "fp32", True), (out, False)):
+        dest = tmp_path / folder.name
+        written = checkpoints_from_models(folder, dest)
+        assert sorted(written) == sorted(manifest["models"])
+        cascade = json.loads((dest / "cascade.json").read_text())
+        assert cascade["b"] == manifest["b"] and cascade["hidden"] == {"hier_sa.l1.ref1": 16}
+        for name, trained in c.nets.items():
+            model = nets.build(name, hidden=cascade["hidden"].get(name))
+            meta = load_state(dest / "ckpt" / name, model, None)
+            assert meta["done"] and meta["epoch"] == 0 and meta.get("b") == manifest["b"].get(name)
+            assert [e["loss"] for e in meta["history"]] == ["mse"]
+            assert meta["from_models"]["sha256"] == json.loads((folder / "manifest.json").read_text())[
+                "models"][name]["sha256"]
+            for k, w in trained.state_dict().items():
+                got = model.state_dict()[k]
+                if exact:
+                    assert torch.equal(got, w), (name, k)
+                else:
+                    assert float((got - w).abs().max()) <= _tolerance(w), (name, k)
+    # An existing checkpoint is kept; more epochs of one stage train from the imported weights.
+    assert checkpoints_from_models(out, tmp_path / "export") == []
+    capsys.readouterr()
+    t = Trainer(tmp_path / "export", val, val, batch=8, samples_per_epoch=8, epochs={"default": 1, "hier_sa.l3": 2})
+    train_hier_sa(t, True, Cascade(), refine={1: 1, 3: 1}, hidden={1: 16})
+    err = capsys.readouterr().err
+    assert "hier_sa.l3: trained 1 epochs, continuing to 2" in err and "hier_sa.l2: trained (1 epochs), loaded" in err
+    meta = json.loads((tmp_path / "export" / "ckpt" / "hier_sa.l3.json").read_text())
+    assert len(meta["history"]) == 2 and meta["history"][0]["imported"] and "imported" not in meta["history"][1]
+
+
+def test_hhpe_train_from_models_takes_the_folders_stages(tiny, tmp_path, capsys):
+    """`hhpe-train --from-models`: the refinement stages (and their widths) of the folder, without
+    --refine; nothing trains when every stage has its epochs. A folder without a manifest is a
+    usage error naming it."""
+    from hhpe.models.train import main
+
+    _, _, _, out, _ = tiny
+    work = tmp_path / "w"
+    assert main(["--workdir", str(work), "--frames", "8", "--val-frames", "8", "--variants", "hier_sa",
+                 "--epochs", "default=1", "--from-models", str(out)]) == 0
+    err = capsys.readouterr().err
+    for name in ("hier_sa.init", "hier_sa.l1.ref1", "hier_sa.l3.ref1"):
+        assert f"{name}: trained (1 epochs), loaded" in err
+    assert json.loads((work / "cascade.json").read_text())["hidden"] == {"hier_sa.l1.ref1": 16}
+    with pytest.raises(SystemExit) as e:
+        main(["--workdir", str(tmp_path / "v"), "--from-models", str(tmp_path / "nowhere")])
+    assert e.value.code == 2 and str(tmp_path / "nowhere") in capsys.readouterr().err
+
+
+def test_hhpe_train_frames_0_exports_a_model_folder_again(tiny, tmp_path, capsys):
+    """`--frames 0 --from-models DIR --export OUT`: no training data, the networks of DIR exported
+    and quantised again (the same INT8 weights: the grid of DIR's weights is found again), the
+    manifest's training record DIR's. A stage asked for more epochs is a usage error naming it."""
+    import onnx
+    from onnx import numpy_helper
+
+    from hhpe.models.train import main
+
+    _, _, _, out, manifest = tiny
+    work = tmp_path / "w"
+    with pytest.raises(SystemExit) as e:
+        main(["--workdir", str(work), "--frames", "0", "--val-frames", "8", "--variants", "hier_sa",
+              "--epochs", "default=1,hier_sa.l2=2", "--from-models", str(out)])
+    assert e.value.code == 2 and "hier_sa.l2 not trained" in capsys.readouterr().err
+    assert not (work / "data").exists()
+    assert main(["--workdir", str(work), "--frames", "0", "--val-frames", "8", "--variants", "hier_sa",
+                 "--epochs", "default=1", "--from-models", str(out), "--export", str(tmp_path / "again")]) == 0
+    again = json.loads((tmp_path / "again" / "manifest.json").read_text())
+    assert set(again["models"]) == set(manifest["models"]) and again["b"] == manifest["b"]
+    assert again["training"]["data"] == manifest["training"]["data"]
+    for name, entry in again["models"].items():
+        def weights(folder, file):
+            return {t.name: numpy_helper.to_array(t) for t in onnx.load(str(folder / file)).graph.initializer
+                    if t.name.endswith("weight_quantized")}
+        new, old = weights(tmp_path / "again", entry["file"]), weights(out, manifest["models"][name]["file"])
+        assert new.keys() == old.keys()
+        for k in new:
+            if entry["weights"] == "int7":   # symmetric: the same grid exactly
+                np.testing.assert_array_equal(new[k], old[k], err_msg=f"{name} {k}")
+            else:   # uint8's zero point is rounded again: a step at most
+                assert np.abs(new[k].astype(int) - old[k].astype(int)).max() <= 1, (name, k)

@@ -103,7 +103,13 @@ class _Reader(CalibrationDataReader):
 WEIGHTS = {"whole_crop": "uint8", "crops": "int7"}
 
 
-def weight_format(model: torch.nn.Module) -> str:
+#: ``hhpe-train --weights``: the formats above, or one for every network.
+WEIGHT_CHOICES = ("auto", "uint8", "int7")
+
+
+def weight_format(model: torch.nn.Module, choice: str = "auto") -> str:
+    if choice != "auto":
+        return choice
     return WEIGHTS["whole_crop" if isinstance(model, nets.Regressor) else "crops"]
 
 
@@ -144,8 +150,10 @@ def _stage_history(workdir: Path, name: str) -> dict:
     return {"epochs": len(h), "final_val_loss": h[-1]["val_loss"] if h else None, "loss_epochs": dict(losses)}
 
 
-def export_cascade(c: Cascade, val: Dataset, out_dir: Path, *, workdir: Path, keep_fp32: bool = False) -> dict:
-    """Write ``<net>.int8.onnx`` for every trained net and ``manifest.json`` into ``out_dir``."""
+def export_cascade(c: Cascade, val: Dataset, out_dir: Path, *, workdir: Path, keep_fp32: bool = False,
+                   weights: str = "auto") -> dict:
+    """Write ``<net>.int8.onnx`` for every trained net and ``manifest.json`` into ``out_dir``;
+    ``weights``: a name in WEIGHT_CHOICES."""
     out_dir.mkdir(parents=True, exist_ok=True)
     fp32_dir = workdir / "fp32"
     fp32_dir.mkdir(parents=True, exist_ok=True)
@@ -157,8 +165,8 @@ def export_cascade(c: Cascade, val: Dataset, out_dir: Path, *, workdir: Path, ke
         f32 = fp32_dir / f"{name}.onnx"
         i8 = out_dir / f"{name}.int8.onnx"
         export_onnx(m, x, f32)
-        weights = weight_format(m)
-        quantize(f32, i8, x, weights)
+        fmt = weight_format(m, weights)
+        quantize(f32, i8, x, fmt)
         a, b = session(f32), session(i8)
         ya, yb = a.run(None, {"input": x})[0], b.run(None, {"input": x})[0]
         if keep_fp32:
@@ -170,7 +178,7 @@ def export_cascade(c: Cascade, val: Dataset, out_dir: Path, *, workdir: Path, ke
             "outputs": [{"name": o.name, "shape": o.shape, "type": o.type} for o in b.get_outputs()],
             "parameters": nets.parameter_count(m),
             "fp32_bytes": 4 * nets.parameter_count(m),
-            "weights": weights,
+            "weights": fmt,
             "int8_vs_fp32_mean_abs_output": float(np.abs(ya - yb).mean()),
             "training": _stage_history(workdir, name),
         }

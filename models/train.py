@@ -637,6 +637,10 @@ def main(argv: list[str] | None = None) -> int:
                         "trained for the epochs its manifest gives, unless one is there already; "
                         "implies --resume, and --refine defaults to the folder's refinement stages")
     p.add_argument("--export", type=Path, default=None, help="export ONNX + INT8 models to this folder")
+    p.add_argument("--weights", choices=("auto", "uint8", "int7"), default="auto",
+                   help="the INT8 models' weights: auto (uint8 for the networks on the whole crop, int8 on "
+                        "7 bits for the crop networks), or one format for all; both are free of int16 "
+                        "saturation on x86 CPUs without VNNI")
     args = p.parse_args(argv)
     torch.manual_seed(0)
     torch.set_num_threads(args.threads)
@@ -713,7 +717,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.export:
         from hhpe.models.export import export_cascade
 
-        export_cascade(cascade, val, args.export, workdir=args.workdir)
+        export_cascade(cascade, val, args.export, workdir=args.workdir, weights=args.weights)
     return 0
 
 

@@ -66,17 +66,21 @@ def percentiles(values: Iterable[float]) -> dict[str, float]:
 def machine() -> dict[str, Any]:
     """Facts about this machine that a number needs next to it."""
     cpu = platform.processor() or platform.machine()
+    flags: set[str] = set()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
+            if line.startswith("model name") and cpu == (platform.processor() or platform.machine()):
                 cpu = line.split(":", 1)[1].strip()
-                break
+            elif line.startswith("flags") and not flags:
+                flags = set(line.split(":", 1)[1].split())
     except OSError:
         pass
     import onnxruntime
 
+    # INT8 speed depends on these (onnxruntime's U8S8 kernels: VNNI or not); None where unknown.
+    isa = {f: f in flags for f in ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8")} if flags else None
     return {"cpu": cpu, "cores": os.cpu_count(), "machine": platform.machine(), "system": platform.system(),
-            "python": platform.python_version(), "onnxruntime": onnxruntime.__version__,
+            "isa": isa, "python": platform.python_version(), "onnxruntime": onnxruntime.__version__,
             "load_average": [round(v, 2) for v in os.getloadavg()] if hasattr(os, "getloadavg") else None}
 
 
@@ -446,7 +450,9 @@ def run_bench(*, variants: Sequence[str] = DEFAULT_VARIANTS, source: str = DEFAU
 
 def print_table(r: dict[str, Any], out=sys.stdout) -> None:
     m = r["machine"]
-    print(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, onnxruntime {m['onnxruntime']}, "
+    isa = m.get("isa")
+    vnni = "" if isa is None else (", VNNI" if isa.get("avx512_vnni") or isa.get("avx_vnni") else ", no VNNI")
+    print(f"machine: {m['cpu']}{vnni}, {m['cores']} cores, Python {m['python']}, onnxruntime {m['onnxruntime']}, "
           f"load average {m['load_average']}", file=out)
     for v, res in r["variants"].items():
         print(f"\n{v}: per-stage latency, ms ({r['source']}, one thread)", file=out)

@@ -88,6 +88,9 @@ def test_short_bench_writes_the_documented_json_without_torch_or_onnx(tmp_path):
     assert r["peers"]["deepprior"]["p50_ms"] > 0 and r["peers"]["deepprior"]["ratio_vs_ours_e2e_p50"] > 0
     assert isinstance(r["cold_start_s"], dict) and isinstance(r["peak_rss_mb"], float)
     assert r["machine"]["cores"] >= 1 and r["machine"]["cpu"]
+    isa = r["machine"]["isa"]   # what INT8 speed depends on, from /proc/cpuinfo (None where there is none)
+    assert isa is None or set(isa) == {"avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8"}
+    assert isa is None or any(ln.startswith("machine:") and "VNNI" in ln for ln in p.stdout.splitlines())
     assert "SPEED comparison only" in p.stdout and ("faster" in p.stdout or "slower" in p.stdout)
 
 

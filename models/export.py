@@ -191,7 +191,8 @@ def export_cascade(c: Cascade, val: Dataset, out_dir: Path, *, workdir: Path, ke
         "crop": {"size": nets.IMAGE, "fine": nets.FINE, "cube_mm": 300.0}, "lambda": nets.LAMBDA,
         "lambda_crop": nets.LAMBDA_CROP, "patch": nets.PATCH, "patch_levels": list(nets.PATCH_LEVELS), "b": c.b,
         "models": models,
-        "training": {k: meta.get(k) for k in ("train_frames", "val_frames", "data")},
+        "training": {**{k: meta.get(k) for k in ("train_frames", "val_frames", "data")},
+                     **({"continued_from": meta["continued_from"]} if "continued_from" in meta else {})},
         "evaluation": {},
     }
     (out_dir / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")

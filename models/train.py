@@ -710,6 +710,9 @@ def main(argv: list[str] | None = None) -> int:
         # Nothing trained here: the models' training data is the folder's they came from.
         record = {"train_frames": source_training.get("train_frames"), "val_frames": len(val),
                   "data": source_training.get("data")}
+    elif source_training:
+        # Trained here, from a folder's networks: what those had been trained on, too.
+        record["continued_from"] = {"models": str(args.from_models), **source_training}
     (args.workdir / "cascade.json").write_text(json.dumps(
         {"b": cascade.b, "holi_hidden": hidden, "hidden": cascade.hidden,
          "params": {k: nets.parameter_count(m) for k, m in cascade.nets.items()}, **record},

@@ -387,7 +387,9 @@ def test_hhpe_train_from_models_takes_the_folders_stages(tiny, tmp_path, capsys)
     err = capsys.readouterr().err
     for name in ("hier_sa.init", "hier_sa.l1.ref1", "hier_sa.l3.ref1"):
         assert f"{name}: trained (1 epochs), loaded" in err
-    assert json.loads((work / "cascade.json").read_text())["hidden"] == {"hier_sa.l1.ref1": 16}
+    cascade = json.loads((work / "cascade.json").read_text())
+    assert cascade["hidden"] == {"hier_sa.l1.ref1": 16}
+    assert cascade["continued_from"]["models"] == str(out)   # what the networks were trained on before
     with pytest.raises(SystemExit) as e:
         main(["--workdir", str(tmp_path / "v"), "--from-models", str(tmp_path / "nowhere")])
     assert e.value.code == 2 and str(tmp_path / "nowhere") in capsys.readouterr().err

@@ -82,9 +82,9 @@ def _history(entry: dict) -> list[dict]:
     return hist
 
 
-def checkpoints_from_models(models_dir: Path, workdir: Path, names: list[str] | None = None) -> list[str]:
-    """Write ``workdir/ckpt/<name>`` for every network of ``models_dir`` (or those in ``names``)
-    that has no checkpoint there yet, and ``workdir/cascade.json`` when it has none. Returns the
+def checkpoints_from_models(models_dir: Path, workdir: Path) -> list[str]:
+    """Write ``workdir/ckpt/<name>`` for every network of ``models_dir`` that has no checkpoint
+    there yet, and ``workdir/cascade.json`` when it has none. Returns the
     names written. A network whose weights do not fit its stage's definition is a ``ModelError``
     naming the file and the weight."""
     import torch
@@ -94,8 +94,6 @@ def checkpoints_from_models(models_dir: Path, workdir: Path, names: list[str] | 
     ckpt.mkdir(parents=True, exist_ok=True)
     written, hidden, holi_hidden = [], {}, None
     for name, entry in ms.manifest["models"].items():
-        if names is not None and name not in names:
-            continue
         if name not in nets.STAGES:
             raise ModelError(f"{ms.directory / 'manifest.json'}: unknown network {name!r}")
         path = ms.verify(name)

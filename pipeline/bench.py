@@ -65,16 +65,15 @@ def percentiles(values: Iterable[float]) -> dict[str, float]:
 
 def machine() -> dict[str, Any]:
     """Facts about this machine that a number needs next to it."""
-    cpu = platform.processor() or platform.machine()
-    flags: set[str] = set()
+    first: dict[str, str] = {}   # the first core's "model name" and "flags" lines of /proc/cpuinfo
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name") and cpu == (platform.processor() or platform.machine()):
-                cpu = line.split(":", 1)[1].strip()
-            elif line.startswith("flags") and not flags:
-                flags = set(line.split(":", 1)[1].split())
+            key, _, value = line.partition(":")
+            first.setdefault(key.strip(), value.strip())
     except OSError:
         pass
+    cpu = first.get("model name") or platform.processor() or platform.machine()
+    flags = set(first.get("flags", "").split())
     import onnxruntime
 
     # INT8 speed depends on these (onnxruntime's U8S8 kernels: VNNI or not); None where unknown.

@@ -82,11 +82,13 @@ def _history(entry: dict) -> list[dict]:
     return hist
 
 
-def checkpoints_from_models(models_dir: Path, workdir: Path) -> list[str]:
+def checkpoints_from_models(models_dir: Path, workdir: Path, widths: dict[int, int] | None = None) -> list[str]:
     """Write ``workdir/ckpt/<name>`` for every network of ``models_dir`` that has no checkpoint
     there yet, and ``workdir/cascade.json`` when it has none. Returns the
     names written. A network whose weights do not fit its stage's definition is a ``ModelError``
-    naming the file and the weight."""
+    naming the file and the weight. ``widths`` ({layer: H}, ``--refine L=K:H``): a layer's
+    refinement stage of another hidden width in the folder is not imported (it trains from scratch
+    at H), and says so."""
     import torch
 
     ms = ModelSet(models_dir)
@@ -104,6 +106,11 @@ def checkpoints_from_models(models_dir: Path, workdir: Path) -> list[str]:
         elif width is not None and width != nets.HIDDEN:   # as training records them: the widths given
             hidden[name] = width
         if _files(ckpt / name)[1].is_file():
+            continue
+        lk = nets.refinement_of(name)
+        if lk is not None and widths and lk[0] in widths and widths[lk[0]] != width:
+            print(f"{name}: not imported ({path} has hidden width {width}, this run builds "
+                  f"{widths[lk[0]]}): it trains from scratch", file=sys.stderr)
             continue
         model = nets.build(name, hidden=width)
         state = {}

@@ -654,7 +654,7 @@ def main(argv: list[str] | None = None) -> int:
         from hhpe.pipeline.estimator import ModelError, ModelSet
 
         try:
-            checkpoints_from_models(args.from_models, args.workdir)
+            checkpoints_from_models(args.from_models, args.workdir, widths)
             manifest = ModelSet(args.from_models).manifest
             names, source_training = manifest["models"], manifest.get("training")
         except ModelError as e:

@@ -390,6 +390,16 @@ def test_hhpe_train_from_models_takes_the_folders_stages(tiny, tmp_path, capsys)
     cascade = json.loads((work / "cascade.json").read_text())
     assert cascade["hidden"] == {"hier_sa.l1.ref1": 16}
     assert cascade["continued_from"]["models"] == str(out)   # what the networks were trained on before
+    # A refinement stage asked for at another width is not imported: it trains from scratch at it.
+    narrow = tmp_path / "n"
+    assert main(["--workdir", str(narrow), "--frames", "8", "--val-frames", "8", "--variants", "hier_sa",
+                 "--epochs", "default=1", "--from-models", str(out), "--refine", "1=1:24"]) == 0
+    err = capsys.readouterr().err
+    assert "hier_sa.l1.ref1: not imported" in err and "builds 24" in err and "hier_sa.l1.ref1: epoch 1" in err
+    assert "hier_sa.l3.ref1: trained (1 epochs), loaded" in err
+    assert json.loads((narrow / "cascade.json").read_text())["hidden"] == {"hier_sa.l1.ref1": 24}
+    meta = json.loads((narrow / "ckpt" / "hier_sa.l1.ref1.json").read_text())
+    assert "from_models" not in meta and not any(e.get("imported") for e in meta["history"])
     with pytest.raises(SystemExit) as e:
         main(["--workdir", str(tmp_path / "v"), "--from-models", str(tmp_path / "nowhere")])
     assert e.value.code == 2 and str(tmp_path / "nowhere") in capsys.readouterr().err

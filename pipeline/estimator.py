@@ -16,6 +16,13 @@ Variants (a registry, so ``--variant hier_sa`` is a lookup):
                   PSO's joints, and the output is a real hand (the model's bone lengths, every
                   angle within its limits).
 
+Diagnostics for ``hhpe-eval`` (variant options of ``hier_sa`` and ``hybr_hier_sa``):
+``?skip=l1.ref1+l3.ref1`` leaves those refinement stages out of the cascade, and ``?oracle=0+1``
+passes the ground truth of those layers on in place of the CNN's joints (the next layer crops
+around the true joints, and the layer itself is then scored as exact): how much of the error each
+stage or layer causes. An oracle variant needs the frame's ground truth in ``est.truth``, which
+only ``hhpe-eval`` sets; without it a frame is an :class:`HhpeError`.
+
 Every variant returns an :class:`Estimate` in the camera frame (mm, y down): status ``ok``,
 ``degraded`` (a deadline cut work short; ``degraded`` says what), ``no_hand`` (the localiser
 found none) or ``no_pose`` (the PSO found the CNN's palm unusable; ``reason`` says why). Model
@@ -234,8 +241,9 @@ class HierSA(Estimator):
     required = ("hier_sa.init", "hier_sa.ref0", "hier_sa.l1", "hier_sa.l2", "hier_sa.l3")
     uses_fine = True
 
-    def __init__(self, *args, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
+    def __init__(self, models: ModelSet | None = None, locate: LocateConfig = DEFAULT_LOCATE, *,
+                 oracle: tuple[int, ...] = (), skip: tuple[str, ...] = ()) -> None:
+        super().__init__(models, locate)
         m = self.models.manifest
         n = self.size
         self._lam = np.empty((6, 48, m["lambda_crop"], m["lambda_crop"]), dtype=np.float32)
@@ -254,7 +262,22 @@ class HierSA(Estimator):
         for layer, names in self._stages.items():
             while self.models.has(f"hier_sa.l{layer}.ref{len(names)}"):
                 names.append(f"hier_sa.l{layer}.ref{len(names)}")
-                self.models.session(names[-1])
+        refinements = {n[len("hier_sa."):] for names in self._stages.values() for n in names[1:]}
+        for stage in skip:
+            if stage not in refinements:
+                raise HhpeError(f"skip={stage!r}: not a refinement stage of these models (they have "
+                                f"{', '.join(sorted(refinements)) or 'none'})")
+        self._stages = {layer: [n for n in names if n[len("hier_sa."):] not in skip]
+                        for layer, names in self._stages.items()}
+        for names in self._stages.values():
+            for name in names[1:]:
+                self.models.session(name)
+        if not set(oracle) <= {0, 1, 2, 3}:
+            raise HhpeError(f"oracle={'+'.join(map(str, oracle))}: layers are 0-3")
+        self.oracle = tuple(sorted(set(oracle)))
+        #: the frame's true joints (21, 3), camera frame mm: an oracle variant's input, set by hhpe-eval
+        self.truth: np.ndarray | None = None
+        self._truth_crop = np.empty((21, 3))
         self._half = np.empty((1, 1, n // 2, n // 2), dtype=np.float32)
         self._quarter = np.empty((1, 1, n // 4, n // 4), dtype=np.float32)
         self._A6 = np.empty((6, 2, 3))
@@ -277,8 +300,23 @@ class HierSA(Estimator):
         # The finger layers attend at the angle of the refined palm, as they were trained.
         return out, float(in_plane_angle(out[0, :2], out[3, :2]))
 
+    @property
+    def needs_truth(self) -> bool:
+        """Whether each frame's ground truth must be given in ``truth`` (an oracle variant)."""
+        return bool(self.oracle)
+
     def _estimate(self, crop: HandCrop, lat: dict[str, float], deadline: float | None,
                   degraded: list[str]) -> np.ndarray:
+        if self.oracle:
+            if self.truth is None:
+                raise HhpeError(f"variant {self.name!r} passes on the ground truth of layers "
+                                f"{self.oracle} and was given none (only hhpe-eval sets est.truth)")
+            self._truth_crop[:] = crop.to_crop(np.asarray(self.truth, np.float64))
+            rows = [j for layer in self.oracle
+                    for j in (range(6) if layer == 0 else range(5 * layer + 1, 5 * layer + 6))]
+            if not np.all(np.isfinite(self._truth_crop[rows])):
+                raise HhpeError(f"variant {self.name!r}: the frame's ground truth lacks joints of layers "
+                                f"{self.oracle} (the source does not label them)")
         fine = None if crop.fine is None else crop.fine[None, None]
         out = self._layers(crop.image[None, None], fine, lat, crop, deadline, degraded)
         return self._finish(out, crop, any(d.startswith("layers_") for d in degraded))
@@ -291,6 +329,10 @@ class HierSA(Estimator):
     def _layers(self, x: np.ndarray, fine: np.ndarray | None, lat: dict[str, float], crop: HandCrop | None,
                 deadline: float | None, degraded: list[str]) -> np.ndarray:
         s0, theta = self._layer0(x, lat)
+        oracle = self.oracle if crop is not None else ()
+        if 0 in oracle:
+            s0 = self._truth_crop[:6].copy()
+            theta = float(in_plane_angle(s0[0, :2], s0[3, :2]))
         s0 = self._constrain(0, s0, crop, lat, deadline, degraded)
         out = np.empty((21, 3))
         out[:6] = s0
@@ -315,6 +357,8 @@ class HierSA(Estimator):
                 nxt = np.empty((5, 3))
                 from_attended(A, b, prev, res, nxt)
                 prev = nxt
+            if layer in oracle:
+                prev = self._truth_crop[5 * layer + 1: 5 * layer + 6].copy()
             prev = np.ascontiguousarray(self._constrain(layer, prev, crop, lat, deadline, degraded))
             out[5 * layer + 1: 5 * layer + 6] = prev
         return out
@@ -413,8 +457,9 @@ class HybrHierSA(HierSA):
     name = "hybr_hier_sa"
 
     def __init__(self, models: ModelSet | None = None, locate: LocateConfig = DEFAULT_LOCATE, *,
-                 pso: PSOConfig = DEFAULT_PSO, hand_scale: float | str = 1.0, scale_frames: int = 30) -> None:
-        super().__init__(models, locate)
+                 pso: PSOConfig = DEFAULT_PSO, hand_scale: float | str = 1.0, scale_frames: int = 30,
+                 oracle: tuple[int, ...] = (), skip: tuple[str, ...] = ()) -> None:
+        super().__init__(models, locate, oracle=oracle, skip=skip)
         if not (hand_scale == "auto" or (isinstance(hand_scale, (int, float)) and 0.5 <= hand_scale <= 2.0)):
             raise HhpeError(f"hand_scale must be 'auto' or a number in [0.5, 2], got {hand_scale!r}")
         self.pso = PartialPSO(pso)
@@ -504,11 +549,19 @@ def available_variants(models: ModelSet | None = None) -> list[str]:
     return [n for n, f in sorted(ESTIMATORS.items()) if all(models.has(r) for r in getattr(f, "required", ()))]
 
 
+def _layers_list(v: str) -> tuple[int, ...]:
+    return tuple(int(x) for x in v.split("+"))
+
+
 #: Options a variant spec may carry (``hybr_hier_sa?hand_scale=auto&generations=3``), parsed.
 VARIANT_OPTIONS: dict[str, Callable[[str], object]] = {
     "hand_scale": lambda v: v if v == "auto" else float(v),
     "particles": int, "generations": int, "seed": int,
+    "oracle": _layers_list, "skip": lambda v: tuple(filter(None, v.split("+"))),
 }
+#: The variants that take each option.
+_OPTION_VARIANTS = {"oracle": ("hier_sa", "hybr_hier_sa"), "skip": ("hier_sa", "hybr_hier_sa")}
+_PSO_OPTIONS = ("particles", "generations", "seed")
 
 
 def parse_variant(spec: str) -> tuple[str, dict]:
@@ -522,13 +575,13 @@ def parse_variant(spec: str) -> tuple[str, dict]:
         key, eq, value = item.partition("=")
         if not eq or key not in VARIANT_OPTIONS:
             raise HhpeError(f"variant {spec!r}: unknown option {item!r}; known: {', '.join(VARIANT_OPTIONS)}")
-        if name != "hybr_hier_sa":
-            raise HhpeError(f"variant {spec!r}: {name} takes no options")
+        if name not in _OPTION_VARIANTS.get(key, ("hybr_hier_sa",)):
+            raise HhpeError(f"variant {spec!r}: {name} does not take {key}")
         try:
             parsed = VARIANT_OPTIONS[key](value)
         except ValueError:
             raise HhpeError(f"variant {spec!r}: {key}={value!r} is not valid") from None
-        (kwargs if key == "hand_scale" else pso)[key] = parsed
+        (pso if key in _PSO_OPTIONS else kwargs)[key] = parsed
     if pso:
         try:
             kwargs["pso"] = PSOConfig(**pso)

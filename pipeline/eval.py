@@ -38,6 +38,16 @@ FAIL_MM = 30.0
 FINGER_CHAINS = np.array([[joint_index(layer, f) for layer in range(N_LAYERS)] for f in range(1, N_FINGERS + 1)])
 
 
+#: The joints of each layer of the hierarchy: layer 0 the wrist and the five roots, layer L the
+#: five joints 5L+1 … 5L+5.
+LAYER_ROWS = [list(range(6))] + [list(range(5 * layer + 1, 5 * layer + 6)) for layer in range(1, N_LAYERS)]
+
+
+def _mean_of(values: list, rows: list[int]) -> float | None:
+    got = [values[j] for j in rows if values[j] is not None]
+    return float(np.mean(got)) if got else None
+
+
 def bone_length_error(joints: np.ndarray) -> float:
     """Mean |predicted − model| bone length over the 20 bones, mm."""
     parent = np.array([b[0] for b in BONES])
@@ -99,6 +109,7 @@ def metrics(pred: np.ndarray, truth: np.ndarray, found: np.ndarray, ms: np.ndarr
     return {
         "mean_error_mm": float(np.nanmean(e)) if e.size else None,
         "per_joint_error_mm": per_joint,
+        "per_layer_error_mm": [_mean_of(per_joint, LAYER_ROWS[layer]) for layer in range(N_LAYERS)],
         "frames_within_mm": {str(d): float(np.mean(worst <= d)) for d in THRESHOLDS_MM},
         "joints_within_mm": {str(d): float(np.mean(np.where(found[:, None], err[:, scored], np.inf) <= d))
                              for d in THRESHOLDS_MM},
@@ -130,6 +141,8 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
             raise HhpeError(f"{source_uri}: frame {i} has no ground truth; hhpe-eval needs a labelled source")
         truth[i] = f.joints_mm
         for v, est in estimators.items():
+            if getattr(est, "needs_truth", False):
+                est.truth = f.joints_mm      # an oracle variant (``hier_sa?oracle=0``)
             t = time.perf_counter()
             e = est(f.depth_mm, f.intrinsics)
             ms[v][i] = (time.perf_counter() - t) * 1e3
@@ -248,13 +261,14 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
         for r in results:
             print(f"{r['source']} ({r['frames']} frames)")
             print(f"  {'variant':<12} {'mean mm':>8} {'≤20mm':>6} {'≤30mm':>6} {'≤40mm':>6} {'bones mm':>8} "
-                  f"{'ms':>6} {'no hand':>7}")
+                  f"{'ms':>6} {'no hand':>7}  layers 0/1/2/3 mm")
             for v, m in r["variants"].items():
                 fw = m["frames_within_mm"]
                 mean = f"{m['mean_error_mm']:.2f}" if m["mean_error_mm"] is not None else "-"
                 bones = f"{m['bone_length_error_mm']:.2f}" if m["bone_length_error_mm"] is not None else "-"
                 print(f"  {v:<12} {mean:>8} {fw['20'] * 100:5.1f}% {fw['30'] * 100:5.1f}% {fw['40'] * 100:5.1f}% "
-                      f"{bones:>8} {m['ms_per_frame']:6.2f} {m['no_hand_frames']:7d}")
+                      f"{bones:>8} {m['ms_per_frame']:6.2f} {m['no_hand_frames']:7d}  "
+                      + "/".join("-" if x is None else f"{x:.1f}" for x in m["per_layer_error_mm"]))
             print(f"  frames with a joint beyond {FAIL_MM:.0f} mm: their worst joints, and the reach error of the "
                   f"finger that holds it (predicted - true root-to-tip distance, mm; - = estimated more curled):")
             for v, m in r["variants"].items():

@@ -596,6 +596,9 @@ class Stream:
                 self.source.on_status = self._on_device_status
                 self._on_device_status(self.source.status)
             self.estimator = create_estimator(config.variant, ModelSet(config.models))
+            if getattr(self.estimator, "needs_truth", False):
+                raise StreamError(f"variant {config.variant!r} passes on the ground truth (oracle=): "
+                                  "an hhpe-eval diagnostic, not for a stream")
             self.takes_deadline = "deadline" in inspect.signature(self.estimator).parameters
             self.publisher = ZmqPublisher(config.zmq_bind, insecure=config.zmq_insecure,
                                           curve_secret_key=config.zmq_curve_key)

@@ -116,3 +116,51 @@ def test_eval_records_its_results_in_the_model_folders_manifest(tmp_path, capsys
     with pytest.raises(SystemExit):
         eval_main(["--source", "synthetic:nyu-test?frames=4", "--record", "a/b"])
     assert "'a/b'" in capsys.readouterr().err
+
+
+def test_oracle_and_skip_variants_say_where_the_error_comes_from(tmp_path):
+    """`hier_sa?oracle=L+…` passes the true joints of those layers on (they score 0, and with every
+    layer so the pose is the truth); `?skip=` leaves a refinement stage out (its layer changes,
+    the layers before it do not)."""
+    out = tmp_path / "r.json"
+    variants = ["hier_sa", "hier_sa?oracle=0+1+2+3", "hier_sa?oracle=0", "hybr_hier_sa?oracle=0+1+2+3",
+                "hier_sa?skip=l1.ref1"]
+    assert eval_main(["--source", "synthetic:nyu-test?frames=6", "--variants", ",".join(variants),
+                      "--json", str(out)]) == 0
+    r = json.loads(out.read_text())["variants"]
+    pj = {v: np.array(r[v]["per_joint_error_mm"]) for v in variants}
+    for v in variants:   # per layer: the mean of its joints' errors
+        np.testing.assert_allclose(r[v]["per_layer_error_mm"], [pj[v][:6].mean()] + [
+            pj[v][5 * k + 1: 5 * k + 6].mean() for k in (1, 2, 3)])
+    assert r["hier_sa?oracle=0+1+2+3"]["mean_error_mm"] < 1e-3
+    assert r["hybr_hier_sa?oracle=0+1+2+3"]["mean_error_mm"] < 5     # the PSO's hand on the true joints
+    assert np.all(pj["hier_sa?oracle=0"][:6] < 1e-3) and np.all(pj["hier_sa?oracle=0"][6:] > 0.1)
+    assert not np.allclose(pj["hier_sa?oracle=0"][6:], pj["hier_sa"][6:])
+    np.testing.assert_allclose(pj["hier_sa?skip=l1.ref1"][:6], pj["hier_sa"][:6])
+    assert not np.allclose(pj["hier_sa?skip=l1.ref1"][6:11], pj["hier_sa"][6:11])
+
+
+@pytest.mark.parametrize("spec, says", [
+    ("hier_sa?oracle=4", "layers are 0-3"), ("hier_sa?oracle=a", "is not valid"),
+    ("hier_sa?skip=l2.ref2", "not a refinement stage"), ("hier_sa?skip=l1", "not a refinement stage"),
+    ("holi?oracle=0", "holi does not take oracle"), ("hier_sa?generations=3", "hier_sa does not take generations"),
+])
+def test_bad_diagnostic_options_are_errors_naming_them(spec, says):
+    from hhpe.pipeline.estimator import create_estimator
+    from hhpe.replay.errors import HhpeError
+
+    with pytest.raises(HhpeError, match=says):
+        create_estimator(spec)
+
+
+def test_an_oracle_variant_without_ground_truth_is_an_error_not_a_guess():
+    from hhpe.pipeline.estimator import create_estimator
+    from hhpe.replay.errors import HhpeError
+    from hhpe.replay.sources import open_source
+
+    f = open_source("synthetic:nyu-test?frames=1")[0]
+    est = create_estimator("hier_sa?oracle=1")
+    with pytest.raises(HhpeError, match="given none"):
+        est(f.depth_mm, f.intrinsics)
+    est.truth = f.joints_mm
+    assert est(f.depth_mm, f.intrinsics).status == "ok"

@@ -602,3 +602,10 @@ def test_curve_encrypted_stream_reaches_a_subscriber_with_the_server_key(tmp_pat
         s = run_stream(stream)
         got = [next(messages) for _ in range(3)]
     assert [m.frame_index for m in got] == [0, 1, 2] and s["published"] == 3
+
+
+def test_an_oracle_variant_is_refused_by_the_stream(endpoint):
+    """`hier_sa?oracle=…` needs each frame's ground truth: an hhpe-eval diagnostic, refused by name
+    before the stream opens anything that would be left open."""
+    with pytest.raises(StreamError, match="oracle"):
+        Stream(_config("replay:nyu", endpoint, variant="hier_sa?oracle=0"))

@@ -559,9 +559,10 @@ VARIANT_OPTIONS: dict[str, Callable[[str], object]] = {
     "particles": int, "generations": int, "seed": int,
     "oracle": _layers_list, "skip": lambda v: tuple(filter(None, v.split("+"))),
 }
-#: The variants that take each option.
-_OPTION_VARIANTS = {"oracle": ("hier_sa", "hybr_hier_sa"), "skip": ("hier_sa", "hybr_hier_sa")}
 _PSO_OPTIONS = ("particles", "generations", "seed")
+#: The variants that take each option.
+_OPTION_VARIANTS = {**{k: ("hybr_hier_sa",) for k in ("hand_scale", *_PSO_OPTIONS)},
+                    "oracle": ("hier_sa", "hybr_hier_sa"), "skip": ("hier_sa", "hybr_hier_sa")}
 
 
 def parse_variant(spec: str) -> tuple[str, dict]:
@@ -575,7 +576,7 @@ def parse_variant(spec: str) -> tuple[str, dict]:
         key, eq, value = item.partition("=")
         if not eq or key not in VARIANT_OPTIONS:
             raise HhpeError(f"variant {spec!r}: unknown option {item!r}; known: {', '.join(VARIANT_OPTIONS)}")
-        if name not in _OPTION_VARIANTS.get(key, ("hybr_hier_sa",)):
+        if name not in _OPTION_VARIANTS[key]:
             raise HhpeError(f"variant {spec!r}: {name} does not take {key}")
         try:
             parsed = VARIANT_OPTIONS[key](value)

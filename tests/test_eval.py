@@ -123,7 +123,7 @@ def test_oracle_and_skip_variants_say_where_the_error_comes_from(tmp_path):
     layer so the pose is the truth); `?skip=` leaves a refinement stage out (its layer changes,
     the layers before it do not)."""
     out = tmp_path / "r.json"
-    variants = ["hier_sa", "hier_sa?oracle=0+1+2+3", "hier_sa?oracle=0", "hybr_hier_sa?oracle=0+1+2+3",
+    variants = ["hier_sa", "hier_sa?oracle=0+1+2+3", "hier_sa?oracle=0", "hybr_hier_sa?generations=2&oracle=0+1+2+3",
                 "hier_sa?skip=l1.ref1"]
     assert eval_main(["--source", "synthetic:nyu-test?frames=6", "--variants", ",".join(variants),
                       "--json", str(out)]) == 0
@@ -133,7 +133,7 @@ def test_oracle_and_skip_variants_say_where_the_error_comes_from(tmp_path):
         np.testing.assert_allclose(r[v]["per_layer_error_mm"], [pj[v][:6].mean()] + [
             pj[v][5 * k + 1: 5 * k + 6].mean() for k in (1, 2, 3)])
     assert r["hier_sa?oracle=0+1+2+3"]["mean_error_mm"] < 1e-3
-    assert r["hybr_hier_sa?oracle=0+1+2+3"]["mean_error_mm"] < 5     # the PSO's hand on the true joints
+    assert r["hybr_hier_sa?generations=2&oracle=0+1+2+3"]["mean_error_mm"] < 5     # the PSO's hand on the true joints
     assert np.all(pj["hier_sa?oracle=0"][:6] < 1e-3) and np.all(pj["hier_sa?oracle=0"][6:] > 0.1)
     assert not np.allclose(pj["hier_sa?oracle=0"][6:], pj["hier_sa"][6:])
     np.testing.assert_allclose(pj["hier_sa?skip=l1.ref1"][:6], pj["hier_sa"][:6])

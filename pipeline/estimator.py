@@ -55,7 +55,7 @@ from pathlib import Path
 import numpy as np
 
 from hhpe.models.camera import Intrinsics
-from hhpe.models.hand import DEFAULT_SHAPE
+from hhpe.models.hand import DEFAULT_SHAPE, LAYER_JOINTS
 from hhpe.pipeline.attention import (
     attend,
     attention_matrix,
@@ -312,8 +312,7 @@ class HierSA(Estimator):
                 raise HhpeError(f"variant {self.name!r} passes on the ground truth of layers "
                                 f"{self.oracle} and was given none (only hhpe-eval sets est.truth)")
             self._truth_crop[:] = crop.to_crop(np.asarray(self.truth, np.float64))
-            rows = [j for layer in self.oracle
-                    for j in (range(6) if layer == 0 else range(5 * layer + 1, 5 * layer + 6))]
+            rows = [j for layer in self.oracle for j in LAYER_JOINTS[layer]]
             if not np.all(np.isfinite(self._truth_crop[rows])):
                 raise HhpeError(f"variant {self.name!r}: the frame's ground truth lacks joints of layers "
                                 f"{self.oracle} (the source does not label them)")
@@ -331,7 +330,7 @@ class HierSA(Estimator):
         s0, theta = self._layer0(x, lat)
         oracle = self.oracle if crop is not None else ()
         if 0 in oracle:
-            s0 = self._truth_crop[:6].copy()
+            s0 = self._truth_crop[list(LAYER_JOINTS[0])]
             theta = float(in_plane_angle(s0[0, :2], s0[3, :2]))
         s0 = self._constrain(0, s0, crop, lat, deadline, degraded)
         out = np.empty((21, 3))
@@ -358,7 +357,7 @@ class HierSA(Estimator):
                 from_attended(A, b, prev, res, nxt)
                 prev = nxt
             if layer in oracle:
-                prev = self._truth_crop[5 * layer + 1: 5 * layer + 6].copy()
+                prev = self._truth_crop[list(LAYER_JOINTS[layer])]
             prev = np.ascontiguousarray(self._constrain(layer, prev, crop, lat, deadline, degraded))
             out[5 * layer + 1: 5 * layer + 6] = prev
         return out

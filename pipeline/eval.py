@@ -24,6 +24,7 @@ from hhpe.models.hand import (
     FINGER_NAMES,
     JOINT_FINGER,
     JOINT_NAMES,
+    LAYER_JOINTS,
     N_FINGERS,
     N_LAYERS,
     joint_index,
@@ -38,12 +39,7 @@ FAIL_MM = 30.0
 FINGER_CHAINS = np.array([[joint_index(layer, f) for layer in range(N_LAYERS)] for f in range(1, N_FINGERS + 1)])
 
 
-#: The joints of each layer of the hierarchy: layer 0 the wrist and the five roots, layer L the
-#: five joints 5L+1 … 5L+5.
-LAYER_ROWS = [list(range(6))] + [list(range(5 * layer + 1, 5 * layer + 6)) for layer in range(1, N_LAYERS)]
-
-
-def _mean_of(values: list, rows: list[int]) -> float | None:
+def _mean_of(values: list, rows: tuple[int, ...]) -> float | None:
     got = [values[j] for j in rows if values[j] is not None]
     return float(np.mean(got)) if got else None
 
@@ -109,7 +105,7 @@ def metrics(pred: np.ndarray, truth: np.ndarray, found: np.ndarray, ms: np.ndarr
     return {
         "mean_error_mm": float(np.nanmean(e)) if e.size else None,
         "per_joint_error_mm": per_joint,
-        "per_layer_error_mm": [_mean_of(per_joint, LAYER_ROWS[layer]) for layer in range(N_LAYERS)],
+        "per_layer_error_mm": [_mean_of(per_joint, rows) for rows in LAYER_JOINTS],
         "frames_within_mm": {str(d): float(np.mean(worst <= d)) for d in THRESHOLDS_MM},
         "joints_within_mm": {str(d): float(np.mean(np.where(found[:, None], err[:, scored], np.inf) <= d))
                              for d in THRESHOLDS_MM},

@@ -393,7 +393,8 @@ def test_hhpe_train_from_models_takes_the_folders_stages(tiny, tmp_path, capsys)
     # A refinement stage asked for at another width is not imported: it trains from scratch at it.
     narrow = tmp_path / "n"
     assert main(["--workdir", str(narrow), "--frames", "8", "--val-frames", "8", "--variants", "hier_sa",
-                 "--epochs", "default=1", "--from-models", str(out), "--refine", "1=1:24"]) == 0
+                 "--epochs", "default=1", "--samples-per-epoch", "16", "--from-models", str(out),
+                 "--refine", "1=1:24"]) == 0
     err = capsys.readouterr().err
     assert "hier_sa.l1.ref1: not imported" in err and "builds 24" in err and "hier_sa.l1.ref1: epoch 1" in err
     assert "hier_sa.l3.ref1: trained (1 epochs), loaded" in err

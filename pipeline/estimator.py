@@ -277,7 +277,7 @@ class HierSA(Estimator):
         self.oracle = tuple(sorted(set(oracle)))
         #: the frame's true joints (21, 3), camera frame mm: an oracle variant's input, set by hhpe-eval
         self.truth: np.ndarray | None = None
-        self._truth_crop = np.empty((21, 3))
+        self._truth_crop: np.ndarray | None = None   # the truth in this frame's crop coordinates
         self._half = np.empty((1, 1, n // 2, n // 2), dtype=np.float32)
         self._quarter = np.empty((1, 1, n // 4, n // 4), dtype=np.float32)
         self._A6 = np.empty((6, 2, 3))
@@ -311,7 +311,7 @@ class HierSA(Estimator):
             if self.truth is None:
                 raise HhpeError(f"variant {self.name!r} passes on the ground truth of layers "
                                 f"{self.oracle} and was given none (only hhpe-eval sets est.truth)")
-            self._truth_crop[:] = crop.to_crop(np.asarray(self.truth, np.float64))
+            self._truth_crop = crop.to_crop(np.asarray(self.truth, np.float64))
             rows = [j for layer in self.oracle for j in LAYER_JOINTS[layer]]
             if not np.all(np.isfinite(self._truth_crop[rows])):
                 raise HhpeError(f"variant {self.name!r}: the frame's ground truth lacks joints of layers "

@@ -31,7 +31,7 @@ import time
 import zipfile
 import zlib
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -218,6 +218,9 @@ class Trainer:
     previous_b: dict[str, float] = field(default_factory=dict)
     #: the loss of every joint regression trained in this run (a name in LOSSES)
     loss: str = "mse"
+    #: a finished stage asked for more epochs: None continues its cosine schedule stretched to the
+    #: new total; a learning rate restarts the schedule there, over the new epochs alone
+    restart_lr: float | None = None
 
     def joint_loss(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         """``a`` against ``b``, points on the last axis, with this run's loss."""
@@ -283,7 +286,9 @@ class Trainer:
         ckpt.parent.mkdir(parents=True, exist_ok=True)
         epochs = self._epochs(name)
         opt = torch.optim.Adam(model.parameters(), lr=self.lr)
+        n_batches = self.samples_per_epoch // self.batch
         start, history = 0, []
+        schedule = CosineSchedule(self.lr, 0, epochs * n_batches)
         if resume and _files(ckpt)[1].is_file():
             meta = load_state(ckpt, model, opt)
             start, history = meta["epoch"] + 1, meta["history"]
@@ -291,19 +296,27 @@ class Trainer:
                 print(f"{name}: trained ({start} epochs), loaded", file=sys.stderr)
                 model.eval()
                 return model
+            held = meta.get("schedule")
+            if meta.get("done") and self.restart_lr is not None:
+                # More epochs asked of a finished stage, with restart_lr: a new schedule over them.
+                schedule = CosineSchedule(self.restart_lr, start * n_batches, (epochs - start) * n_batches,
+                                          warmup=min(RESTART_WARMUP, n_batches))
+            elif not meta.get("done") and held and held["first"] + held["steps"] == epochs * n_batches:
+                # Interrupted within a restarted schedule that still ends where asked: keep it.
+                schedule = CosineSchedule(**held)
+            # Otherwise, more epochs of a finished stage continue its cosine schedule stretched to
+            # the new total (a warm restart at that point of the curve).
             if meta.get("done"):
-                # More epochs asked of a finished stage: continue it, the cosine schedule now
-                # spanning the new total (a warm restart at that point of the curve).
-                print(f"{name}: trained {start} epochs, continuing to {epochs}", file=sys.stderr)
-        n_batches = self.samples_per_epoch // self.batch
-        total_steps = epochs * n_batches
+                print(f"{name}: trained {start} epochs, continuing to {epochs}"
+                      + (f", the schedule restarted at lr {schedule.peak:g}" if schedule.first else ""),
+                      file=sys.stderr)
         for epoch in range(start, epochs):
             model.train()
             rng = np.random.default_rng([self.seed, epoch, zlib.crc32(name.encode())])
             bar = Progress(f"{name} {epoch + 1}/{epochs}", n_batches)
             running = 0.0
             for b in range(n_batches):
-                lr = self.lr * 0.5 * (1 + math.cos(math.pi * (epoch * n_batches + b) / total_steps))
+                lr = schedule(epoch * n_batches + b)
                 for g in opt.param_groups:
                     g["lr"] = lr
                 idx = rng.integers(0, len(self.train), self.batch)
@@ -318,12 +331,33 @@ class Trainer:
                 vals = [float(step(self.val, np.arange(i, min(i + 256, len(self.val)))))
                         for i in range(0, min(len(self.val), 2048), 256)]
             history.append({"epoch": epoch, "loss": self.loss, "train_loss": running,
-                            "val_loss": float(np.mean(vals))})
+                            "val_loss": float(np.mean(vals)), "peak_lr": schedule.peak})
             print(f"{name}: epoch {epoch + 1} val loss {history[-1]['val_loss']:.5f}", file=sys.stderr)
             save_state(ckpt, model, opt, {**(record or {}), "epoch": epoch, "history": history,
-                                          "done": epoch == epochs - 1})
+                                          "done": epoch == epochs - 1, "schedule": asdict(schedule)})
         model.eval()
         return model
+
+
+#: Steps of linear warm-up of a restarted schedule (the Adam moments of a stage from a model
+#: file start at zero, and a restart's first steps would otherwise all be full-sized)
+RESTART_WARMUP = 100
+
+
+@dataclass(frozen=True)
+class CosineSchedule:
+    """The learning rate at step s: ``peak`` · ½(1 + cos(π (s − first) / steps)), after a linear
+    warm-up over the schedule's first ``warmup`` steps."""
+
+    peak: float
+    first: int
+    steps: int
+    warmup: int = 0
+
+    def __call__(self, step: int) -> float:
+        k = step - self.first
+        ramp = min(1.0, (k + 1) / self.warmup) if self.warmup else 1.0
+        return self.peak * ramp * 0.5 * (1 + math.cos(math.pi * k / self.steps))
 
 
 def mse(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -630,6 +664,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="the loss of the joint regressions trained in this run: mse (the mean squared "
                         "error) or distance (the mean Euclidean distance, the evaluation's metric); "
                         "default mse")
+    p.add_argument("--restart-lr", type=float, default=None, metavar="LR",
+                   help="a trained stage asked for more epochs starts a new cosine schedule at LR over "
+                        "those epochs (after a short warm-up); default: it continues its schedule "
+                        "stretched to the new total, from where that is")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoints in --workdir")
     p.add_argument("--from-models", type=Path, default=None, metavar="DIR",
                    help="start from the networks of a model folder (its manifest.json and ONNX files, "
@@ -648,6 +686,8 @@ def main(argv: list[str] | None = None) -> int:
     refine, widths = parse_refine(args.refine, p)
     if args.frames < 0 or args.val_frames < 2:
         p.error(f"--frames {args.frames} --val-frames {args.val_frames}: at least 0 and 2")
+    if args.restart_lr is not None and not 0 < args.restart_lr <= 1:
+        p.error(f"--restart-lr {args.restart_lr}: a learning rate in (0, 1]")
     source_training = None
     if args.from_models is not None:
         from hhpe.models.from_onnx import checkpoints_from_models
@@ -684,7 +724,7 @@ def main(argv: list[str] | None = None) -> int:
           file=sys.stderr)
     t = Trainer(args.workdir, train, val, batch=args.batch, epochs=epochs,
                 samples_per_epoch=args.samples_per_epoch, previous_b=earlier.get("b", {}),
-                loss=args.loss)
+                loss=args.loss, restart_lr=args.restart_lr)
     cascade = Cascade()
     if "hier_sa" in variants:
         train_hier_sa(t, args.resume, cascade, refine, widths)

@@ -122,6 +122,48 @@ def test_a_finished_stage_asked_for_more_epochs_continues(tiny, tmp_path):
         assert (len([c for c in calls if c == 8]) == 2) == trains
 
 
+def test_restart_lr_gives_the_new_epochs_a_schedule_of_their_own_and_a_resume_keeps_it(tiny, tmp_path):
+    """``hhpe-train --restart-lr``: a finished stage asked for more epochs starts a cosine schedule
+    of its own at that rate (recorded in each epoch and the checkpoint); interrupted, a resumed run
+    goes on with that schedule, not with the stretched one of a plain continuation."""
+    from hhpe.models import nets
+    from hhpe.models.train import CosineSchedule
+    from hhpe.models.train import main as train_main
+
+    work, _, val, _, _ = tiny
+    shutil.copytree(work / "ckpt", tmp_path / "ckpt")
+    js = tmp_path / "ckpt" / "hier_sa.init.json"
+
+    def fit(epochs, restart_lr):
+        t = Trainer(tmp_path, val, val, batch=8, samples_per_epoch=16, epochs={"default": epochs},
+                    restart_lr=restart_lr)
+        model = nets.build("hier_sa.init")
+
+        def step(d, idx):
+            out, _ = model(torch.from_numpy(D.decode_image(d.image[idx]))[:, None])
+            return (out.view(-1, 6, 3) - torch.from_numpy(d.joints[idx, :6])).square().mean()
+        t.fit("hier_sa.init", model, step, resume=True)
+        return json.loads(js.read_text())
+
+    meta = fit(3, 5e-4)                       # trained 1 epoch (the fixture); 2 more, restarted
+    assert [e["peak_lr"] for e in meta["history"][1:]] == [5e-4, 5e-4]
+    assert meta["schedule"] == {"peak": 5e-4, "first": 2, "steps": 4, "warmup": 2}
+    # As if stopped after its second epoch: a resume without --restart-lr keeps the restart.
+    meta.update(done=False, epoch=1, history=meta["history"][:2])
+    js.write_text(json.dumps(meta))
+    meta = fit(3, None)
+    assert meta["done"] and meta["history"][-1]["peak_lr"] == 5e-4 and meta["schedule"]["first"] == 2
+    # A plain continuation stretches the old schedule (from step 0, at the run's base rate).
+    meta = fit(4, None)
+    assert meta["history"][-1]["peak_lr"] == 1e-3 and meta["schedule"] == {"peak": 1e-3, "first": 0, "steps": 8,
+                                                                              "warmup": 0}
+    s = CosineSchedule(1e-3, 10, 100, warmup=4)
+    assert s(10) == pytest.approx(2.5e-4) and s(13) == pytest.approx(1e-3 * 0.5 * (1 + np.cos(np.pi * 3 / 100)))
+    assert s(109) < 1e-6
+    with pytest.raises(SystemExit):
+        train_main(["--workdir", str(tmp_path), "--frames", "0", "--restart-lr", "0"])
+
+
 def test_a_checkpoint_from_fewer_input_channels_continues_with_the_new_ones_at_zero(tmp_path):
     """A layer network saved with the paper's three patch levels loads into one with the fine
     level added: the new channel's weights (and Adam moments) start at zero, so it computes what it

@@ -746,13 +746,18 @@ def main(argv: list[str] | None = None) -> int:
     if "holi_derot" in variants:
         train_holi_derot(t, args.resume, cascade)
     record = {"train_frames": len(train), "val_frames": len(val), "data": [s.__dict__ for s in train_specs + val_specs]}
-    if not train_specs and source_training:
-        # Nothing trained here: the models' training data is the folder's they came from.
-        record = {"train_frames": source_training.get("train_frames"), "val_frames": len(val),
-                  "data": source_training.get("data")}
+    held = source_training or (earlier if "data" in earlier else None)
+    if not train_specs and held:
+        # Nothing trained here: the models' training record is that of the folder they came from
+        # (or of the run that trained this work folder), what came before it included.
+        record = {"train_frames": held.get("train_frames"), "val_frames": len(val), "data": held.get("data"),
+                  **({"continued_from": held["continued_from"]} if "continued_from" in held else {})}
     elif source_training:
         # Trained here, from a folder's networks: what those had been trained on, too.
         record["continued_from"] = {"models": str(args.from_models), **source_training}
+    elif "continued_from" in earlier:
+        # Resumed in a work folder that a --from-models run began.
+        record["continued_from"] = earlier["continued_from"]
     (args.workdir / "cascade.json").write_text(json.dumps(
         {"b": cascade.b, "holi_hidden": hidden, "hidden": cascade.hidden,
          "params": {k: nets.parameter_count(m) for k, m in cascade.nets.items()}, **record},

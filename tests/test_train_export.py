@@ -432,6 +432,12 @@ def test_hhpe_train_from_models_takes_the_folders_stages(tiny, tmp_path, capsys)
     cascade = json.loads((work / "cascade.json").read_text())
     assert cascade["hidden"] == {"hier_sa.l1.ref1": 16}
     assert cascade["continued_from"]["models"] == str(out)   # what the networks were trained on before
+    # Resumed there without --from-models, a stage trained on: still continued from the folder.
+    assert main(["--workdir", str(work), "--frames", "8", "--val-frames", "8", "--variants", "hier_sa",
+                 "--epochs", "default=1,hier_sa.l3.ref1=2", "--samples-per-epoch", "16", "--resume",
+                 "--refine", "1=1:16,3=1"]) == 0
+    assert "hier_sa.l3.ref1: epoch 2" in capsys.readouterr().err
+    assert json.loads((work / "cascade.json").read_text())["continued_from"] == cascade["continued_from"]
     # A refinement stage asked for at another width is not imported: it trains from scratch at it.
     narrow = tmp_path / "n"
     assert main(["--workdir", str(narrow), "--frames", "8", "--val-frames", "8", "--variants", "hier_sa",
@@ -458,6 +464,12 @@ def test_hhpe_train_frames_0_exports_a_model_folder_again(tiny, tmp_path, capsys
     from hhpe.models.train import main
 
     _, _, _, out, manifest = tiny
+    # A folder whose networks had been trained on before (its record's continued_from).
+    shutil.copytree(out, tmp_path / "dir")
+    out = tmp_path / "dir"
+    manifest = {**manifest, "training": {"train_frames": 123, "val_frames": 8, "continued_from": {"train_frames": 7},
+                                         "data": [{"preset": "nyu", "seed": 100, "start": 0, "count": 123}]}}
+    (out / "manifest.json").write_text(json.dumps(manifest))
     work = tmp_path / "w"
     with pytest.raises(SystemExit) as e:
         main(["--workdir", str(work), "--frames", "0", "--val-frames", "8", "--variants", "hier_sa",
@@ -469,6 +481,12 @@ def test_hhpe_train_frames_0_exports_a_model_folder_again(tiny, tmp_path, capsys
     again = json.loads((tmp_path / "again" / "manifest.json").read_text())
     assert set(again["models"]) == set(manifest["models"]) and again["b"] == manifest["b"]
     assert again["training"]["data"] == manifest["training"]["data"]
+    assert again["training"]["continued_from"] == {"train_frames": 7}
+    # Exported again from the work folder alone (--resume): still the folder's record.
+    assert main(["--workdir", str(work), "--frames", "0", "--val-frames", "8", "--variants", "hier_sa",
+                 "--epochs", "default=1", "--resume", "--export", str(tmp_path / "third")]) == 0
+    third = json.loads((tmp_path / "third" / "manifest.json").read_text())
+    assert third["training"] == again["training"]
     for name, entry in again["models"].items():
         def weights(folder, file):
             return {t.name: numpy_helper.to_array(t) for t in onnx.load(str(folder / file)).graph.initializer

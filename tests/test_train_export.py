@@ -122,7 +122,7 @@ def test_a_finished_stage_asked_for_more_epochs_continues(tiny, tmp_path):
         assert (len([c for c in calls if c == 8]) == 2) == trains
 
 
-def test_restart_lr_gives_the_new_epochs_a_schedule_of_their_own_and_a_resume_keeps_it(tiny, tmp_path):
+def test_restart_lr_gives_the_new_epochs_a_schedule_of_their_own_and_a_resume_keeps_it(tiny, tmp_path, capsys):
     """``hhpe-train --restart-lr``: a finished stage asked for more epochs starts a cosine schedule
     of its own at that rate (recorded in each epoch and the checkpoint); interrupted, a resumed run
     goes on with that schedule, not with the stretched one of a plain continuation."""
@@ -160,8 +160,10 @@ def test_restart_lr_gives_the_new_epochs_a_schedule_of_their_own_and_a_resume_ke
     s = CosineSchedule(1e-3, 10, 100, warmup=4)
     assert s(10) == pytest.approx(2.5e-4) and s(13) == pytest.approx(1e-3 * 0.5 * (1 + np.cos(np.pi * 3 / 100)))
     assert s(109) < 1e-6
-    with pytest.raises(SystemExit):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
         train_main(["--workdir", str(tmp_path), "--frames", "0", "--restart-lr", "0"])
+    assert e.value.code == 2 and "--restart-lr 0.0: a learning rate in (0, 1]" in capsys.readouterr().err
 
 
 def test_a_checkpoint_from_fewer_input_channels_continues_with_the_new_ones_at_zero(tmp_path):

@@ -84,61 +84,65 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
             d = depth[gv * step, gu * step]
             if z_min <= d < z_max:
                 hist[int((d - z_min) / 10.0)] += 1
-    first = -1
-    for b in range(nbins):
-        if hist[b] >= min_support:
-            first = b
-            break
     out = np.zeros(3)
-    if first < 0:
-        return out, 0
-    z_near = z_min + 10.0 * first
-    z_far = z_near + band
-    # Flood fill from the nearest pixels over depth-continuous neighbours within the band.
     mask[:gh, :gw] = 0
     best_n = 0
-    for gv in range(gh):
-        for gu in range(gw):
-            d = depth[gv * step, gu * step]
-            if mask[gv, gu] or not (z_near <= d < z_near + 10.0):
-                continue
-            head, tail = 0, 1
-            queue[0, 0], queue[0, 1] = gv, gu
-            mask[gv, gu] = 1
-            n = 0
-            m = 0
-            sx = sy = sz = 0.0
-            while head < tail:
-                v, u = queue[head, 0], queue[head, 1]
-                head += 1
-                dv = float(depth[v * step, u * step])
-                n += 1
-                if dv < z_near + com_band:
-                    m += 1
-                    sx += (u * step - cx) * dv / fx
-                    sy += (v * step - cy) * dv / fy
-                    sz += dv
-                for k in range(4):
-                    nv, nu = v, u
-                    if k == 0:
-                        nv = v - 1
-                    elif k == 1:
-                        nv = v + 1
-                    elif k == 2:
-                        nu = u - 1
-                    else:
-                        nu = u + 1
-                    if nv < 0 or nv >= gh or nu < 0 or nu >= gw or mask[nv, nu]:
-                        continue
-                    dn = float(depth[nv * step, nu * step])
-                    if dn < z_near or dn >= z_far or abs(dn - dv) > cont:
-                        continue
-                    mask[nv, nu] = 1
-                    queue[tail, 0], queue[tail, 1] = nv, nu
-                    tail += 1
-            if n > best_n:
-                best_n = n
-                out[0], out[1], out[2] = sx / m, sy / m, sz / m
+    z_near = z_min
+    # The nearest bin with support seeds flood fills over depth-continuous neighbours within the
+    # band; when none of its blobs is big enough to be a hand (a speck of flying pixels, a
+    # fingertip cut off by a depth jump), the next bin with support seeds again, its pixels not
+    # yet filled: the nearest blob big enough to be a hand.
+    b = 0
+    while best_n < min_pixels:
+        while b < nbins and hist[b] < min_support:
+            b += 1
+        if b >= nbins:
+            break
+        z_near = z_min + 10.0 * b
+        z_far = z_near + band
+        b += 1
+        for gv in range(gh):
+            for gu in range(gw):
+                d = depth[gv * step, gu * step]
+                if mask[gv, gu] or not (z_near <= d < z_near + 10.0):
+                    continue
+                head, tail = 0, 1
+                queue[0, 0], queue[0, 1] = gv, gu
+                mask[gv, gu] = 1
+                n = 0
+                m = 0
+                sx = sy = sz = 0.0
+                while head < tail:
+                    v, u = queue[head, 0], queue[head, 1]
+                    head += 1
+                    dv = float(depth[v * step, u * step])
+                    n += 1
+                    if dv < z_near + com_band:
+                        m += 1
+                        sx += (u * step - cx) * dv / fx
+                        sy += (v * step - cy) * dv / fy
+                        sz += dv
+                    for k in range(4):
+                        nv, nu = v, u
+                        if k == 0:
+                            nv = v - 1
+                        elif k == 1:
+                            nv = v + 1
+                        elif k == 2:
+                            nu = u - 1
+                        else:
+                            nu = u + 1
+                        if nv < 0 or nv >= gh or nu < 0 or nu >= gw or mask[nv, nu]:
+                            continue
+                        dn = float(depth[nv * step, nu * step])
+                        if dn < z_near or dn >= z_far or abs(dn - dv) > cont:
+                            continue
+                        mask[nv, nu] = 1
+                        queue[tail, 0], queue[tail, 1] = nv, nu
+                        tail += 1
+                if n > best_n:
+                    best_n = n
+                    out[0], out[1], out[2] = sx / m, sy / m, sz / m
     if best_n < min_pixels:
         return out, best_n
     # Refine: mean of the valid pixels inside the cube around the centre (every other pixel).

@@ -39,6 +39,29 @@ def test_no_hand_frames():
     assert loc(speckle, NYU_KINECT) is None
 
 
+def test_a_speck_in_front_of_the_hand_does_not_hide_it():
+    # Flying pixels nearer than the hand (a few grid pixels, too few to be a hand) used to make
+    # their depth bin "the nearest surface" and the frame a "no hand"; the hand behind them is found.
+    src = open_source("synthetic:nyu?seed=31&frames=8&mode=iid")
+    loc = HandLocator()
+    for i in range(8):
+        f = src[i]
+        centre = loc.locate(f.depth_mm, f.intrinsics)
+        if centre is None:
+            continue
+        near = int(f.depth_mm[f.depth_mm > 0].min())
+        depth = f.depth_mm.copy()
+        u = 8 if centre[0] > 0 else 620   # a corner away from the hand
+        depth[8:20, u:u + 12] = near - 60    # 3x3 grid pixels, in front of everything
+        moved = loc.locate(depth, f.intrinsics)
+        assert moved is not None, i
+        np.testing.assert_allclose(moved, centre, atol=1e-6)
+        # The speck alone (the hand removed) is still no hand.
+        alone = np.zeros_like(depth)
+        alone[8:20, u:u + 12] = near - 60
+        assert loc.locate(alone, f.intrinsics) is None
+
+
 def test_crop_coordinates_round_trip():
     rng = np.random.default_rng(3)
     centre = np.array([30.0, -20.0, 600.0])

@@ -20,7 +20,7 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 
 from hhpe.models import nets
 from hhpe.models.data import Dataset, decode_image
-from hhpe.models.train import Cascade, in_plane_angle, lambda_crops, load_state, patches
+from hhpe.models.train import Cascade, in_plane_angle, kinematic_context, lambda_crops, load_state, patches
 
 OPSET = 17
 MANIFEST = "manifest.json"
@@ -29,20 +29,27 @@ MANIFEST = "manifest.json"
 def load_cascade(workdir: Path) -> Cascade:
     """The trained nets of ``workdir`` (checkpoints marked done) with their Φ scales."""
     meta = json.loads((workdir / "cascade.json").read_text())
-    c = Cascade(b=dict(meta["b"]), hidden={k: int(v) for k, v in meta.get("hidden", {}).items()})
+    c = Cascade(b=dict(meta["b"]), hidden={k: int(v) for k, v in meta.get("hidden", {}).items()},
+                context=set(meta.get("context", [])))
     widths = {**c.hidden, "holi": int(meta["holi_hidden"])}
     for name in nets.STAGES:
         ckpt = workdir / "ckpt" / name
         js = Path(f"{ckpt}.json")
-        if js.is_file() and json.loads(js.read_text()).get("done"):
-            m = nets.build(name, hidden=widths.get(name))
+        record = json.loads(js.read_text()) if js.is_file() else {}
+        if record.get("done"):
+            # The kinematic context as the stage was trained: its checkpoint's record says.
+            with_context = bool(record.get("context", name in c.context))
+            if with_context:
+                c.context.add(name)
+            m = nets.build(name, hidden=widths.get(name), context=with_context)
             load_state(ckpt, m, None)
             c.nets[name] = m.eval()
     return c
 
 
-def stage_inputs(c: Cascade, val: Dataset, n: int = 256) -> dict[str, np.ndarray]:
-    """Representative inputs of every network, made by running the torch cascade on ``n`` frames."""
+def stage_inputs(c: Cascade, val: Dataset, n: int = 256) -> dict[str, dict[str, np.ndarray]]:
+    """Representative inputs of every network ({input name: array}), made by running the torch
+    cascade on ``n`` frames."""
     idx = np.arange(min(n, len(val)))
     x = torch.from_numpy(decode_image(val.image[idx]))[:, None]
     fine = torch.from_numpy(decode_image(val.fine[idx]))[:, None]
@@ -50,11 +57,11 @@ def stage_inputs(c: Cascade, val: Dataset, n: int = 256) -> dict[str, np.ndarray
     with torch.no_grad():
         for name, m in c.nets.items():
             if isinstance(m, nets.Regressor):
-                out[name] = x.numpy()
+                out[name] = {"input": x.numpy()}
         if "hier_sa.init" in c.nets:
             j, lam = c.nets["hier_sa.init"](x)
             s0 = j.view(-1, 6, 3)
-            out["hier_sa.ref0"] = lambda_crops(lam, in_plane_angle(s0), s0, c.b["hier_sa.ref0"])[0].numpy()
+            out["hier_sa.ref0"] = {"input": lambda_crops(lam, in_plane_angle(s0), s0, c.b["hier_sa.ref0"])[0].numpy()}
             truth = torch.from_numpy(val.joints[idx])
             th = in_plane_angle(s0)
             # Layers 1-3: patches around the true previous layer, and for a layer's refinement
@@ -62,26 +69,34 @@ def stage_inputs(c: Cascade, val: Dataset, n: int = 256) -> dict[str, np.ndarray
             for layer in (1, 2, 3):
                 for name in (n for n in c.nets if n.startswith(f"hier_sa.l{layer}")):
                     j0 = 5 * layer - 4 if name == f"hier_sa.l{layer}" else 5 * layer + 1
-                    out[name] = patches(x, fine, th, truth[:, j0:j0 + 5], c.b[name])[0].numpy()
+                    anchors = truth[:, j0:j0 + 5]
+                    p, A = patches(x, fine, th, anchors, c.b[name])
+                    out[name] = {"input": p.numpy()}
+                    if nets.uses_context(c.nets[name]):
+                        out[name]["context"] = kinematic_context(A, anchors, c.b[name]).numpy()
         if "holi_sa.ref" in c.nets:
             j, lam = c.nets["holi"](x)
             s = j.view(-1, 21, 3)
-            out["holi_sa.ref"] = lambda_crops(lam, in_plane_angle(s), s, c.b["holi_sa.ref"])[0].numpy()
+            out["holi_sa.ref"] = {"input": lambda_crops(lam, in_plane_angle(s), s, c.b["holi_sa.ref"])[0].numpy()}
     return out
 
 
-def export_onnx(model: torch.nn.Module, example: np.ndarray, path: Path) -> None:
+def export_onnx(model: torch.nn.Module, example: dict[str, np.ndarray], path: Path) -> None:
+    """``model`` to ONNX with the inputs of ``example`` ({name: array}: "input", and "context" for
+    a stage that takes the kinematic context), batch size free."""
     model.eval()
     regressor = isinstance(model, nets.Regressor)
     names_out = ["joints", "lambda"] if regressor else ["heads"]
-    torch.onnx.export(model, (torch.from_numpy(example[:1]),), str(path), opset_version=OPSET,
-                      input_names=["input"], output_names=names_out, dynamo=False,
-                      dynamic_axes={"input": {0: "n"}, **{k: {0: "n"} for k in names_out}})
+    names_in = list(example)
+    torch.onnx.export(model, tuple(torch.from_numpy(example[k][:1]) for k in names_in), str(path),
+                      opset_version=OPSET, input_names=names_in, output_names=names_out, dynamo=False,
+                      dynamic_axes={**{k: {0: "n"} for k in names_in}, **{k: {0: "n"} for k in names_out}})
 
 
 class _Reader(CalibrationDataReader):
-    def __init__(self, data: np.ndarray, batch: int = 16) -> None:
-        self.items = [{"input": data[i:i + batch]} for i in range(0, len(data), batch)]
+    def __init__(self, data: dict[str, np.ndarray], batch: int = 16) -> None:
+        n = len(next(iter(data.values())))
+        self.items = [{k: v[i:i + batch] for k, v in data.items()} for i in range(0, n, batch)]
         self.i = 0
 
     def get_next(self):
@@ -113,7 +128,7 @@ def weight_format(model: torch.nn.Module, choice: str = "auto") -> str:
     return WEIGHTS["whole_crop" if isinstance(model, nets.Regressor) else "crops"]
 
 
-def quantize(fp32: Path, int8: Path, calib: np.ndarray, weights: str = "int7") -> None:
+def quantize(fp32: Path, int8: Path, calib: dict[str, np.ndarray], weights: str = "int7") -> None:
     """Static QDQ, per channel, uint8 activations; ``weights`` ``uint8`` or ``int7`` (see WEIGHTS).
     With int8 activations (S8S8) the initialiser's first convolutions and poolings stayed fp32
     around QDQ pairs and ran markedly slower, for the same outputs."""
@@ -161,14 +176,14 @@ def export_cascade(c: Cascade, val: Dataset, out_dir: Path, *, workdir: Path, ke
     meta = json.loads((workdir / "cascade.json").read_text()) if (workdir / "cascade.json").is_file() else {}
     models = {}
     for name, m in c.nets.items():
-        x = inputs[name].astype(np.float32)
+        x = {k: v.astype(np.float32) for k, v in inputs[name].items()}
         f32 = fp32_dir / f"{name}.onnx"
         i8 = out_dir / f"{name}.int8.onnx"
         export_onnx(m, x, f32)
         fmt = weight_format(m, weights)
         quantize(f32, i8, x, fmt)
         a, b = session(f32), session(i8)
-        ya, yb = a.run(None, {"input": x})[0], b.run(None, {"input": x})[0]
+        ya, yb = a.run(None, x)[0], b.run(None, x)[0]
         if keep_fp32:
             (out_dir / f"{name}.fp32.onnx").write_bytes(f32.read_bytes())
         models[name] = {

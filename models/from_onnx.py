@@ -94,13 +94,16 @@ def checkpoints_from_models(models_dir: Path, workdir: Path, widths: dict[int, i
     ms = ModelSet(models_dir)
     ckpt = workdir / "ckpt"
     ckpt.mkdir(parents=True, exist_ok=True)
-    written, hidden, holi_hidden = [], {}, None
+    written, hidden, holi_hidden, context = [], {}, None, []
     for name, entry in ms.manifest["models"].items():
         if name not in nets.STAGES:
             raise ModelError(f"{ms.directory / 'manifest.json'}: unknown network {name!r}")
         path = ms.verify(name)
         weights = onnx_weights(path)
         width = _hidden(name, weights, path)
+        with_context = "context" in {i.name for i in ms.session(name).get_inputs()}
+        if with_context:
+            context.append(name)
         if width is not None and name == "holi":
             holi_hidden = width
         elif width is not None and width != nets.HIDDEN:   # as training records them: the widths given
@@ -112,7 +115,7 @@ def checkpoints_from_models(models_dir: Path, workdir: Path, widths: dict[int, i
             print(f"{name}: not imported ({path} has hidden width {width}, this run builds "
                   f"{widths[lk[0]]}): it trains from scratch", file=sys.stderr)
             continue
-        model = nets.build(name, hidden=width)
+        model = nets.build(name, hidden=width, context=with_context)
         state = {}
         for k, like in model.state_dict().items():
             w = weights.get(k)
@@ -124,7 +127,7 @@ def checkpoints_from_models(models_dir: Path, workdir: Path, widths: dict[int, i
             state[k] = torch.from_numpy(np.array(w, np.float32))
         model.load_state_dict(state)
         hist = _history(entry)
-        meta = {"epoch": len(hist) - 1, "history": hist, "done": True,
+        meta = {"epoch": len(hist) - 1, "history": hist, "done": True, "context": with_context,
                 "from_models": {"dir": str(ms.directory), "file": entry["file"], "sha256": entry["sha256"]}}
         if name in ms.b:
             meta["b"] = float(ms.b[name])
@@ -133,7 +136,7 @@ def checkpoints_from_models(models_dir: Path, workdir: Path, widths: dict[int, i
         print(f"{name}: checkpoint from {path} ({len(hist)} epochs)", file=sys.stderr)
     cascade = workdir / "cascade.json"
     if not cascade.is_file():
-        meta = {"b": dict(ms.b), "hidden": hidden, "from_models": str(ms.directory)}
+        meta = {"b": dict(ms.b), "hidden": hidden, "context": context, "from_models": str(ms.directory)}
         if holi_hidden is not None:
             meta["holi_hidden"] = holi_hidden
         cascade.write_text(json.dumps(meta, indent=2) + "\n")

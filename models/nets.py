@@ -14,6 +14,8 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
+from hhpe.pipeline.attention import CONTEXT as ATTENTION_CONTEXT
+
 IMAGE = 64          # crop size
 LAMBDA = 16         # side of the feature maps Λ given to refinement stages
 LAMBDA_CROP = 8     # side of Φ's crops of Λ
@@ -25,6 +27,13 @@ FINE = 2 * IMAGE    # side of the fine crop (the same cube, twice the resolution
 PATCH_LEVELS = (1.0, 2.0, 4.0, 0.5)
 MAX_REFINE = 2      # refinement stages a finger layer may have (K_l)
 HIDDEN = 256        # the hidden layer of the regressors' and the crop networks' heads, by default
+#: The kinematic context beside a finger-layer stage's patch (``hhpe-train``'s default; not in the
+#: paper): its anchor's depth in the crop, and the five fingers' anchors in its attended space (xy
+#: through Φ⁻¹, z as (z_j − z_k) / b, the residuals' units). Its own anchor is (0, 0, 0) there, so
+#: the network learns where the other fingers' joints lie around it, and at what depth its own is
+#: — which the patch, normalised around the hand's centre, shows only indirectly.
+CONTEXT = ATTENTION_CONTEXT
+CONTEXT_EMBED = 32  # the context's own layer (Linear + ReLU) before it joins the patch features
 
 
 def _conv(cin: int, cout: int, k: int = 3) -> nn.Sequential:
@@ -72,10 +81,13 @@ class Regressor(nn.Module):
 class HeadsNet(nn.Module):
     """A small CNN on crops with one linear head per joint (or finger): (N, heads, 3).
 
-    The caller keeps head k for crop k (the crops of a frame are batched together).
+    The caller keeps head k for crop k (the crops of a frame are batched together). With
+    ``context`` (> 0), a second input (N, context) — the kinematic context (``CONTEXT``) — passes
+    through a layer of its own and joins the crop's features before the head.
     """
 
-    def __init__(self, cin: int, size: int, heads: int, width: int = 64, hidden: int = HIDDEN) -> None:
+    def __init__(self, cin: int, size: int, heads: int, width: int = 64, hidden: int = HIDDEN,
+                 context: int = 0) -> None:
         super().__init__()
         layers = [_conv(cin, width // 2), nn.MaxPool2d(2), _conv(width // 2, width)]
         s = size // 2
@@ -83,12 +95,24 @@ class HeadsNet(nn.Module):
             layers += [nn.MaxPool2d(2), _conv(width, width)]
             s //= 2
         self.body = nn.Sequential(*layers)
-        self.head = nn.Sequential(nn.Flatten(), nn.Linear(width * s * s, hidden), nn.ReLU(inplace=True),
+        self.context = (nn.Sequential(nn.Linear(context, CONTEXT_EMBED), nn.ReLU(inplace=True))
+                        if context else None)
+        extra = CONTEXT_EMBED if context else 0
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(width * s * s + extra, hidden), nn.ReLU(inplace=True),
                                   nn.Linear(hidden, heads * 3))
         self.heads = heads
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.head(self.body(x)).view(-1, self.heads, 3)
+    @property
+    def uses_context(self) -> bool:
+        return self.context is not None
+
+    def forward(self, x: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
+        f = self.body(x)
+        if self.context is not None:
+            if context is None:
+                raise ValueError("this network takes the kinematic context as its second input")
+            f = torch.cat([f.flatten(1), self.context(context)], dim=1)
+        return self.head(f).view(-1, self.heads, 3)
 
 
 def parameter_count(*modules: nn.Module) -> int:
@@ -99,19 +123,19 @@ def parameter_count(*modules: nn.Module) -> int:
 #: given another: ``holi`` (widened to Hier_SA's parameter budget) and the finger layers'
 #: refinement stages (``hhpe-train --refine L=K:H``: the layer's network, narrower where the
 #: budget asks); the rest always have ``HIDDEN``.
-STAGES: dict[str, Callable[[int], nn.Module]] = {
-    "hier_sa.init": lambda h: Regressor(18),
-    "hier_sa.ref0": lambda h: HeadsNet(MultiRes().lambda_channels, LAMBDA_CROP, 6),
-    "hier_sa.l1": lambda h: HeadsNet(len(PATCH_LEVELS), PATCH, 5),
-    "hier_sa.l2": lambda h: HeadsNet(len(PATCH_LEVELS), PATCH, 5),
-    "hier_sa.l3": lambda h: HeadsNet(len(PATCH_LEVELS), PATCH, 5),
+STAGES: dict[str, Callable[[int, int], nn.Module]] = {
+    "hier_sa.init": lambda h, c: Regressor(18),
+    "hier_sa.ref0": lambda h, c: HeadsNet(MultiRes().lambda_channels, LAMBDA_CROP, 6),
+    "hier_sa.l1": lambda h, c: HeadsNet(len(PATCH_LEVELS), PATCH, 5, context=c),
+    "hier_sa.l2": lambda h, c: HeadsNet(len(PATCH_LEVELS), PATCH, 5, context=c),
+    "hier_sa.l3": lambda h, c: HeadsNet(len(PATCH_LEVELS), PATCH, 5, context=c),
     # K_l refinement stages of layers 1–3 (hhpe-train --refine), the layer's kind of network
-    **{f"hier_sa.l{layer}.ref{k}": (lambda h: HeadsNet(len(PATCH_LEVELS), PATCH, 5, hidden=h))
+    **{f"hier_sa.l{layer}.ref{k}": (lambda h, c: HeadsNet(len(PATCH_LEVELS), PATCH, 5, hidden=h, context=c))
        for layer in (1, 2, 3) for k in range(1, MAX_REFINE + 1)},
-    "holi": lambda h: Regressor(63, hidden=h),
-    "holi_sa.ref": lambda h: HeadsNet(MultiRes().lambda_channels, LAMBDA_CROP, 21),
-    "holi_derot.rot": lambda h: Regressor(2),
-    "holi_derot.pose": lambda h: Regressor(63),
+    "holi": lambda h, c: Regressor(63, hidden=h),
+    "holi_sa.ref": lambda h, c: HeadsNet(MultiRes().lambda_channels, LAMBDA_CROP, 21),
+    "holi_derot.rot": lambda h, c: Regressor(2),
+    "holi_derot.pose": lambda h, c: Regressor(63),
 }
 
 
@@ -123,11 +147,21 @@ def refinement_of(name: str) -> tuple[int, int] | None:
 
 
 SIZED = frozenset(n for n in STAGES if n == "holi" or refinement_of(n))
+#: the stages that may take the kinematic context: the finger layers' (initialisers and refinements)
+CONTEXTUAL = frozenset(n for n in STAGES if n.startswith(("hier_sa.l1", "hier_sa.l2", "hier_sa.l3")))
 
 
-def build(name: str, hidden: int | None = None) -> nn.Module:
+def build(name: str, hidden: int | None = None, context: bool = False) -> nn.Module:
     """A fresh network of stage ``name`` (one definition for training and export); ``hidden``: the
-    width of its head's hidden layer, for the stages in ``SIZED`` (None: ``HIDDEN``)."""
+    width of its head's hidden layer, for the stages in ``SIZED`` (None: ``HIDDEN``); ``context``:
+    the kinematic context as a second input, for the stages in ``CONTEXTUAL``."""
     if hidden is not None and name not in SIZED:
         raise ValueError(f"stage {name!r} has a fixed hidden width ({HIDDEN}); only {sorted(SIZED)} take one")
-    return STAGES[name](HIDDEN if hidden is None else hidden)
+    if context and name not in CONTEXTUAL:
+        raise ValueError(f"stage {name!r} takes no kinematic context; only the finger layers' stages do")
+    return STAGES[name](HIDDEN if hidden is None else hidden, CONTEXT if context else 0)
+
+
+def uses_context(model: nn.Module) -> bool:
+    """Whether ``model`` takes the kinematic context as its second input."""
+    return bool(getattr(model, "uses_context", False))

@@ -133,6 +133,12 @@ def load_state(path: Path, model: nn.Module, opt: torch.optim.Optimizer | None) 
     npz, js = _files(path)
     with np.load(npz, allow_pickle=False) as z:
         target = model.state_dict()
+        saved = {k[6:] for k in z.files if k.startswith("model/")}
+        if saved != set(target):
+            extra, missing = sorted(saved - set(target)), sorted(set(target) - saved)
+            raise ValueError(f"{npz}: not this network's checkpoint (it has {extra or 'no more weights'}, "
+                             f"lacks {missing or 'none'}; the kinematic context (context.*) or another "
+                             "architecture)")
         model.load_state_dict({k[6:]: _grown(torch.from_numpy(z[k]), target[k[6:]], f"{npz} {k}")
                                for k in z.files if k.startswith("model/")})
         if opt is not None:
@@ -186,6 +192,26 @@ def patches(img: torch.Tensor, fine: torch.Tensor, theta: torch.Tensor, centres:
         src_k = src.repeat_interleave(K, dim=0)
         out.append(TA.warp(src_k, A, (nets.PATCH, nets.PATCH), pad=1.0))
     return torch.cat(out, dim=1), TA.attention_matrix(th, t, b)
+
+
+def kinematic_context(A: torch.Tensor, centres: torch.Tensor, b: float) -> torch.Tensor:
+    """The kinematic context (``nets.CONTEXT``) of the patches around ``centres`` (N, K, 3), whose
+    Φ at scale b are ``A`` (N·K, 2, 3) (as ``patches`` returns them): for crop k of a frame, its
+    anchor's z, then the frame's K anchors in its attended space, xy through Φ⁻¹ and z as
+    (z_j − z_k) / b → (N·K, 1 + 3K)."""
+    N, K = centres.shape[:2]
+    every = centres.repeat_interleave(K, dim=0)                 # (N·K, K, 3): all anchors, per crop
+    own = centres.reshape(-1, 3)
+    xy = TA.to_attention(A, every)[..., :2]
+    dz = (every[..., 2] - own[:, None, 2]) / b
+    return torch.cat([own[:, 2:3], torch.cat([xy, dz[..., None]], dim=-1).reshape(N * K, -1)], dim=1)
+
+
+def run_stage(model: nn.Module, p: torch.Tensor, A: torch.Tensor, centres: torch.Tensor, b: float) -> torch.Tensor:
+    """A finger-layer stage on its patches ``p`` (and, when it takes one, their kinematic context)."""
+    if nets.uses_context(model):
+        return model(p, kinematic_context(A, centres, b))
+    return model(p)
 
 
 def lambda_crops(lam: torch.Tensor, theta: torch.Tensor, joints: torch.Tensor,
@@ -383,6 +409,8 @@ class Cascade:
     b: dict[str, float] = field(default_factory=dict)
     #: the hidden width of the stages built with one other than nets.HIDDEN (``--refine L=K:H``)
     hidden: dict[str, int] = field(default_factory=dict)
+    #: the stages that take the kinematic context (nets.CONTEXT)
+    context: set[str] = field(default_factory=set)
 
 
 def _batched(fn: Callable[[np.ndarray], torch.Tensor], n: int, size: int = 512) -> torch.Tensor:
@@ -397,9 +425,11 @@ def _scale_from_offsets(offsets_xy: torch.Tensor, floor: float) -> float:
 
 
 def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, int] | None = None,
-                  hidden: dict[int, int] | None = None) -> None:
+                  hidden: dict[int, int] | None = None, context: bool = True) -> None:
     """Hier_SA's stages in order; ``refine`` {layer: K_l} adds refinement stages to layers 1–3,
-    ``hidden`` {layer: H} gives a layer's refinement stages a hidden layer of H (default nets.HIDDEN)."""
+    ``hidden`` {layer: H} gives a layer's refinement stages a hidden layer of H (default nets.HIDDEN);
+    ``context``: whether the finger layers' stages that start from scratch take the kinematic
+    context (one with a checkpoint keeps what it was trained with: its record's ``context``)."""
     refine, hidden = refine or {}, hidden or {}
     # A stage's predictions are what the stages after it train on: none are made after the last
     # stage that trains in this run.
@@ -482,19 +512,24 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, 
             width = hidden.get(layer) if name != f"hier_sa.l{layer}" else None
             if width is not None:
                 cascade.hidden[name] = width
-            model = nets.build(name, hidden=width)
+            js = _files(t.workdir / "ckpt" / name)[1]
+            held = json.loads(js.read_text()).get("context", False) if resume and js.is_file() else None
+            with_context = context if held is None else bool(held)
+            if with_context:
+                cascade.context.add(name)
+            model = nets.build(name, hidden=width, context=with_context)
 
             def forward(d, idx, model=model, b_l=b_l):
                 s = split_of[id(d)]
                 p, A = patches(t.images(d, idx), t.fine(d, idx), theta[s][idx], prev[s][idx], b_l)
-                return A, select_heads(model(p), 5), prev[s][idx].reshape(-1, 3)
+                return A, select_heads(run_stage(model, p, A, prev[s][idx], b_l), 5), prev[s][idx].reshape(-1, 3)
 
             def step_layer(d, idx, forward=forward, joints=joints, b_l=b_l):
                 A, r, pr = forward(d, idx)
                 truth = torch.from_numpy(d.joints[idx][:, joints]).reshape(-1, 3)
                 return t.joint_loss(r, residual_targets(A, b_l, pr, truth))
 
-            t.fit(name, model, step_layer, resume, {"b": b_l})
+            t.fit(name, model, step_layer, resume, {"b": b_l, "context": with_context})
             cascade.nets[name] = model
             if not needed(name):
                 continue   # no stage after it trains on its predictions in this run
@@ -660,6 +695,11 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"refinement stages K_l (at most {nets.MAX_REFINE}) of finger layers L, e.g. 3=1; "
                         f"L=K:H gives them a hidden layer of H (default {nets.HIDDEN}), e.g. 1=1:64; "
                         "none by default")
+    p.add_argument("--no-context", dest="context", action="store_false",
+                   help="the finger layers' stages that start from scratch in this run take their patches "
+                        "alone, as in the paper; by default they also take the kinematic context (their "
+                        "anchor's depth, the five anchors around it); a stage with a checkpoint keeps what "
+                        "it was trained with")
     p.add_argument("--loss", choices=sorted(LOSSES), default="mse",
                    help="the loss of the joint regressions trained in this run: mse (the mean squared "
                         "error) or distance (the mean Euclidean distance, the evaluation's metric); "
@@ -727,7 +767,7 @@ def main(argv: list[str] | None = None) -> int:
                 loss=args.loss, restart_lr=args.restart_lr)
     cascade = Cascade()
     if "hier_sa" in variants:
-        train_hier_sa(t, args.resume, cascade, refine, widths)
+        train_hier_sa(t, args.resume, cascade, refine, widths, context=args.context)
     hier_params = nets.parameter_count(*[m for k, m in cascade.nets.items() if k.startswith("hier_sa")])
     # Baselines with about Hier_SA's parameter budget: widen Holi's hidden layer to match.
     hidden = nets.HIDDEN
@@ -759,7 +799,7 @@ def main(argv: list[str] | None = None) -> int:
         # Resumed in a work folder that a --from-models run began.
         record["continued_from"] = earlier["continued_from"]
     (args.workdir / "cascade.json").write_text(json.dumps(
-        {"b": cascade.b, "holi_hidden": hidden, "hidden": cascade.hidden,
+        {"b": cascade.b, "holi_hidden": hidden, "hidden": cascade.hidden, "context": sorted(cascade.context),
          "params": {k: nets.parameter_count(m) for k, m in cascade.nets.items()}, **record},
         indent=2, default=list) + "\n")
     if args.export:
@@ -797,7 +837,7 @@ def torch_hier_sa(c: Cascade, x: torch.Tensor, fine: torch.Tensor) -> torch.Tens
             for name in layer_stages(layer, refine_of(c.nets)):
                 b = c.b[name]
                 p, A = patches(x, fine, th, prev, b)
-                r = select_heads(c.nets[name](p), 5)
+                r = select_heads(run_stage(c.nets[name], p, A, prev, b), 5)
                 prev = apply_residual(A, b, prev.reshape(-1, 3), r).view(-1, 5, 3)
             joints.append(prev)
         return torch.cat(joints, dim=1)

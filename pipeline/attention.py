@@ -21,6 +21,10 @@ import numpy as np
 
 from hhpe.models._numba import kernel
 
+#: The length of the finger-layer stages' kinematic context (:func:`kinematic_context`): the
+#: anchor's z, then the five anchors' (x, y, z) in the crop's attended space.
+CONTEXT = 1 + 5 * 3
+
 
 def attention_matrix(theta: np.ndarray, t_xy: np.ndarray, b: np.ndarray | float) -> np.ndarray:
     """(..., 2, 3) Φ matrices for angles θ (...,), centres t (..., 2) and scales b."""
@@ -155,3 +159,21 @@ def from_attended(A, b, prev, res, out):
         out[k, 0] = A[k, 0, 0] * rx + A[k, 0, 1] * ry + A[k, 0, 2]
         out[k, 1] = A[k, 1, 0] * rx + A[k, 1, 1] * ry + A[k, 1, 2]
         out[k, 2] = prev[k, 2] + b * res[k, 2]
+
+
+@kernel
+def kinematic_context(A, b, anchors, out):
+    """The finger-layer stages' kinematic context (``hhpe.models.nets.CONTEXT``), as training's
+    ``kinematic_context``: for crop k (Φ at scale b in ``A[k]``, centred on ``anchors[k]``),
+    ``out[k, 0]`` = its anchor's z, then for every anchor j the point in its attended space: xy
+    through Φ⁻¹ (as :func:`to_attention`), z as (z_j − z_k) / b."""
+    K = anchors.shape[0]
+    for k in range(K):
+        c, s = A[k, 0, 0], A[k, 0, 1]          # b cos θ, b sin θ: M = [[c, s], [-s, c]]
+        det = c * c + s * s
+        out[k, 0] = anchors[k, 2]
+        for j in range(K):
+            dx, dy = anchors[j, 0] - A[k, 0, 2], anchors[j, 1] - A[k, 1, 2]
+            out[k, 1 + 3 * j] = (c * dx - s * dy) / det
+            out[k, 2 + 3 * j] = (s * dx + c * dy) / det
+            out[k, 3 + 3 * j] = (anchors[j, 2] - anchors[k, 2]) / b

@@ -57,11 +57,13 @@ import numpy as np
 from hhpe.models.camera import Intrinsics
 from hhpe.models.hand import DEFAULT_SHAPE, LAYER_JOINTS
 from hhpe.pipeline.attention import (
+    CONTEXT,
     attend,
     attention_matrix,
     from_attended,
     from_attention,
     in_plane_angle,
+    kinematic_context,
     pyramid,
     warp,
 )
@@ -222,8 +224,11 @@ class Estimator:
         """Camera-frame joints (21, 3) mm of the hand in ``crop``."""
         return crop.to_camera(self._pose(crop.image[None, None], lat))
 
-    def _run(self, name: str, x: np.ndarray) -> list[np.ndarray]:
-        return self.models.session(name).run(None, {"input": np.ascontiguousarray(x, dtype=np.float32)})
+    def _run(self, name: str, x: np.ndarray, context: np.ndarray | None = None) -> list[np.ndarray]:
+        feeds = {"input": np.ascontiguousarray(x, dtype=np.float32)}
+        if context is not None:
+            feeds["context"] = context
+        return self.models.session(name).run(None, feeds)
 
     def _pose(self, x: np.ndarray, lat: dict[str, float]) -> np.ndarray:
         """Joints (21, 3) in crop coordinates of crop image ``x`` (1, 1, S, S)."""
@@ -272,6 +277,18 @@ class HierSA(Estimator):
         for names in self._stages.values():
             for name in names[1:]:
                 self.models.session(name)
+        # The stages that take the kinematic context (a second input, "context"): models trained
+        # with it; earlier ones take their patches alone.
+        self._context_stages: set[str] = set()
+        for names in self._stages.values():
+            for name in names:
+                inputs = {i.name: i.shape for i in self.models.session(name).get_inputs()}
+                if "context" in inputs:
+                    if inputs["context"][-1] != CONTEXT:
+                        raise ModelError(f"{self.models.directory / MANIFEST}: {name}'s context input has "
+                                         f"shape {inputs['context']}; this run time makes {CONTEXT} values")
+                    self._context_stages.add(name)
+        self._ctx = np.empty((5, CONTEXT), dtype=np.float32)
         if not set(oracle) <= {0, 1, 2, 3}:
             raise HhpeError(f"oracle={'+'.join(map(str, oracle))}: layers are 0-3")
         self.oracle = tuple(sorted(set(oracle)))
@@ -350,8 +367,12 @@ class HierSA(Estimator):
                 b = self.models.b[name]
                 for channel, level in self._levels:
                     attend(sources[level], theta, prev, level * b, 1.0, A, self._patch, channel)
+                ctx = None
+                if name in self._context_stages:
+                    kinematic_context(A, b, prev, self._ctx)
+                    ctx = self._ctx
                 t = _timed(lat, f"layer{layer}.crops", t)
-                res = _diag(self._run(name, self._patch)[0])
+                res = _diag(self._run(name, self._patch, ctx)[0])
                 t = _timed(lat, f"layer{layer}.onnx", t)
                 nxt = np.empty((5, 3))
                 from_attended(A, b, prev, res, nxt)

@@ -7,11 +7,13 @@ import torch
 
 from hhpe.models import torch_attention as TA
 from hhpe.pipeline.attention import (
+    CONTEXT,
     attend,
     attention_matrix,
     from_attended,
     from_attention,
     in_plane_angle,
+    kinematic_context,
     pyramid,
     to_attention,
     warp,
@@ -92,3 +94,16 @@ def test_the_fused_runtime_crops_are_the_torch_patches_of_training():
     np.testing.assert_allclose(joints[:, :2], from_attention(A, np.column_stack([res[:, :2], np.zeros(5)])[:, None])
                                [:, 0, :2], atol=1e-12)
     np.testing.assert_allclose(joints[:, 2], centres[:, 2] + b * res[:, 2], atol=1e-12)
+    # The finger stages' kinematic context, from the same A: what training's torch context gives.
+    from hhpe.models.train import kinematic_context as torch_context
+
+    ctx = np.empty((5, CONTEXT), np.float32)
+    kinematic_context(A, b, centres, ctx)
+    np.testing.assert_allclose(ctx, torch_context(A_ref, torch.from_numpy(centres)[None].float(), b).numpy(),
+                               atol=1e-5)
+    np.testing.assert_allclose(ctx[:, 0], centres[:, 2], atol=1e-6)
+    for k in range(5):   # each crop's own anchor is the origin of its attended space
+        np.testing.assert_allclose(ctx[k, 1 + 3 * k: 4 + 3 * k], 0.0, atol=1e-6)
+        others = to_attention(A[k], centres)
+        np.testing.assert_allclose(ctx[k, 1:].reshape(5, 3)[:, :2], others[:, :2], atol=1e-5)
+        np.testing.assert_allclose(ctx[k, 1:].reshape(5, 3)[:, 2], (centres[:, 2] - centres[k, 2]) / b, atol=1e-5)

@@ -233,8 +233,8 @@ def test_unusable_cnn_palm_is_status_no_pose_not_an_exception(nyu_frames):
 class JunkFingers(HybrHierSA):
     """A CNN whose layer-2 output is NaN and layer-3 output absurd (the networks' outputs)."""
 
-    def _run(self, name, x):
-        out = super()._run(name, x)
+    def _run(self, name, x, context=None):
+        out = super()._run(name, x, context)
         if name == "hier_sa.l2":
             out[0][...] = np.nan
         elif name == "hier_sa.l3":

@@ -84,6 +84,31 @@ def test_onnx_run_time_reproduces_the_torch_cascade(tiny, tmp_path):
         np.testing.assert_allclose(got, ref[i], atol=2e-3)
 
 
+def test_stages_without_the_kinematic_context_train_export_and_run_as_in_the_paper(tiny, tmp_path):
+    """`--no-context` (and every model folder from before the context): the finger layers' networks
+    take their patches alone, their ONNX files one input, and the run time feeds them so."""
+    work, _, val, _, _ = tiny
+    torch.manual_seed(0)
+    t = Trainer(tmp_path, val, val, batch=8, samples_per_epoch=8, epochs={"default": 1})
+    c = Cascade()
+    train_hier_sa(t, False, c, context=False)
+    assert c.context == set()
+    (tmp_path / "cascade.json").write_text(json.dumps({"b": c.b, "holi_hidden": 256, "hidden": {}}))
+    out = tmp_path / "export"
+    manifest = export_cascade(c, val, out, workdir=tmp_path, keep_fp32=True)
+    assert [i["name"] for i in manifest["models"]["hier_sa.l2"]["inputs"]] == ["input"]
+    est = HierSA(ModelSet(tmp_path / "fp32"))
+    assert est._context_stages == set()
+    x = torch.from_numpy(D.decode_image(val.image[:2]))[:, None]
+    fine = torch.from_numpy(D.decode_image(val.fine[:2]))[:, None]
+    ref = torch_hier_sa(c, x, fine).numpy()
+    for i in range(2):
+        np.testing.assert_allclose(est._pose(x[i:i + 1].numpy(), {}, fine[i:i + 1].numpy()), ref[i], atol=2e-3)
+    # The default, as the module's cascade was trained: every finger stage with the context.
+    assert [i["name"] for i in json.loads((work / "export" / "manifest.json").read_text())[
+        "models"]["hier_sa.l2"]["inputs"]] == ["input", "context"]
+
+
 def test_tampered_model_is_refused(tiny, tmp_path):
     _, _, _, out, manifest = tiny
     bad = tmp_path / "bad"
@@ -235,11 +260,18 @@ def test_the_checkpoints_rebuild_with_their_widths(tiny):
     work, c, _, _, _ = tiny
     again = load_cascade(work)
     assert set(again.nets) == set(c.nets) and again.hidden == {"hier_sa.l1.ref1": 16} and again.b == c.b
+    # ... and with the kinematic context it was trained with (the checkpoints' records say).
+    fingers = {n for n in c.nets if n.startswith(("hier_sa.l1", "hier_sa.l2", "hier_sa.l3"))}
+    assert again.context == c.context == fingers
     x = torch.randn(5, len(nets.PATCH_LEVELS), nets.PATCH, nets.PATCH)
+    ctx = torch.randn(5, nets.CONTEXT)
     with torch.no_grad():
-        np.testing.assert_allclose(again.nets["hier_sa.l1.ref1"](x).numpy(), c.nets["hier_sa.l1.ref1"](x).numpy())
+        np.testing.assert_allclose(again.nets["hier_sa.l1.ref1"](x, ctx).numpy(),
+                                   c.nets["hier_sa.l1.ref1"](x, ctx).numpy())
     with pytest.raises(ValueError, match=r"hier_sa\.l1\.ref1\.npz model/head"):
-        load_state(work / "ckpt" / "hier_sa.l1.ref1", nets.build("hier_sa.l1.ref1"), None)
+        load_state(work / "ckpt" / "hier_sa.l1.ref1", nets.build("hier_sa.l1.ref1", context=True), None)
+    with pytest.raises(ValueError, match=r"hier_sa\.l1\.ref1\.npz: not this network's checkpoint .*context\.0\.weight"):
+        load_state(work / "ckpt" / "hier_sa.l1.ref1", nets.build("hier_sa.l1.ref1", hidden=16), None)
 
 
 def test_refinement_widths_are_parsed_and_kept_on_resume():
@@ -394,10 +426,12 @@ def test_checkpoints_from_exported_models_give_back_the_networks(tiny, tmp_path,
         assert sorted(written) == sorted(manifest["models"])
         cascade = json.loads((dest / "cascade.json").read_text())
         assert cascade["b"] == manifest["b"] and cascade["hidden"] == {"hier_sa.l1.ref1": 16}
+        assert cascade["context"] == sorted(c.context)   # the stages whose files take the context
         for name, trained in c.nets.items():
-            model = nets.build(name, hidden=cascade["hidden"].get(name))
+            model = nets.build(name, hidden=cascade["hidden"].get(name), context=name in c.context)
             meta = load_state(dest / "ckpt" / name, model, None)
             assert meta["done"] and meta["epoch"] == 0 and meta.get("b") == manifest["b"].get(name)
+            assert meta["context"] == (name in c.context)
             assert [e["loss"] for e in meta["history"]] == ["mse"]
             assert meta["from_models"]["sha256"] == json.loads((folder / "manifest.json").read_text())[
                 "models"][name]["sha256"]

@@ -20,7 +20,13 @@ def test_shipped_models_match_their_manifest():
         path = ms.directory / entry["file"]
         assert hashlib.sha256(path.read_bytes()).hexdigest() == entry["sha256"], name
         s = ms.session(name)
-        assert [i.name for i in s.get_inputs()] == ["input"]
+        # The inputs the manifest lists; the finger layers' stages also take the kinematic context.
+        inputs = [i.name for i in s.get_inputs()]
+        assert inputs == [i["name"] for i in entry["inputs"]], name
+        finger = name.startswith(("hier_sa.l1", "hier_sa.l2", "hier_sa.l3"))
+        assert inputs == (["input", "context"] if finger else ["input"]), name
+        if finger:
+            assert s.get_inputs()[1].shape[-1] == 16, name
         if name.startswith("hier_sa"):
             total += entry["fp32_bytes"]
     assert total <= 20_000_000  # Hier_SA's networks together: at most 20 MB (10^6 bytes) of fp32 weights

@@ -39,6 +39,42 @@ FAIL_MM = 30.0
 FINGER_CHAINS = np.array([[joint_index(layer, f) for layer in range(N_LAYERS)] for f in range(1, N_FINGERS + 1)])
 
 
+#: A true joint is *hidden* when the depth measured at its pixel lies more than this in front of it
+#: (another part of the hand, or something else, is between it and the camera; a joint's own
+#: surface lies about a finger's radius, 5-10 mm, in front of it).
+HIDDEN_MM = 25.0
+
+
+#: A finger points away from the camera when the cosine of its root -> tip direction with the
+#: viewing ray to its root is above this (an angle under 72.5°).
+AWAY_COS = 0.3
+
+
+def hidden_joints(depth_mm: np.ndarray, intrinsics, joints_mm: np.ndarray, gap_mm: float = HIDDEN_MM) -> np.ndarray:
+    """(J,) bool: which of ``joints_mm`` (J, 3), camera frame, the depth image does not show.
+
+    A joint is hidden when the median of the measured (non-zero) depths in the 3×3 pixels around
+    its projection is more than ``gap_mm`` in front of it, when none of them has a measurement, or
+    when it projects outside the image. A joint without a label (NaN) is not hidden.
+    """
+    uvz = intrinsics.project(joints_mm)
+    ok = np.isfinite(uvz).all(axis=1) & (uvz[:, 2] > 0)
+    u = np.rint(np.where(ok, uvz[:, 0], -10)).astype(np.int64)
+    v = np.rint(np.where(ok, uvz[:, 1], -10)).astype(np.int64)
+    h, w = depth_mm.shape
+    inside = ok & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    du, dv = np.meshgrid(np.arange(-1, 2), np.arange(-1, 2))
+    uu = np.clip(u[:, None] + du.ravel(), 0, w - 1)
+    vv = np.clip(v[:, None] + dv.ravel(), 0, h - 1)
+    win = depth_mm[vv, uu].astype(np.float64)                       # (J, 9)
+    win[win == 0] = np.nan
+    unmeasured = np.isnan(win).all(axis=1)
+    win[unmeasured] = 0.0
+    seen = np.nanmedian(win, axis=1)
+    hidden = ~inside | unmeasured | (uvz[:, 2] - seen > gap_mm)
+    return hidden & ~np.isnan(joints_mm).any(axis=1)
+
+
 def _mean_of(values: list, rows: tuple[int, ...]) -> float | None:
     got = [values[j] for j in rows if values[j] is not None]
     return float(np.mean(got)) if got else None
@@ -63,7 +99,10 @@ def failures(err: np.ndarray, pred: np.ndarray, truth: np.ndarray, found: np.nda
     means the finger is estimated more curled than it is. A finger the source does not label is None.
     ``finger_error_mm``: over the failing frames whose worst joint is a finger's, the mean error of
     that finger's joints layer by layer (root, layer 1, 2, tip; None for a layer the source does not
-    label there): where along the chain it goes wrong.
+    label there): where along the chain it goes wrong. ``away_from_camera``: the share of those
+    fingers (``failing``) and of all labelled fingers of the frames with a pose (``all``) whose true
+    root → tip direction points away from the camera (cosine with the viewing ray to the root
+    above :data:`AWAY_COS`: the tip behind the root, seen end-on from the palm's side).
     """
     e = err[found]
     scored = np.where(np.isnan(e), -np.inf, e)
@@ -86,23 +125,66 @@ def failures(err: np.ndarray, pred: np.ndarray, truth: np.ndarray, found: np.nda
     n = (~np.isnan(along)).sum(axis=0)
     sums = np.nansum(along, axis=0)
     finger_error = [float(x / k) if k else None for x, k in zip(sums, n, strict=True)] if len(along) else None
+    t = truth[found]
+    direction = t[:, FINGER_CHAINS[:, -1]] - t[:, FINGER_CHAINS[:, 0]]          # (M, 5, 3) root -> tip
+    ray = t[:, FINGER_CHAINS[:, 0]]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos = (direction * ray).sum(-1) / (np.linalg.norm(direction, axis=-1) * np.linalg.norm(ray, axis=-1))
+    away, labelled = cos > AWAY_COS, ~np.isnan(cos)
+    failing_finger = (np.flatnonzero(on_finger), JOINT_FINGER[wj[on_finger]] - 1)
+    mine = away[failing_finger][labelled[failing_finger]]
     return {
         "threshold_mm": FAIL_MM,
         "frames": int(fail.sum()),
         "worst_joint": {JOINT_NAMES[j]: float(c / fail.sum()) for j, c in enumerate(counts) if c},
         "reach_error_mm": reach,
         "finger_error_mm": finger_error,
+        "away_from_camera": {"cos": AWAY_COS,
+                             "failing": float(mine.mean()) if mine.size else None,
+                             "all": float(away[labelled].mean()) if labelled.any() else None},
     }
 
 
-def metrics(pred: np.ndarray, truth: np.ndarray, found: np.ndarray, ms: np.ndarray) -> dict:
-    """``pred``/``truth`` (N, 21, 3) mm, ``found`` (N,) bool, ``ms`` (N,) per-frame time."""
+def occlusion(err: np.ndarray, found: np.ndarray, hidden: np.ndarray) -> dict:
+    """The error of the joints the depth image shows against those it does not (``hidden``
+    (N, 21) bool, :func:`hidden_joints` of the true joints), over the frames with a pose.
+
+    ``joints_hidden``: the share of labelled joints that are hidden; ``error_visible_mm`` /
+    ``error_hidden_mm``: their mean errors (None when there are none); ``frames_all_visible``: the
+    share of frames (all, with a pose or not) with every labelled joint visible, and
+    ``all_visible_within_30mm`` the share of those whose worst joint is within :data:`FAIL_MM`
+    (None when there are none); ``failing_worst_hidden``: of the frames with a pose whose worst
+    joint is beyond :data:`FAIL_MM`, the share where that joint is hidden.
+    """
+    labelled = ~np.isnan(err)
+    e, h, lab = err[found], hidden[found], labelled[found]
+    vis, hid = lab & ~h, lab & h
+    scored = np.where(np.isnan(err), -np.inf, err)
+    worst = np.where(found, scored.max(axis=1), np.inf)
+    all_vis = ~hidden.any(axis=1)
+    wj = scored.argmax(axis=1)
+    fail = found & (worst > FAIL_MM)
+    return {
+        "hidden_mm": HIDDEN_MM,
+        "joints_hidden": float(hid.sum() / lab.sum()) if lab.any() else None,
+        "error_visible_mm": float(e[vis].mean()) if vis.any() else None,
+        "error_hidden_mm": float(e[hid].mean()) if hid.any() else None,
+        "frames_all_visible": float(all_vis.mean()) if len(all_vis) else None,
+        "all_visible_within_30mm": float(np.mean(worst[all_vis] <= FAIL_MM)) if all_vis.any() else None,
+        "failing_worst_hidden": float(hidden[fail, wj[fail]].mean()) if fail.any() else None,
+    }
+
+
+def metrics(pred: np.ndarray, truth: np.ndarray, found: np.ndarray, ms: np.ndarray,
+            hidden: np.ndarray | None = None) -> dict:
+    """``pred``/``truth`` (N, 21, 3) mm, ``found`` (N,) bool, ``ms`` (N,) per-frame time;
+    ``hidden`` (N, 21) bool, which true joints the depth image does not show (adds ``occlusion``)."""
     err = np.linalg.norm(pred - truth, axis=-1)                 # (N, 21), NaN where no label/pose
     scored = ~np.all(np.isnan(truth), axis=(0, 2))              # joints the source labels at all
     e = err[found][:, scored]
     worst = np.where(found, np.nanmax(np.where(np.isnan(err[:, scored]), -np.inf, err[:, scored]), axis=1), np.inf)
     per_joint = [None if not s else float(np.nanmean(err[found, j])) for j, s in enumerate(scored)]
-    return {
+    out = {
         "mean_error_mm": float(np.nanmean(e)) if e.size else None,
         "per_joint_error_mm": per_joint,
         "per_layer_error_mm": [_mean_of(per_joint, rows) for rows in LAYER_JOINTS],
@@ -115,6 +197,9 @@ def metrics(pred: np.ndarray, truth: np.ndarray, found: np.ndarray, ms: np.ndarr
         "no_hand_frames": int((~found).sum()),
         "failures": failures(err, pred, truth, found),
     }
+    if hidden is not None:
+        out["occlusion"] = occlusion(err, found, hidden)
+    return out
 
 
 def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = None,
@@ -130,12 +215,14 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
     ms = {v: np.zeros(n) for v in variants}
     scale: dict[str, float] = {}
     truth = np.full((n, 21, 3), np.nan)
+    hidden = np.zeros((n, 21), bool)
     t0 = time.time()
     for i in range(n):
         f = src[i]
         if f.joints_mm is None:
             raise HhpeError(f"{source_uri}: frame {i} has no ground truth; hhpe-eval needs a labelled source")
         truth[i] = f.joints_mm
+        hidden[i] = hidden_joints(f.depth_mm, f.intrinsics, f.joints_mm)
         for v, est in estimators.items():
             if getattr(est, "needs_truth", False):
                 est.truth = f.joints_mm      # an oracle variant (``hier_sa?oracle=0``)
@@ -154,7 +241,7 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
     out = {"source": source_uri, "frames": n, "models": str(models.directory), "variants": {}}
     for v in variants:
         found = ~np.all(np.isnan(pred[v]), axis=(1, 2))
-        out["variants"][v] = metrics(pred[v], truth, found, ms[v])
+        out["variants"][v] = metrics(pred[v], truth, found, ms[v], hidden)
         if v in scale:  # the hand scale the PSO's model used at the end (estimated with hand_scale=auto)
             out["variants"][v]["hand_scale"] = scale[v]
     return out
@@ -232,6 +319,18 @@ def record_in_manifest(models, key: str, command: str, results: list[dict]) -> P
     return path
 
 
+def _occlusion_line(o: dict) -> str:
+    def pc(x):
+        return "-" if x is None else f"{100 * x:.1f}%"
+
+    def mm(x):
+        return "-" if x is None else f"{x:.1f}"
+
+    return (f"{pc(o['joints_hidden'])} hidden; error {mm(o['error_visible_mm'])} / {mm(o['error_hidden_mm'])} mm; "
+            f"all visible {pc(o['frames_all_visible'])} of frames, {pc(o['all_visible_within_30mm'])} of them within; "
+            f"failing, worst hidden {pc(o['failing_worst_hidden'])}")
+
+
 def eval_main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="hhpe-eval", description="Evaluate estimator variants on sources with labels.")
     p.add_argument("--source", action="append", required=True,
@@ -273,8 +372,17 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
                 reach = " ".join(f"{n} {x['failing']:+.1f}" if x and x["failing"] is not None else f"{n} -"
                                  for n, x in fl["reach_error_mm"].items())
                 chain = "/".join("-" if x is None else f"{x:.1f}" for x in fl["finger_error_mm"] or [None])
+                away = fl["away_from_camera"]
+                aw = "-" if away["failing"] is None else f"{100 * away['failing']:.0f}%"
+                aa = "-" if away["all"] is None else f"{100 * away['all']:.0f}%"
                 print(f"  {v:<12} {fl['frames']:5d} frames: " + ", ".join(f"{j} {100 * x:.0f}%" for j, x in top)
-                      + f"; reach {reach}; that finger's error root/l1/l2/tip {chain} mm")
+                      + f"; reach {reach}; that finger's error root/l1/l2/tip {chain} mm; "
+                      f"pointing away from the camera {aw} (of all fingers {aa})")
+            print(f"  hidden joints (the depth at the true joint's pixel more than {HIDDEN_MM:.0f} mm in front of it): "
+                  "their share, error visible / hidden; frames with every joint visible, of them within "
+                  f"{FAIL_MM:.0f} mm; failing frames whose worst joint is hidden:")
+            for v, m in r["variants"].items():
+                print(f"  {v:<12} {_occlusion_line(m['occlusion'])}")
         if args.json:
             Path(args.json).write_text(json.dumps(results[0] if len(results) == 1 else results, indent=2) + "\n")
         if args.plot:

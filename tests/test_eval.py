@@ -7,9 +7,10 @@ import json
 import numpy as np
 import pytest
 
+from hhpe.models.camera import Intrinsics
 from hhpe.models.hand import DEFAULT_SHAPE, forward_kinematics
 from hhpe.pipeline.estimator import available_variants
-from hhpe.pipeline.eval import eval_main, metrics
+from hhpe.pipeline.eval import eval_main, hidden_joints, metrics
 
 
 def _hands(n: int) -> np.ndarray:
@@ -65,6 +66,53 @@ def test_failure_breakdown_names_the_worst_joint_and_the_curled_finger():
     fl = metrics(pred, truth, np.array([True, True, True, False]), np.ones(4))["failures"]
     assert fl["finger_error_mm"][2] is None and np.isclose(fl["finger_error_mm"][3], 40.0)
     json.dumps(fl, allow_nan=False)
+    # The rest pose's fingers lie across the view; one pointing straight away from the camera counts.
+    assert fl["away_from_camera"] == {"cos": 0.3, "failing": 0.0, "all": 0.0}
+    truth = _hands(2)
+    truth[0, middle_tip] = truth[0, middle_root] + [0.0, 0.0, 80.0]
+    pred = truth.copy()
+    pred[0, middle_tip, 0] += 40.0
+    away = metrics(pred, truth, np.array([True, True]), np.ones(2))["failures"]["away_from_camera"]
+    assert away["failing"] == 1.0 and away["all"] == 1 / 10
+
+
+def test_a_joint_is_hidden_where_the_depth_image_shows_something_in_front_of_it():
+    K = Intrinsics(fx=100.0, fy=100.0, cx=50.0, cy=50.0, width=100, height=100)
+    depth = np.full((100, 100), 500, np.uint16)    # a wall 500 mm away
+    depth[10:20, 10:20] = 0                        # a hole with no measurement
+    depth[50, 50] = 400                            # one flying pixel: the 3×3 median ignores it
+    joints = np.array([[0, 0, 505],     # on the wall's surface: visible
+                       [0, 0, 520],     # 20 mm behind it: within a finger's radius and the margin
+                       [0, 0, 540],     # 40 mm behind it: hidden
+                       [-175, -175, 500],  # over the hole (pixel 15, 15): nothing measured, hidden
+                       [500, 0, 500],   # projects outside the image: hidden
+                       [0, 0, np.nan],  # not labelled: not hidden (and not scored)
+                       [0, 0, -10]],    # behind the camera: hidden
+                      dtype=np.float64)
+    assert hidden_joints(depth, K, joints).tolist() == [False, False, True, True, True, False, True]
+
+
+def test_occlusion_breakdown_separates_visible_and_hidden_joints():
+    truth = _hands(4)
+    pred = truth.copy()
+    pred[0, :, 0] += 4.0          # every joint 4 mm off
+    pred[1, :, 0] += 8.0
+    pred[1, 18, 0] += 32.0        # ... and the middle tip 40 mm: failing, and hidden below
+    pred[2, :, 0] += 6.0
+    pred[3] = np.nan              # no hand found
+    hidden = np.zeros((4, 21), bool)
+    hidden[1, 18] = hidden[2, 5] = True
+    found = np.array([True, True, True, False])
+    o = metrics(pred, truth, found, np.ones(4), hidden)["occlusion"]
+    assert o["hidden_mm"] == 25.0
+    assert o["joints_hidden"] == 2 / 63
+    np.testing.assert_allclose(o["error_hidden_mm"], (40.0 + 6.0) / 2)
+    np.testing.assert_allclose(o["error_visible_mm"], (21 * 4 + 20 * 8 + 20 * 6) / 61)
+    # frames 0 and 3 have every joint visible; frame 3 has no pose, so it is not within 30 mm
+    assert o["frames_all_visible"] == 0.5 and o["all_visible_within_30mm"] == 0.5
+    assert o["failing_worst_hidden"] == 1.0
+    assert "occlusion" not in metrics(pred, truth, found, np.ones(4))
+    json.dumps(o, allow_nan=False)
 
 
 def test_eval_command_with_the_shipped_models(tmp_path):
@@ -78,7 +126,8 @@ def test_eval_command_with_the_shipped_models(tmp_path):
     for name in variants:
         v = r["variants"][name]
         assert set(v) >= {"mean_error_mm", "per_joint_error_mm", "frames_within_mm", "joints_within_mm",
-                          "bone_length_error_mm", "ms_per_frame", "failures"}
+                          "bone_length_error_mm", "ms_per_frame", "failures", "occlusion"}
+        assert 0 <= v["occlusion"]["joints_hidden"] < 0.5
         assert len(v["per_joint_error_mm"]) == 21
         assert list(v["frames_within_mm"]) == [str(d) for d in range(10, 81, 10)]
         assert 0 < v["mean_error_mm"] < 100

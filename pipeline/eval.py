@@ -75,6 +75,13 @@ def hidden_joints(depth_mm: np.ndarray, intrinsics, joints_mm: np.ndarray, gap_m
     return hidden & ~np.isnan(joints_mm).any(axis=1)
 
 
+def worst_joints(err: np.ndarray, found: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each frame's worst joint, from ``err`` (N, 21) (NaN: not labelled, or no pose): its error
+    (N,), inf for a frame with no pose, and its index (N,)."""
+    scored = np.where(np.isnan(err), -np.inf, err)
+    return np.where(found, scored.max(axis=1), np.inf), scored.argmax(axis=1)
+
+
 def _mean_of(values: list, rows: tuple[int, ...]) -> float | None:
     got = [values[j] for j in rows if values[j] is not None]
     return float(np.mean(got)) if got else None
@@ -105,9 +112,8 @@ def failures(err: np.ndarray, pred: np.ndarray, truth: np.ndarray, found: np.nda
     above :data:`AWAY_COS`: the tip behind the root, seen end-on from the palm's side).
     """
     e = err[found]
-    scored = np.where(np.isnan(e), -np.inf, e)
-    wj = scored.argmax(axis=1) if e.size else np.zeros(0, int)      # each frame's worst joint
-    fail = scored.max(axis=1) > FAIL_MM if e.size else np.zeros(0, bool)
+    worst, wj = (a[found] for a in worst_joints(err, found))
+    fail = worst > FAIL_MM
     counts = np.bincount(wj[fail], minlength=len(JOINT_NAMES))
     reach: dict[str, dict | None] = {}
     for f, name in enumerate(FINGER_NAMES, start=1):
@@ -159,10 +165,8 @@ def occlusion(err: np.ndarray, found: np.ndarray, hidden: np.ndarray) -> dict:
     labelled = ~np.isnan(err)
     e, h, lab = err[found], hidden[found], labelled[found]
     vis, hid = lab & ~h, lab & h
-    scored = np.where(np.isnan(err), -np.inf, err)
-    worst = np.where(found, scored.max(axis=1), np.inf)
+    worst, wj = worst_joints(err, found)
     all_vis = ~hidden.any(axis=1)
-    wj = scored.argmax(axis=1)
     fail = found & (worst > FAIL_MM)
     return {
         "hidden_mm": HIDDEN_MM,
@@ -182,7 +186,7 @@ def metrics(pred: np.ndarray, truth: np.ndarray, found: np.ndarray, ms: np.ndarr
     err = np.linalg.norm(pred - truth, axis=-1)                 # (N, 21), NaN where no label/pose
     scored = ~np.all(np.isnan(truth), axis=(0, 2))              # joints the source labels at all
     e = err[found][:, scored]
-    worst = np.where(found, np.nanmax(np.where(np.isnan(err[:, scored]), -np.inf, err[:, scored]), axis=1), np.inf)
+    worst = worst_joints(err, found)[0]
     per_joint = [None if not s else float(np.nanmean(err[found, j])) for j, s in enumerate(scored)]
     out = {
         "mean_error_mm": float(np.nanmean(e)) if e.size else None,

@@ -126,7 +126,8 @@ def failures(err: np.ndarray, pred: np.ndarray, truth: np.ndarray, found: np.nda
             "failing": float(np.mean(d[mine])) if mine.any() else None,
             "all": float(np.mean(d[ok]))}
     on_finger = fail & (JOINT_FINGER[wj] > 0)
-    chain = FINGER_CHAINS[JOINT_FINGER[wj[on_finger]] - 1]       # (M, 4) joint indices, root to tip
+    fingers = JOINT_FINGER[wj[on_finger]] - 1                     # the finger each failing frame fails on
+    chain = FINGER_CHAINS[fingers]                                # (M, 4) joint indices, root to tip
     along = np.take_along_axis(e[on_finger], chain, axis=1)
     n = (~np.isnan(along)).sum(axis=0)
     sums = np.nansum(along, axis=0)
@@ -137,7 +138,7 @@ def failures(err: np.ndarray, pred: np.ndarray, truth: np.ndarray, found: np.nda
     with np.errstate(invalid="ignore", divide="ignore"):
         cos = (direction * ray).sum(-1) / (np.linalg.norm(direction, axis=-1) * np.linalg.norm(ray, axis=-1))
     away, labelled = cos > AWAY_COS, ~np.isnan(cos)
-    failing_finger = (np.flatnonzero(on_finger), JOINT_FINGER[wj[on_finger]] - 1)
+    failing_finger = (np.flatnonzero(on_finger), fingers)
     mine = away[failing_finger][labelled[failing_finger]]
     return {
         "threshold_mm": FAIL_MM,

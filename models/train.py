@@ -394,11 +394,27 @@ def distance(a: torch.Tensor, b: torch.Tensor, eps: float = 1e-3) -> torch.Tenso
     """The mean Euclidean distance of the points on the last axis (``sqrt(d² + eps²) - eps``, so
     the gradient is finite at 0): the metric itself, in the stage's space. Where the regression is
     uncertain it moves to the geometric median of the targets, not to their mean."""
-    return ((a - b).square().sum(-1) + eps * eps).sqrt().mean() - eps
+    return point_distances(a, b, eps).mean()
 
 
-#: the losses of the joint regressions, by the name ``--loss`` takes
-LOSSES: dict[str, Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = {"mse": mse, "distance": distance}
+def point_distances(a: torch.Tensor, b: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
+    """Each point's distance on the last axis, ``sqrt(d² + eps²) - eps`` (finite gradient at 0)."""
+    return ((a - b).square().sum(-1) + eps * eps).sqrt() - eps
+
+
+def worst(a: torch.Tensor, b: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
+    """Half the mean distance of the points (as ``distance``), half the mean over frames of each
+    frame's largest: points on the last axis, a frame's points on the one before it (N, K, 3). The
+    evaluation counts a frame as within D mm by its worst joint; this weighs, in every frame, the
+    joint the stage gets most wrong (e.g. the worst of the five fingers) as much as all the rest."""
+    d = point_distances(a, b, eps)
+    return 0.5 * d.mean() + 0.5 * d.amax(-1).mean()
+
+
+#: the losses of the joint regressions, by the name ``--loss`` takes; each takes a frame's points
+#: on the second-to-last axis (N, K, 3), which ``worst`` needs and the others ignore
+LOSSES: dict[str, Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = {
+    "mse": mse, "distance": distance, "worst": worst}
 
 
 @dataclass
@@ -474,7 +490,7 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, 
     def step_ref(d, idx):
         prev, A, r = refine0(d, idx)
         truth = torch.from_numpy(d.joints[idx, :6]).reshape(-1, 3)
-        return t.joint_loss(r, residual_targets(A, b_ref, prev, truth))
+        return t.joint_loss(r.view(-1, 6, 3), residual_targets(A, b_ref, prev, truth).view(-1, 6, 3))
 
     t.fit("hier_sa.ref0", ref, step_ref, resume, {"b": b_ref})
     cascade.nets["hier_sa.ref0"] = ref
@@ -527,7 +543,7 @@ def train_hier_sa(t: Trainer, resume: bool, cascade: Cascade, refine: dict[int, 
             def step_layer(d, idx, forward=forward, joints=joints, b_l=b_l):
                 A, r, pr = forward(d, idx)
                 truth = torch.from_numpy(d.joints[idx][:, joints]).reshape(-1, 3)
-                return t.joint_loss(r, residual_targets(A, b_l, pr, truth))
+                return t.joint_loss(r.view(-1, 5, 3), residual_targets(A, b_l, pr, truth).view(-1, 5, 3))
 
             t.fit(name, model, step_layer, resume, {"b": b_l, "context": with_context})
             cascade.nets[name] = model
@@ -598,7 +614,7 @@ def train_holi_sa(t: Trainer, resume: bool, cascade: Cascade) -> None:
             crops, A = lambda_crops(lam, in_plane_angle(s), s, b_ref)
         r = select_heads(ref(crops), 21)
         truth = torch.from_numpy(d.joints[idx]).reshape(-1, 3)
-        return t.joint_loss(r, residual_targets(A, b_ref, s.reshape(-1, 3), truth))
+        return t.joint_loss(r.view(-1, 21, 3), residual_targets(A, b_ref, s.reshape(-1, 3), truth).view(-1, 21, 3))
 
     t.fit("holi_sa.ref", ref, step, resume, {"b": b_ref})
     cascade.nets["holi_sa.ref"] = ref
@@ -702,7 +718,9 @@ def main(argv: list[str] | None = None) -> int:
                         "it was trained with")
     p.add_argument("--loss", choices=sorted(LOSSES), default="mse",
                    help="the loss of the joint regressions trained in this run: mse (the mean squared "
-                        "error) or distance (the mean Euclidean distance, the evaluation's metric); "
+                        "error), distance (the mean Euclidean distance, the evaluation's metric) or worst "
+                        "(half the mean distance, half each frame's largest distance of the joints the "
+                        "stage predicts: the frames-within-D curve counts a frame by its worst joint); "
                         "default mse")
     p.add_argument("--restart-lr", type=float, default=None, metavar="LR",
                    help="a trained stage asked for more epochs starts a new cosine schedule at LR over "

@@ -328,6 +328,30 @@ def test_the_distance_loss_is_the_mean_euclidean_distance_and_moves_to_the_media
     np.testing.assert_allclose(found["distance"], [0, 0, 0], atol=0.01)
 
 
+def test_the_worst_loss_weighs_each_frames_worst_joint_as_much_as_the_rest():
+    """`--loss worst`: half the mean distance, half the mean of each frame's largest. A frame with
+    one joint far off costs more than a frame with the same total error spread over its joints,
+    where `distance` cannot tell them apart; and its gradient goes to the worst joint."""
+    from hhpe.models.train import distance, worst
+
+    z = torch.zeros(1, 5, 3)
+    one = torch.zeros(1, 5, 3)
+    one[0, 2, 0] = 5.0                      # one finger 5 off
+    spread = torch.zeros(1, 5, 3)
+    spread[0, :, 1] = 1.0                   # every finger 1 off
+    assert abs(float(distance(one, z)) - float(distance(spread, z))) < 1e-3
+    assert abs(float(worst(one, z)) - (0.5 * 1.0 + 0.5 * 5.0)) < 1e-3
+    assert abs(float(worst(spread, z)) - 1.0) < 1e-3
+    # Two frames: the mean distance is 1 over both, the worst joints 5 and 1: the max is per frame
+    # (over the whole batch it would be 5).
+    both = torch.cat([one, spread])
+    assert abs(float(worst(both, torch.zeros(2, 5, 3))) - (0.5 * 1.0 + 0.5 * 3.0)) < 1e-3
+    x = one.clone().requires_grad_(True)
+    worst(x, z).backward()
+    g = x.grad[0].norm(dim=-1)
+    assert g[2] > 5 * g[[0, 1, 3, 4]].max()
+
+
 def test_a_stage_continued_with_another_loss_records_each_epochs_loss(tiny, tmp_path):
     work, _, val, _, _ = tiny
     from hhpe.models.export import _stage_history

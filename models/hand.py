@@ -5,9 +5,16 @@ Topology (data, reused by the renderer, the PSO, the Rerun annotation and the wi
 thumb to pinky); layers 1-3 are the next joint along each finger, the tip in layer 3. The index
 of joint ``j`` of layer ``l`` is ``S_lj = 5·l + j`` (the wrist is 0).
 
-Frames and units: millimetres; the hand frame has its origin at the wrist, +x towards the thumb
-(radial), +y towards the middle finger's root (distal), +z out of the back of the hand (dorsal).
-The model is a *right* hand; a left hand is its mirror image in x.
+Frames and units: millimetres. The hand frame is right-handed, with its origin at the wrist:
++x towards the thumb (radial), +y towards the middle finger's root (distal) and +z = x × y. By
+the right-hand rule (thumb along x, index finger along y, the middle finger bends along z), z
+points out of the **palm** of a right hand (palmar) and out of the back of a left hand (dorsal).
+The geometry below (``DEFAULT_PALM_MM``, the root frames, the renderer's palm volume) is a
+*right* hand: the thumb's root lies on the palm side (z > 0) and the fingers flex towards +z.
+A left hand (``HandShape(side="left")``) is its mirror image through the palm plane: every
+hand-frame z negated (``HandShape.palm`` and ``root_frames`` apply it), the same pose
+parameters then mean the same anatomical motion, and ``mirror_pose`` maps a pose of one hand to
+the pose of the other whose joints are its mirror image in the camera's x.
 
 Pose parameters (the paper's φ, Sec. 6), a flat vector of ``POSE_DIM = 52`` values:
 
@@ -16,9 +23,11 @@ Pose parameters (the paper's φ, Sec. 6), a flat vector of ``POSE_DIM = 52`` val
 - φl (l = 1..3) = ``pose[7 + 15(l-1) : 7 + 15 l]``: five bone rotations, thumb to pinky, each
   three Euler angles (flexion, abduction, twist) in radians. Bone l of a finger runs from its
   layer l-1 joint to its layer l joint; its rotation is relative to the bone from layer l-2 to
-  l-1 (the wrist → root bone for l = 1). ``R_local = Rx(-flexion) @ Rz(abduction) @ Ry(twist)``
-  in the parent bone's frame (y along the bone, z dorsal): flexion curls towards the palm,
-  positive abduction turns towards the little finger.
+  l-1 (the wrist → root bone for l = 1). ``R_local = Rx(flexion) @ Rz(abduction) @ Ry(twist)``
+  in the parent bone's frame (y along the bone, z palmar for a right hand): flexion curls
+  towards the palm, positive abduction turns towards the little finger (−x). For a left hand
+  the same angles give the mirror-image motion (its frames carry the mirror, see
+  ``HandShape.root_frames``).
 
 Twist (axial bone rotation) cannot be observed from joint positions; its anatomical limits are
 [0, 0], which makes inverse kinematics unique. Forward kinematics keeps every bone length exactly.
@@ -107,16 +116,20 @@ def layer_slice(layer: int) -> slice:
     return slice(7 + 15 * (layer - 1), 7 + 15 * layer)
 
 
-# -- default adult right hand, mm, in the hand frame ------------------------------------------
+# -- default adult right hand, mm, in the hand frame (x radial, y distal, z palmar) --------
 
-#: Layer-0 joints (wrist, thumb CMC, index..pinky MCP), rigid in the hand frame.
+#: The hands a model can be: ``right`` (the geometry below) or ``left`` (its mirror image).
+HAND_SIDES = ("right", "left")
+
+#: Layer-0 joints (wrist, thumb CMC, index..pinky MCP), rigid in the hand frame. The thumb's
+#: root stands out of the palm (z > 0); the ring and little fingers' roots curve slightly to it.
 DEFAULT_PALM_MM = np.array([
     [0.0, 0.0, 0.0],      # wrist
-    [24.0, 26.0, -10.0],  # thumb CMC
+    [24.0, 26.0, 10.0],   # thumb CMC
     [23.0, 86.0, 0.0],    # index MCP
     [0.0, 90.0, 0.0],     # middle MCP
-    [-19.0, 84.0, -1.0],  # ring MCP
-    [-35.0, 74.0, -3.0],  # pinky MCP
+    [-19.0, 84.0, 1.0],   # ring MCP
+    [-35.0, 74.0, 3.0],   # pinky MCP
 ])
 #: Bone lengths, (3 layers, 5 fingers): bone l runs from the layer l-1 joint to the layer l joint.
 DEFAULT_BONE_MM = np.array([
@@ -131,9 +144,10 @@ DEFAULT_RADIUS_MM = np.array([
     [9.5, 8.2, 8.6, 8.0, 7.0],
     [8.0, 7.2, 7.5, 7.0, 6.2],
 ])
-#: Fixed twist of the thumb's root frame about the wrist → CMC axis: the thumb nail faces
-#: sideways, so its flexion curls it across the palm.
-THUMB_ROOT_TWIST_RAD = np.deg2rad(70.0)
+#: Fixed twist of the thumb's root frame about the wrist → CMC axis (right hand; negative turns
+#: its palmar z towards the index finger): the thumb nail faces sideways, so its flexion curls
+#: it across the palm.
+THUMB_ROOT_TWIST_RAD = np.deg2rad(-70.0)
 
 
 @dataclass(frozen=True)
@@ -141,6 +155,8 @@ class HandShape:
     """Bone lengths and palm geometry of one hand, mm.
 
     ``scale`` scales the whole hand; ``bone_scale`` (3, 5) scales each finger bone on top of it.
+    ``side``: ``right`` (the arrays as given: a right hand, z palmar) or ``left`` (their mirror
+    image through the palm plane, z negated in ``palm`` and ``root_frames``).
     """
 
     palm_mm: np.ndarray = field(default_factory=lambda: DEFAULT_PALM_MM.copy())
@@ -148,8 +164,11 @@ class HandShape:
     radius_mm: np.ndarray = field(default_factory=lambda: DEFAULT_RADIUS_MM.copy())
     scale: float = 1.0
     bone_scale: np.ndarray = field(default_factory=lambda: np.ones((3, 5)))
+    side: str = "right"
 
     def __post_init__(self) -> None:
+        if self.side not in HAND_SIDES:
+            raise ValueError(f"HandShape.side must be 'right' or 'left', got {self.side!r}")
         for name, shape in (("palm_mm", (6, 3)), ("bone_mm", (3, 5)), ("radius_mm", (4, 5)),
                             ("bone_scale", (3, 5))):
             value = np.asarray(getattr(self, name), dtype=np.float64)
@@ -163,6 +182,8 @@ class HandShape:
         if np.any(self.bone_mm * self.bone_scale <= 0):
             raise ValueError("HandShape bone lengths must be positive")
         frames = _root_frames(self.palm_mm)
+        if self.side == "left":
+            frames = frames * np.array([1.0, 1.0, -1.0])[:, None]   # mirror_z @ frame
         frames.flags.writeable = False
         object.__setattr__(self, "_root_frames", frames)
 
@@ -170,10 +191,20 @@ class HandShape:
         """The same hand with a different global scale."""
         return replace(self, scale=float(scale))
 
+    def with_side(self, side: str) -> HandShape:
+        """The same hand as a right or a left one (``HAND_SIDES``)."""
+        return self if side == self.side else replace(self, side=side)
+
+    @property
+    def z_sign(self) -> float:
+        """+1 for a right hand, -1 for a left one: hand-frame z of this hand relative to the
+        right-hand geometry (multiply a right hand's hand-frame z by it)."""
+        return 1.0 if self.side == "right" else -1.0
+
     @property
     def palm(self) -> np.ndarray:
-        """(6, 3) layer-0 joints in the hand frame, mm, scale applied."""
-        return self.palm_mm * self.scale
+        """(6, 3) layer-0 joints in the hand frame, mm, scale (and a left hand's mirror) applied."""
+        return self.palm_mm * (self.scale * np.array([1.0, 1.0, self.z_sign]))
 
     @property
     def bones(self) -> np.ndarray:
@@ -188,8 +219,11 @@ class HandShape:
     def root_frames(self) -> np.ndarray:
         """(5, 3, 3) frame of each wrist → root bone in the hand frame (columns x, y, z).
 
-        y runs along the bone; x is the hand's x made orthogonal to it; the thumb's frame is
-        twisted by ``THUMB_ROOT_TWIST_RAD`` about its y axis. Computed once (read-only).
+        y runs along the bone; x is the hand's x made orthogonal to it, z = x × y; the thumb's
+        frame is twisted by ``THUMB_ROOT_TWIST_RAD`` about its y axis. For a left hand each frame
+        is the right hand's mirrored in z (``diag(1, 1, -1) @ F``, an improper matrix): a chain of
+        proper rotations after it places the mirror image of the right hand's joints, so forward
+        and inverse kinematics need no case of their own. Computed once (read-only).
         """
         return self._root_frames
 
@@ -264,9 +298,9 @@ def within_limits(pose: np.ndarray, tol: float = 1e-9) -> np.ndarray:
 # -- kinematics ---------------------------------------------------------------------------------
 
 def local_rotation(angles: np.ndarray) -> np.ndarray:
-    """(..., 3) (flexion, abduction, twist) → (..., 3, 3) ``Rx(-flex) @ Rz(abd) @ Ry(twist)``."""
+    """(..., 3) (flexion, abduction, twist) → (..., 3, 3) ``Rx(flex) @ Rz(abd) @ Ry(twist)``."""
     angles = np.asarray(angles, dtype=np.float64)
-    return rot_x(-angles[..., 0]) @ rot_z(angles[..., 1]) @ rot_y(angles[..., 2])
+    return rot_x(angles[..., 0]) @ rot_z(angles[..., 1]) @ rot_y(angles[..., 2])
 
 
 def forward_kinematics(pose: np.ndarray, shape: HandShape = DEFAULT_SHAPE) -> np.ndarray:
@@ -321,7 +355,7 @@ def inverse_kinematics(joints: np.ndarray, shape: HandShape = DEFAULT_SHAPE) -> 
         d = d / np.where(n > 0, n, 1.0)
         v = np.einsum("...fji,...fj->...fi", frames, d)            # direction in the parent frame
         abd = np.arcsin(np.clip(-v[..., 0], -1.0, 1.0))
-        flex = np.arctan2(-v[..., 2], v[..., 1])
+        flex = np.arctan2(v[..., 2], v[..., 1])
         angles = np.stack([flex, abd, np.zeros_like(flex)], axis=-1)
         pose[..., layer_slice(layer)] = angles.reshape(*batch, 15)
         frames = frames @ local_rotation(angles)
@@ -347,3 +381,42 @@ def mirror_x(points: np.ndarray) -> np.ndarray:
     out = np.array(points, dtype=np.float64, copy=True)
     out[..., 0] = -out[..., 0]
     return out
+
+
+_MIRROR_CAM = np.diag([-1.0, 1.0, 1.0])
+_MIRROR_HAND = np.diag([1.0, 1.0, -1.0])
+
+
+def mirror_pose(pose: np.ndarray) -> np.ndarray:
+    """The pose (..., 52) of the other hand whose joints are the mirror image in the camera's x:
+    ``forward_kinematics(mirror_pose(p), s.with_side(other)) == mirror_x(forward_kinematics(p, s))``.
+
+    The rotation becomes ``diag(-1, 1, 1) @ R @ diag(1, 1, -1)`` (a proper rotation again: the
+    camera's mirror and the hand frame's), the wrist ``x → −x``; the finger angles stay (they
+    mean the same anatomical motion on either hand). An involution.
+    """
+    pose = np.array(pose, dtype=np.float64, copy=True)
+    R = _MIRROR_CAM @ quat_to_matrix(pose[..., 0:4]) @ _MIRROR_HAND
+    pose[..., 0:4] = matrix_to_quat(R)
+    pose[..., 4] = -pose[..., 4]
+    return pose
+
+
+def chirality(joints: np.ndarray, min_bend_mm: float = 20.0) -> np.ndarray:
+    """The handedness of labelled joints (..., 21, 3), +1 for a right hand, -1 for a left one,
+    NaN where the fingers are too straight to tell; any frame of reference, mirrors excluded.
+
+    ``sign((a × b) · f)`` with a = little finger's root → index root, b = wrist → middle root and
+    f = the four fingers' bend (the sum of each tip minus its layer-1 joint), less its part along
+    b: fingers flex towards the palm, and by the right-hand rule a × b points out of a right
+    hand's palm. NaN when |f| < ``min_bend_mm``. A tight fist's distal phalanges point back
+    towards the back of the hand, so it can read as the other hand: average over frames.
+    """
+    j = np.asarray(joints, dtype=np.float64)
+    a = j[..., Joint.INDEX_MCP, :] - j[..., Joint.PINKY_MCP, :]
+    b = j[..., Joint.MIDDLE_MCP, :] - j[..., Joint.WRIST, :]
+    f = (j[..., 17:21, :] - j[..., 7:11, :]).sum(axis=-2)
+    bn = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    f = f - np.sum(f * bn, axis=-1, keepdims=True) * bn
+    s = np.sign(np.sum(np.cross(a, b) * f, axis=-1))
+    return np.where(np.linalg.norm(f, axis=-1) >= min_bend_mm, s, np.nan)

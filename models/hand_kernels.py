@@ -34,7 +34,7 @@ def _quat_matrix(w, x, y, z, R):
 
 @kernel
 def _local_rotation(flex, abd, twist, L):
-    # Rx(-flex) @ Rz(abd) @ Ry(twist)
+    # Rx(flex) @ Rz(abd) @ Ry(twist)
     cf, sf = math.cos(flex), math.sin(flex)
     ca, sa = math.cos(abd), math.sin(abd)
     ct, st = math.cos(twist), math.sin(twist)
@@ -42,10 +42,10 @@ def _local_rotation(flex, abd, twist, L):
     m00, m01, m02 = ca * ct, -sa, ca * st
     m10, m11, m12 = sa * ct, ca, sa * st
     m20, m21, m22 = -st, 0.0, ct
-    # Rx(-flex) = [[1,0,0],[0,cf,sf],[0,-sf,cf]]
+    # Rx(flex) = [[1,0,0],[0,cf,-sf],[0,sf,cf]]
     L[0, 0], L[0, 1], L[0, 2] = m00, m01, m02
-    L[1, 0], L[1, 1], L[1, 2] = cf * m10 + sf * m20, cf * m11 + sf * m21, cf * m12 + sf * m22
-    L[2, 0], L[2, 1], L[2, 2] = -sf * m10 + cf * m20, -sf * m11 + cf * m21, -sf * m12 + cf * m22
+    L[1, 0], L[1, 1], L[1, 2] = cf * m10 - sf * m20, cf * m11 - sf * m21, cf * m12 - sf * m22
+    L[2, 0], L[2, 1], L[2, 2] = sf * m10 + cf * m20, sf * m11 + cf * m21, sf * m12 + cf * m22
 
 
 @kernel

@@ -222,8 +222,8 @@ def _evaluate(layer, X, n, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front
             for s in range(n):
                 fl, ab = X[2 * f, s], X[2 * f + 1, s]
                 ca, sa, cf, sf = _cos(ab), _sin(ab), _cos(fl), _sin(fl)
-                # Column 1 of Rx(-flex) @ Rz(abd): the bone's direction in its parent frame.
-                d0, d1, d2 = -sa, cf * ca, -sf * ca
+                # Column 1 of Rx(flex) @ Rz(abd): the bone's direction in its parent frame.
+                d0, d1, d2 = -sa, cf * ca, sf * ca
                 Q[s] += 0.1 * _joint_score(p0 + f00 * d0 + f01 * d1 + f02 * d2, p1 + f10 * d0 + f11 * d1 + f12 * d2,
                                            p2 + f20 * d0 + f21 * d1 + f22 * d2, bmap, front, obs, S)
     for s in range(n):
@@ -306,7 +306,7 @@ def _finger_prior(layer, joints, F, P, lo, hi, mu):
             v1 = F[f, 0, 1] * dx + F[f, 1, 1] * dy + F[f, 2, 1] * dz
             v2 = F[f, 0, 2] * dx + F[f, 1, 2] * dy + F[f, 2, 2] * dz
             abd = math.asin(min(max(-v0, -1.0), 1.0))
-            flex = math.atan2(-v2, v1)
+            flex = math.atan2(v2, v1)
         if not (np.isfinite(flex) and np.isfinite(abd)):
             flex = abd = 0.0
         mu[k] = min(max(flex, lo[k]), hi[k])

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 #: Bump when the renderer's output changes, so caches of an older clip are not reused.
-CLIP_VERSION = 3
+CLIP_VERSION = 4
 CLIP_FRAMES = 240
 CLIP_SEED = 2016
 CLIP_PRESET = "nyu"

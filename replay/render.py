@@ -28,23 +28,32 @@ WALL = 32
 CLUTTER = 33
 HAND_LABELS = (1, PALM_FILL)  # inclusive range of labels that are the hand itself
 
-#: The palm volume in the hand frame (x radial, y distal, z dorsal), mm at scale 1: round cones
-#: (a, ra, b, rb) and their labels. It is rigid, like the six layer-0 joints it surrounds.
+#: The palm volume of a right hand in the hand frame (x radial, y distal, z palmar), mm at scale
+#: 1: round cones (a, ra, b, rb) and their labels. It is rigid, like the six layer-0 joints it
+#: surrounds; a left hand's is its mirror image (z negated, ``palm_primitives``).
 PALM_PRIMS_HAND_MM = np.array([
     # metacarpals from the carpus to the MCPs (labelled as the palm bone of their finger)
     [14.0, 15.0, 0.0, 13.0, 23.0, 86.0, 0.0, 10.0],
     [2.0, 15.0, 0.0, 13.0, 0.0, 90.0, 0.0, 10.5],
-    [-10.0, 15.0, -1.0, 12.5, -19.0, 84.0, -1.0, 9.8],
-    [-20.0, 15.0, -2.0, 12.0, -35.0, 74.0, -3.0, 8.8],
-    # thenar eminence up to the thumb CMC
-    [12.0, 10.0, -6.0, 15.0, 24.0, 26.0, -10.0, 12.5],
+    [-10.0, 15.0, 1.0, 12.5, -19.0, 84.0, 1.0, 9.8],
+    [-20.0, 15.0, 2.0, 12.0, -35.0, 74.0, 3.0, 8.8],
+    # thenar eminence up to the thumb CMC, on the palm side
+    [12.0, 10.0, 6.0, 15.0, 24.0, 26.0, 10.0, 12.5],
     # carpus across the wrist, hypothenar along the little-finger side
     [15.0, 8.0, 0.0, 15.0, -15.0, 8.0, 0.0, 15.0],
-    [-20.0, 20.0, -4.0, 13.0, -30.0, 60.0, -4.0, 11.0],
+    [-20.0, 20.0, 4.0, 13.0, -30.0, 60.0, 4.0, 11.0],
     # mid-palm and the knuckle row with the web, slightly distal to the MCPs
-    [20.0, 50.0, -2.0, 13.0, -28.0, 45.0, -3.0, 12.0],
-    [22.0, 92.0, -1.0, 10.5, -34.0, 79.0, -4.0, 9.0],
+    [20.0, 50.0, 2.0, 13.0, -28.0, 45.0, 3.0, 12.0],
+    [22.0, 92.0, 1.0, 10.5, -34.0, 79.0, 4.0, 9.0],
 ])
+_PALM_PRIMS_LEFT_HAND_MM = PALM_PRIMS_HAND_MM * np.array([1.0, 1.0, -1.0, 1.0, 1.0, 1.0, -1.0, 1.0])
+
+
+def palm_primitives(side: str) -> np.ndarray:
+    """(9, 8) the palm volume of a ``right`` or ``left`` hand in its hand frame, mm at scale 1."""
+    return PALM_PRIMS_HAND_MM if side == "right" else _PALM_PRIMS_LEFT_HAND_MM
+
+
 _PALM_PRIM_LABELS = np.array([2, 3, 4, 5, 1, 21, 21, 21, 21], dtype=np.uint8)
 FOREARM_RADIUS_MM = (21.0, 30.0)
 FOREARM_LENGTH_MM = 260.0
@@ -100,6 +109,15 @@ class Scene:
     shoulder_mm: np.ndarray | None = None
     seed: int = 0  # seeds the sensor noise of a cached background (Renderer.render(cache_scene=True))
 
+    def mirrored(self) -> Scene:
+        """The same scene mirrored in the camera's x (x → −x; a plane's normal likewise)."""
+        prims = self.prims.copy()
+        prims[:, [0, 4]] *= -1.0
+        planes = self.planes.copy()
+        planes[:, 0] *= -1.0
+        shoulder = None if self.shoulder_mm is None else self.shoulder_mm * np.array([-1.0, 1.0, 1.0])
+        return Scene(prims, self.prim_labels, planes, self.plane_labels, shoulder, self.seed)
+
 
 EMPTY_SCENE = Scene()
 #: Noise realisations kept for a cached static background (see Renderer.render).
@@ -117,14 +135,16 @@ class Rendered:
     joints_mm: np.ndarray
 
 
-def forearm_direction(wrist_flex_rad: float, wrist_dev_rad: float) -> np.ndarray:
-    """Unit vector from the wrist along the forearm, hand frame, for a wrist bent by
-    ``wrist_flex_rad`` (palmar flexion positive) and ``wrist_dev_rad`` (ulnar deviation positive):
-    ``Rz(-dev) @ Rx(-flex) @ (0, -1, 0)``."""
+def forearm_direction(wrist_flex_rad: float, wrist_dev_rad: float, side: str = "right") -> np.ndarray:
+    """Unit vector from the wrist along the forearm, in the hand frame of a ``right`` or ``left``
+    hand, for a wrist bent by ``wrist_flex_rad`` (palmar flexion positive: the hand bends
+    towards its palm, so the forearm leaves towards the back, −z of a right hand) and
+    ``wrist_dev_rad`` (ulnar deviation positive): ``Rz(-dev) @ Rx(flex) @ (0, -1, 0)``, its z
+    negated for a left hand."""
     cf, sf = math.cos(wrist_flex_rad), math.sin(wrist_flex_rad)
     cd, sd = math.cos(wrist_dev_rad), math.sin(wrist_dev_rad)
-    # Rx(-flex) @ (0, -1, 0) = (0, -cf, sf); then Rz(-dev).
-    return np.array([-sd * cf, -cd * cf, sf])
+    # Rx(flex) @ (0, -1, 0) = (0, -cf, -sf); then Rz(-dev).
+    return np.array([-sd * cf, -cd * cf, -sf if side == "right" else sf])
 
 
 class Renderer:
@@ -157,10 +177,10 @@ class Renderer:
 
         ``pose``: (52,) the pose that produced ``joints_mm`` (21, 3) with ``shape``;
         ``forearm_dir_hand``: unit vector from the wrist along the forearm in the hand frame
-        (``forearm_direction``); ``forearm_length``: fraction of ``FOREARM_LENGTH_MM``.
+        of ``shape``'s side (``forearm_direction``); ``forearm_length``: fraction of ``FOREARM_LENGTH_MM``.
         """
         rk.hand_cones(np.asarray(pose, dtype=np.float64), np.asarray(joints_mm, dtype=np.float64),
-                      PALM_PRIMS_HAND_MM, shape.radii, np.asarray(forearm_dir_hand, dtype=np.float64),
+                      palm_primitives(shape.side), shape.radii, np.asarray(forearm_dir_hand, dtype=np.float64),
                       shape.scale, FOREARM_RADIUS_MM[0], FOREARM_RADIUS_MM[1], FOREARM_LENGTH_MM * forearm_length,
                       self._hand)
         return self._hand

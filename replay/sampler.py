@@ -2,6 +2,12 @@
 
 All samplers take a ``numpy.random.Generator`` and are deterministic for its seed.
 Angles in degrees in the gesture table, radians everywhere else; lengths mm; camera frame.
+
+Right and left hands: the view and scene distributions are mirror-symmetric (x → −x in the
+camera). They are drawn for a left hand, and a right hand's draw is the exact mirror image of
+that (``hhpe.models.hand.mirror_pose``, ``Scene.mirrored``): frame i of a right-hand set is the
+mirror image of frame i of the same set drawn with ``hand=left``, on which the shipped networks
+were trained (their manifest says ``"hand": "left"``), so the two can be compared frame by frame.
 """
 
 from __future__ import annotations
@@ -11,7 +17,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from hhpe.models.camera import Intrinsics
-from hhpe.models.hand import DEFAULT_PALM_MM, DEFAULT_SHAPE, POSE_DIM, POSE_LIMITS, HandShape, clamp_pose
+from hhpe.models.hand import (
+    DEFAULT_PALM_MM,
+    DEFAULT_SHAPE,
+    POSE_DIM,
+    POSE_LIMITS,
+    HandShape,
+    clamp_pose,
+    mirror_pose,
+)
 from hhpe.models.rotation import (
     quat_from_axis_angle,
     quat_mul,
@@ -107,12 +121,16 @@ def sample_articulation(rng: np.random.Generator, n: int, *, p_random: float = 0
 
 # -- views ------------------------------------------------------------------------------------
 
-#: Palm towards the camera, fingers up: hand x → -x_cam, y → -y_cam, z (dorsal) → +z_cam.
-FRONTAL_Q = np.array([0.0, 0.0, 0.0, 1.0])
+#: A right hand's palm towards the camera, fingers up (Rx(180°)): hand x (the thumb's side)
+#: → +x_cam, y → −y_cam, z (palmar) → −z_cam. Its thumb is on the image's right.
+FRONTAL_Q = np.array([0.0, 1.0, 0.0, 0.0])
+#: The same for a left hand (Rz(180°)): hand x → −x_cam, y → −y_cam, z (dorsal) → +z_cam.
+FRONTAL_LEFT_Q = np.array([0.0, 0.0, 0.0, 1.0])
 
 
 def sample_orientation(rng: np.random.Generator, n: int, regime: str) -> np.ndarray:
-    """(n, 4) ``camera_from_hand`` quaternions.
+    """(n, 4) ``camera_from_hand`` quaternions of a left hand (``mirror_pose`` gives a right
+    hand's; the distributions are mirror-symmetric).
 
     ``"nyu"``: mostly frontal, in-plane rotation within ±60° about the camera axis and up to 45°
     out of plane. ``"full"``: any orientation (uniform on SO(3)), as MSRC in the paper.
@@ -127,10 +145,7 @@ def sample_orientation(rng: np.random.Generator, n: int, regime: str) -> np.ndar
     axis = np.column_stack([np.cos(tilt_axis_angle), np.sin(tilt_axis_angle), np.zeros(n)])
     q_tilt = quat_from_axis_angle(axis, tilt)
     q_roll = quat_from_axis_angle(np.tile([0.0, 0.0, 1.0], (n, 1)), roll)
-    return quat_mul(q_roll, quat_mul(q_tilt, np.broadcast_to(FRONTAL_Q, (n, 4))))
-
-
-_PALM_CENTRE_HAND = DEFAULT_PALM_MM[[0, 2, 3, 4, 5]].mean(axis=0)
+    return quat_mul(q_roll, quat_mul(q_tilt, np.broadcast_to(FRONTAL_LEFT_Q, (n, 4))))
 
 
 def place_hand(rng: np.random.Generator, q: np.ndarray, intrinsics: Intrinsics, *,
@@ -143,7 +158,7 @@ def place_hand(rng: np.random.Generator, q: np.ndarray, intrinsics: Intrinsics, 
     u = rng.uniform(margin, 1 - margin, n) * intrinsics.width
     v = rng.uniform(margin, 1 - margin, n) * intrinsics.height
     centre = intrinsics.backproject(np.column_stack([u, v, z]))
-    return centre - quat_to_matrix(q) @ (_PALM_CENTRE_HAND * shape.scale)
+    return centre - quat_to_matrix(q) @ shape.palm[[0, 2, 3, 4, 5]].mean(axis=0)
 
 
 def sample_wrist(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -159,8 +174,9 @@ MIN_FOREARM_AWAY = 0.1
 FOREARM_STUB = 0.35
 
 
-def arm_for_view(q: np.ndarray, wrist: np.ndarray) -> tuple[np.ndarray, float]:
-    """Forearm direction (hand frame) and length factor for a hand at orientation ``q``.
+def arm_for_view(q: np.ndarray, wrist: np.ndarray, side: str = "right") -> tuple[np.ndarray, float]:
+    """Forearm direction (in the hand frame of a ``side`` hand) and length factor for a hand at
+    orientation ``q``.
 
     Uses the sampled wrist (flexion, deviation); if the forearm would point at the camera, the
     opposite flexion; if it still would, a stub (``FOREARM_STUB``).
@@ -170,7 +186,7 @@ def arm_for_view(q: np.ndarray, wrist: np.ndarray) -> tuple[np.ndarray, float]:
     R = quat_to_matrix(q)
     best, best_z = None, -np.inf
     for flex in (wrist[0], -wrist[0]):
-        d = forearm_direction(flex, wrist[1])
+        d = forearm_direction(flex, wrist[1], side)
         z = float((R @ d)[2])
         if z > best_z:
             best, best_z = d, z
@@ -263,12 +279,13 @@ def upper_arm(scene: R.Scene, elbow_mm: np.ndarray) -> np.ndarray:
 def sample_poses(rng: np.random.Generator, n: int, intrinsics: Intrinsics, *, regime: str,
                  z_range: tuple[float, float] = (300.0, 900.0),
                  shape: HandShape = DEFAULT_SHAPE) -> np.ndarray:
-    """(n, 52) independent random poses: articulation, orientation and position."""
+    """(n, 52) independent random poses of ``shape``'s hand: articulation, orientation and
+    position (drawn for a left hand, mirrored for a right one: see the module docstring)."""
     pose = np.zeros((n, POSE_DIM))
     pose[:, 0:4] = sample_orientation(rng, n, regime)
-    pose[:, 4:7] = place_hand(rng, pose[:, 0:4], intrinsics, z_range=z_range, shape=shape)
+    pose[:, 4:7] = place_hand(rng, pose[:, 0:4], intrinsics, z_range=z_range, shape=shape.with_side("left"))
     pose[:, 7:] = sample_articulation(rng, n)
-    return pose
+    return pose if shape.side == "left" else mirror_pose(pose)
 
 
 def _smooth(t: np.ndarray) -> np.ndarray:

@@ -12,7 +12,13 @@ Presets (camera, sensor, views, background):
 
 Options: ``seed`` (default 0), ``frames`` (default 3000), ``mode`` (``sequence``: smooth
 video-like motion between random keyframes every ``keyframe_every`` frames; ``iid``:
-independent samples, for training).
+independent samples, for training), ``hand`` (``right``, the default, or ``left``: frame i of a
+left-hand set is the exact mirror image of frame i of the right-hand one, sensor noise aside;
+see ``hhpe.replay.sampler``), ``emitter`` (``fixed``, the default: the sensor's projector or
+second camera on the preset's side; ``both``: on either side at random, each frame in ``iid``
+mode, each sequence otherwise: a hand and its mirror image then see the same shadows, which the
+run time's mirroring needs, and real cameras are mounted either way). The test sets take
+``frames``, ``hand`` and ``emitter``.
 
 Frame ``i`` depends only on (preset, seed, mode, i): random access is deterministic.
 """
@@ -24,13 +30,16 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from hhpe.models.camera import ICVL_CAMERA, NYU_KINECT, Intrinsics, OAK_D_640x400
-from hhpe.models.hand import DEFAULT_SHAPE, HandShape
+from hhpe.models.hand import DEFAULT_SHAPE, HAND_SIDES, HandShape, mirror_pose
 from hhpe.models.rotation import quat_to_matrix
 from hhpe.replay import render as R
 from hhpe.replay import sampler as S
 from hhpe.replay.errors import SourceError
 from hhpe.replay.frame import Frame
 from hhpe.replay.sources import IndexedSource, SourceSpec, register_source
+
+#: Where a synthetic source's sensor has its emitter: the preset's side, or either at random.
+EMITTERS = ("fixed", "both")
 
 
 @dataclass(frozen=True)
@@ -80,7 +89,12 @@ class SyntheticSource(IndexedSource):
     notice: str | None = None
 
     def __init__(self, config: SyntheticConfig, *, seed: int = 0, frames: int = 3000,
-                 mode: str = "sequence", keyframe_every: int = 30) -> None:
+                 mode: str = "sequence", keyframe_every: int = 30, hand: str = "right",
+                 emitter: str = "fixed") -> None:
+        if hand not in HAND_SIDES:
+            raise SourceError(f"synthetic: hand must be 'right' or 'left', got {hand!r}")
+        if emitter not in EMITTERS:
+            raise SourceError(f"synthetic: emitter must be 'fixed' or 'both', got {emitter!r}")
         if mode not in ("sequence", "iid"):
             raise SourceError(f"synthetic: mode must be 'sequence' or 'iid', got {mode!r}")
         if frames < 1:
@@ -92,10 +106,17 @@ class SyntheticSource(IndexedSource):
         self.frames = int(frames)
         self.mode = mode
         self.keyframe_every = keyframe_every
+        self.hand = hand
+        self._default_shape = DEFAULT_SHAPE.with_side(hand)
         self.name = f"synthetic:{config.name}"
         self.fps = config.fps
         self.intrinsics = config.intrinsics
-        self._renderer = R.Renderer(config.intrinsics, config.sensor)
+        self.emitter = emitter
+        # The preset's sensor and, for emitter=both, the same with its emitter on the other side.
+        self._renderers = [R.Renderer(config.intrinsics, config.sensor)]
+        if emitter == "both" and config.sensor.shadow_side:
+            self._renderers.append(R.Renderer(config.intrinsics,
+                                              replace(config.sensor, shadow_side=-config.sensor.shadow_side)))
         self._keyframes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._scene: R.Scene | None = None
         self._shape: HandShape | None = None
@@ -109,7 +130,15 @@ class SyntheticSource(IndexedSource):
 
     def _sample_shape(self, rng: np.random.Generator) -> HandShape:
         lo, hi = self.config.hand_scale
-        return DEFAULT_SHAPE if lo == hi == 1.0 else DEFAULT_SHAPE.scaled(rng.uniform(lo, hi))
+        return self._default_shape if lo == hi == 1.0 else self._default_shape.scaled(rng.uniform(lo, hi))
+
+    def _sample_scene(self, rng: np.random.Generator, pose: np.ndarray, wrist: np.ndarray) -> R.Scene:
+        """The background, drawn for the left hand's view and mirrored for a right hand, so that
+        the two hands' frames are exact mirror images (``hhpe.replay.sampler``)."""
+        left = pose if self.hand == "left" else mirror_pose(pose)
+        fd = quat_to_matrix(left[0:4]) @ S.arm_for_view(left[0:4], wrist, "left")[0]
+        scene = S.sample_scene(rng, left[4:7], fd, self.intrinsics, self.config.scene)
+        return scene if self.hand == "left" else scene.mirrored()
 
     def _keyframe(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         if k not in self._keyframes:
@@ -129,9 +158,7 @@ class SyntheticSource(IndexedSource):
     def _sequence_scene(self) -> R.Scene:
         if self._scene is None:
             pose, wrist = self._keyframe(0)
-            fd = quat_to_matrix(pose[0:4]) @ S.arm_for_view(pose[0:4], wrist)[0]
-            self._scene = S.sample_scene(self._rng(2, 0), pose[4:7], fd, self.intrinsics,
-                                         self.config.scene)
+            self._scene = self._sample_scene(self._rng(2, 0), pose, wrist)
         return self._scene
 
     def sample(self, index: int) -> Sample:
@@ -144,8 +171,7 @@ class SyntheticSource(IndexedSource):
             pose = S.sample_poses(rng, 1, self.intrinsics, regime=self.config.regime,
                                   z_range=self.config.z_range, shape=shape)[0]
             wrist = S.sample_wrist(rng, 1)[0]
-            fd = quat_to_matrix(pose[0:4]) @ S.arm_for_view(pose[0:4], wrist)[0]
-            scene = S.sample_scene(rng, pose[4:7], fd, self.intrinsics, self.config.scene)
+            scene = self._sample_scene(rng, pose, wrist)
         else:
             k, r = divmod(index, self.keyframe_every)
             (pa, wa), (pb, wb) = self._keyframe(k), self._keyframe(k + 1)
@@ -155,10 +181,12 @@ class SyntheticSource(IndexedSource):
             wrist = wa + s * (wb - wa)
             shape = self._sequence_shape()
             scene = self._sequence_scene()
-        forearm_hand, length = S.arm_for_view(pose[0:4], wrist)
+        forearm_hand, length = S.arm_for_view(pose[0:4], wrist, self.hand)
         elbow = pose[4:7] + quat_to_matrix(pose[0:4]) @ forearm_hand * R.FOREARM_LENGTH_MM * shape.scale
         arm = S.upper_arm(scene, elbow) if length == 1.0 else np.zeros((0, 8))
-        out = self._renderer.render(
+        side = 0 if len(self._renderers) == 1 else int(
+            np.random.SeedSequence([self.seed, 5, index if self.mode == "iid" else 0]).generate_state(1)[0] & 1)
+        out = self._renderers[side].render(
             pose, shape=shape, forearm_dir_hand=forearm_hand, forearm_length=length, scene=scene, extra_prims=arm,
             extra_labels=np.full(len(arm), R.BODY, dtype=np.uint8), cache_scene=self.mode == "sequence",
             seed=int(np.random.SeedSequence([self.seed, 4, index]).generate_state(1)[0]))
@@ -167,7 +195,8 @@ class SyntheticSource(IndexedSource):
             capture_ns=round(index * 1e9 / self.fps), source=self.name, index=index,
             joints_mm=out.joints_mm, native_joints_mm=out.joints_mm, native_layout="hhpe21",
             label=f"{self.name}?seed={self.seed}&mode={self.mode} frame {index}",
-            extras={"hand_scale": shape.scale},
+            extras={"hand_scale": shape.scale, "hand": self.hand,
+                    "emitter_side": self._renderers[side].sensor.shadow_side},
         )
         return Sample(frame=frame, pose=pose, shape=shape, labels=out.labels)
 
@@ -186,15 +215,16 @@ def open_synthetic(preset: str = "nyu", **kwargs) -> SyntheticSource:
 def _from_spec(spec: SourceSpec) -> SyntheticSource:
     preset = spec.path or "nyu"
     if preset in TEST_SETS:
-        spec.check_options({"frames"})
+        spec.check_options({"frames", "hand", "emitter"})
         base, seed, n = TEST_SETS[preset]
         frames = spec.int_option("frames", n)
         if not 1 <= frames <= n:
             raise SourceError(f"{spec.uri}: the test set has {n} frames; frames must be 1..{n}")
-        src = SyntheticSource(PRESETS[base], seed=seed, frames=frames, mode="iid")
+        src = SyntheticSource(PRESETS[base], seed=seed, frames=frames, mode="iid", hand=_hand(spec),
+                              emitter=spec.option("emitter", "fixed"))
         src.name = f"synthetic:{preset}"
         return src
-    spec.check_options({"seed", "frames", "mode", "keyframe_every", "hand_scale"})
+    spec.check_options({"seed", "frames", "mode", "keyframe_every", "hand_scale", "hand", "emitter"})
     if preset not in PRESETS:
         raise SourceError(f"{spec.uri}: unknown synthetic preset {preset!r}; known: {', '.join(PRESETS)}")
     config = PRESETS[preset]
@@ -206,4 +236,12 @@ def _from_spec(spec: SourceSpec) -> SyntheticSource:
             raise SourceError(f"{spec.uri}: hand_scale must be 'LO,HI' or 'S'") from None
     return SyntheticSource(config, seed=spec.int_option("seed", 0), frames=spec.int_option("frames", 3000),
                            mode=spec.option("mode", "sequence"),
-                           keyframe_every=spec.int_option("keyframe_every", 30))
+                           keyframe_every=spec.int_option("keyframe_every", 30), hand=_hand(spec),
+                           emitter=spec.option("emitter", "fixed"))
+
+
+def _hand(spec: SourceSpec) -> str:
+    hand = spec.option("hand", "right")
+    if hand not in HAND_SIDES:
+        raise SourceError(f"{spec.uri}: hand must be right or left, got {hand!r}")
+    return hand

@@ -46,6 +46,8 @@ def test_topology_follows_the_paper_index_rule():
     H.DEFAULT_SHAPE,
     H.DEFAULT_SHAPE.scaled(0.8),
     H.HandShape(scale=1.15, bone_scale=np.random.default_rng(3).uniform(0.85, 1.15, (3, 5))),
+    H.DEFAULT_SHAPE.with_side("left"),
+    H.HandShape(scale=0.9, side="left", bone_scale=np.random.default_rng(4).uniform(0.85, 1.15, (3, 5))),
 ])
 def test_fk_ik_round_trip_and_bone_lengths(shape):
     rng = np.random.default_rng(0)
@@ -78,7 +80,7 @@ def test_numba_fk_matches_numpy():
     rng = np.random.default_rng(2)
     pose = random_poses(rng, 64)
     pose[:, 7:] += rng.normal(0, 0.3, (64, 45))  # outside the limits and with twist: same maths
-    for shape in (H.DEFAULT_SHAPE, H.DEFAULT_SHAPE.scaled(1.2)):
+    for shape in (H.DEFAULT_SHAPE, H.DEFAULT_SHAPE.scaled(1.2), H.DEFAULT_SHAPE.with_side("left")):
         np.testing.assert_allclose(forward_kinematics_nb(pose, shape), H.forward_kinematics(pose, shape),
                                    atol=1e-9)
     np.testing.assert_allclose(forward_kinematics_nb(pose[0]), H.forward_kinematics(pose[0]), atol=1e-9)
@@ -93,10 +95,12 @@ def test_zero_angles_extend_each_finger_along_its_palm_line():
         for layer in range(1, 4):
             bone = j[5 * layer + f] - j[5 * (layer - 1) + f]
             assert np.allclose(np.cross(line, bone), 0, atol=1e-9) and bone @ line > 0
-    # Flexion curls towards the palm: -z in the hand frame.
+    # Flexion curls towards the palm: +z in a right hand's frame, -z in a left hand's.
     pose[7 + 15 + 3 * 2] = np.deg2rad(60)  # middle finger, layer 2 (PIP → DIP)
-    j2 = H.forward_kinematics(pose)
-    assert j2[H.Joint.MIDDLE_DIP, 2] < j[H.Joint.MIDDLE_DIP, 2] - 10
+    for side, sign in (("right", 1.0), ("left", -1.0)):
+        shape = H.DEFAULT_SHAPE.with_side(side)
+        j2 = H.forward_kinematics(pose, shape)
+        assert sign * j2[H.Joint.MIDDLE_DIP, 2] > 10
 
 
 def test_limits_and_clamp():
@@ -120,6 +124,8 @@ def test_hand_shape_validation():
         H.HandShape(scale=float("nan"))
     with pytest.raises(ValueError, match="positive"):
         H.HandShape(bone_scale=-np.ones((3, 5)))
+    with pytest.raises(ValueError, match="side"):
+        H.HandShape(side="ambidextrous")
 
 
 def test_kabsch_recovers_random_rigid_transforms():

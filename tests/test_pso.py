@@ -57,6 +57,7 @@ def run_all(pso: PartialPSO, joints: np.ndarray, generations: int | None = None)
 def test_kabsch_and_palm_model_recover_a_rendered_palm_pose(clean_samples):
     pso = PartialPSO()
     rng = np.random.default_rng(0)
+    angles = []
     for s, crop, truth in clean_samples[:15]:
         pso.observe(crop)
         pso.set_shape(s.shape)
@@ -66,7 +67,10 @@ def test_kabsch_and_palm_model_recover_a_rendered_palm_pose(clean_samples):
         pso.layer(0, truth[:6] + rng.normal(0, 3.0, (6, 3)), generations=0)   # 3 mm noise
         R = quat_to_matrix(pso.pose[0:4]).T @ quat_to_matrix(s.pose[0:4])
         angle = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
-        assert angle < 8.0 and np.linalg.norm(pso.pose[4:7] - s.pose[4:7]) < 8.0
+        # 3 mm on six points about 90 mm apart: a few degrees, the worst of 15 draws under 10.
+        assert angle < 10.0 and np.linalg.norm(pso.pose[4:7] - s.pose[4:7]) < 8.0
+        angles.append(angle)
+    assert np.mean(angles) < 5.0
 
 
 def test_pso_started_at_the_true_pose_stays_there(clean_samples):
@@ -106,16 +110,19 @@ def test_energy_prefers_the_true_pose_to_perturbed_ones(clean_samples):
 
 
 def test_pso_is_deterministic_for_a_seed(clean_samples):
-    _, crop, truth = clean_samples[0]
-    noisy = truth + np.random.default_rng(2).normal(0, 10.0, truth.shape)
-    results = []
-    for seed in (7, 7, 8):
-        pso = PartialPSO(PSOConfig(seed=seed))
-        pso.observe(crop)
-        run_all(pso, noisy)
-        results.append(pso.joints.copy())
-    np.testing.assert_array_equal(results[0], results[1])
-    assert not np.array_equal(results[0], results[2])
+    differs = 0
+    for k, (_, crop, truth) in enumerate(clean_samples[:4]):
+        noisy = truth + np.random.default_rng(2 + k).normal(0, 10.0, truth.shape)
+        results = []
+        for seed in (7, 7, 8):
+            pso = PartialPSO(PSOConfig(seed=seed))
+            pso.observe(crop)
+            run_all(pso, noisy)
+            results.append(pso.joints.copy())
+        np.testing.assert_array_equal(results[0], results[1])
+        # Another seed searches elsewhere (a frame where the start stays the best can agree).
+        differs += not np.array_equal(results[0], results[2])
+    assert differs >= 2
 
 
 def test_pso_improves_the_energy_of_its_start(clean_samples):

@@ -55,21 +55,23 @@ def test_sequences_are_smooth():
     assert np.linalg.norm(joints[89] - joints[0], axis=-1).mean() > 20.0  # it does move
 
 
-def test_samplers_stay_in_their_regime_and_limits():
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_samplers_stay_in_their_regime_and_limits(side):
     rng = np.random.default_rng(0)
-    pose = S.sample_poses(rng, 2000, NYU_KINECT, regime="nyu")
+    shape = H.DEFAULT_SHAPE.with_side(side)
+    pose = S.sample_poses(rng, 2000, NYU_KINECT, regime="nyu", shape=shape)
     assert H.within_limits(pose).all()
     R = quat_to_matrix(pose[:, 0:4])
-    palm_normal = R[:, :, 2]          # dorsal axis in the camera frame
+    palm_normal = -shape.z_sign * R[:, :, 2]   # dorsal axis in the camera frame (z is a right hand's palmar axis)
     fingers = R[:, :, 1]              # wrist → middle root direction
     out_of_plane = np.degrees(np.arccos(np.clip(palm_normal[:, 2], -1, 1)))
     assert out_of_plane.max() <= 45.0 + 1e-6
     in_plane = np.degrees(np.arctan2(fingers[:, 0], -fingers[:, 1]))
     assert np.percentile(np.abs(in_plane), 95) < 75.0
-    centre = NYU_KINECT.project(H.forward_kinematics(pose)[:, [0, 2, 3, 4, 5]].mean(axis=1))
+    centre = NYU_KINECT.project(H.forward_kinematics(pose, shape)[:, [0, 2, 3, 4, 5]].mean(axis=1))
     assert np.all((centre[:, 2] > 290) & (centre[:, 2] < 910))
     assert np.all((centre[:, 0] > 0) & (centre[:, 0] < 640) & (centre[:, 1] > 0) & (centre[:, 1] < 480))
-    full = S.sample_poses(rng, 2000, NYU_KINECT, regime="full")
+    full = S.sample_poses(rng, 2000, NYU_KINECT, regime="full", shape=shape)
     normal_z = quat_to_matrix(full[:, 0:4])[:, 2, 2]
     assert normal_z.min() < -0.9 and normal_z.max() > 0.9  # backs and palms, any way round
     # Gestures come out as named.

@@ -55,7 +55,7 @@ from pathlib import Path
 import numpy as np
 
 from hhpe.models.camera import Intrinsics
-from hhpe.models.hand import DEFAULT_SHAPE, LAYER_JOINTS
+from hhpe.models.hand import DEFAULT_SHAPE, HAND_SIDES, LAYER_JOINTS, mirror_x
 from hhpe.pipeline.attention import (
     CONTEXT,
     attend,
@@ -67,8 +67,9 @@ from hhpe.pipeline.attention import (
     pyramid,
     warp,
 )
+from hhpe.pipeline.mirror import HandMirror
 from hhpe.pipeline.pso import DEFAULT_PSO, NoValidPose, PartialPSO, PSOConfig, palm_scale
-from hhpe.pipeline.segment import DEFAULT_LOCATE, HandCrop, HandLocator, LocateConfig
+from hhpe.pipeline.segment import DEFAULT_LOCATE, HandCrop, HandLocator, LocateConfig, check_depth
 from hhpe.replay.errors import HhpeError
 
 MANIFEST = "manifest.json"
@@ -97,6 +98,13 @@ class ModelSet:
             raise ModelError(f"{path}: unreadable manifest ({e})") from None
         if self.manifest.get("format") != "hhpe-models":
             raise ModelError(f"{path}: not an hhpe model manifest")
+        hand = self.manifest.get("hand")
+        if hand not in HAND_SIDES:
+            raise ModelError(f"{path}: the manifest does not say which hand its networks were trained on "
+                             f"(\"hand\": \"right\" or \"left\"; it has {hand!r}); a run time that guesses "
+                             "would estimate every hand as its mirror image")
+        #: the hand the networks know (what the renderer drew in training): ``right`` or ``left``
+        self.hand: str = hand
         self._sessions: dict = {}
 
     @property
@@ -142,8 +150,9 @@ class ModelSet:
 @dataclass(frozen=True)
 class Estimate:
     """One frame's result. ``joints_mm`` (21, 3) float32 camera frame, NaN when ``no_hand`` or
-    ``no_pose``. The PSO variants also give ``pose`` (52,) φ, ``pso_energy`` (E = P·Q of each
-    layer's optimum) and the ``hand_scale`` their hand model used."""
+    ``no_pose``. The PSO variants also give ``pose`` (52,) φ of a hand of side ``hand``,
+    ``pso_energy`` (E = P·Q of each layer's optimum) and the ``hand_scale`` their hand model used.
+    ``hand``: the hand the estimator was told it sees (the networks' own, or mirrored to it)."""
 
     status: str
     joints_mm: np.ndarray
@@ -155,6 +164,7 @@ class Estimate:
     pose: np.ndarray | None = None
     hand_scale: float | None = None
     reason: str | None = None
+    hand: str = "right"
 
 
 NO_JOINTS = np.full((21, 3), np.nan, dtype=np.float32)
@@ -168,14 +178,31 @@ def _diag(heads: np.ndarray) -> np.ndarray:
 
 
 class Estimator:
-    """Base of the variants: localisation and crop, then ``_pose`` in crop coordinates."""
+    """Base of the variants: localisation and crop, then ``_pose`` in crop coordinates.
+
+    ``hand``: the hand in view, ``right`` or ``left``. When it is not the hand the networks were
+    trained on (``ModelSet.hand``), every frame is mirrored in the camera's x before the
+    networks see it and the result mirrored back (:mod:`hhpe.pipeline.mirror`; its cost is the
+    ``mirror`` latency): everything in between (localiser, crops, networks, the PSO's hand
+    model ``self.shape``) works in the networks' hand.
+    """
 
     name = "estimator"
     required: tuple[str, ...] = ()
     uses_fine = False   # whether the variant's networks read the fine crop (when the models have one)
 
-    def __init__(self, models: ModelSet | None = None, locate: LocateConfig = DEFAULT_LOCATE) -> None:
+    def __init__(self, models: ModelSet | None = None, locate: LocateConfig = DEFAULT_LOCATE, *,
+                 hand: str = "right") -> None:
         self.models = models or ModelSet()
+        if hand not in HAND_SIDES:
+            raise HhpeError(f"hand must be right or left, got {hand!r}")
+        self.hand = hand
+        #: the hand model of the networks' side (the PSO fits it)
+        self.shape = DEFAULT_SHAPE.with_side(self.models.hand)
+        self.mirror = HandMirror() if hand != self.models.hand else None
+        self._truth_seen: np.ndarray | None = None
+        #: the frame's true joints (21, 3), camera frame mm: an oracle variant's input, set by hhpe-eval
+        self.truth: np.ndarray | None = None
         crop = self.models.manifest["crop"]
         if float(crop["cube_mm"]) != locate.cube_mm:
             locate = LocateConfig(**{**locate.__dict__, "cube_mm": float(crop["cube_mm"])})
@@ -189,15 +216,36 @@ class Estimator:
 
     def __call__(self, depth_mm: np.ndarray, intrinsics: Intrinsics, deadline: float | None = None) -> Estimate:
         """The hand pose in ``depth_mm``; ``deadline`` (``time.perf_counter()`` s) applies the
-        degradation policy of the module docstring."""
-        lat: dict[str, float] = {}
-        t0 = t = time.perf_counter()
+        degradation policy of the module docstring.
+
+        Raises:
+            DepthFrameError: ``depth_mm`` is not a uint16 image of the intrinsics' size.
+        """
+        if self.mirror is None:
+            self._truth_seen = self.truth
+            return self._estimate_frame(depth_mm, intrinsics, deadline, {}, time.perf_counter())
+        t0 = time.perf_counter()
+        check_depth(depth_mm, intrinsics)
+        depth_mm, intrinsics = self.mirror.depth_in(depth_mm, intrinsics)
+        self._truth_seen = None if self.truth is None else mirror_x(self.truth)
+        lat = {"mirror": (time.perf_counter() - t0) * 1e3}
+        est = self._estimate_frame(depth_mm, intrinsics, deadline, lat, t0)
+        t = time.perf_counter()
+        est = self.mirror.estimate_out(est)
+        est.latency_ms["mirror"] += (time.perf_counter() - t) * 1e3
+        est.latency_ms["total"] = (time.perf_counter() - t0) * 1e3
+        return est
+
+    def _estimate_frame(self, depth_mm: np.ndarray, intrinsics: Intrinsics, deadline: float | None,
+                        lat: dict[str, float], t0: float) -> Estimate:
+        """``__call__`` in the networks' hand: ``lat`` gets each stage's ms, from ``t0``."""
+        t = time.perf_counter()
         centre = self.locator.locate(depth_mm, intrinsics)
         now = time.perf_counter()
         lat["segment"] = (now - t) * 1e3
         if centre is None:
             lat["total"] = (now - t0) * 1e3
-            return Estimate("no_hand", NO_JOINTS, self.name, lat)
+            return Estimate("no_hand", NO_JOINTS, self.name, lat, hand=self.hand)
         t = now
         crop = self.locator.crop(depth_mm, intrinsics, centre, out=self._img, fine=self._fine)
         now = time.perf_counter()
@@ -207,10 +255,11 @@ class Estimator:
             joints = self._estimate(crop, lat, deadline, degraded).astype(np.float32)
         except NoValidPose as e:
             lat["total"] = (time.perf_counter() - t0) * 1e3
-            return Estimate("no_pose", NO_JOINTS, self.name, lat, centre, reason=str(e), **self._extras(False))
+            return Estimate("no_pose", NO_JOINTS, self.name, lat, centre, reason=str(e), hand=self.hand,
+                            **self._extras(False))
         lat["total"] = (time.perf_counter() - t0) * 1e3
         return Estimate("degraded" if degraded else "ok", joints, self.name, lat, centre, tuple(degraded),
-                        **self._extras(True))
+                        hand=self.hand, **self._extras(True))
 
     def reset(self) -> None:
         """Forget what earlier frames taught (a new stream)."""
@@ -247,8 +296,8 @@ class HierSA(Estimator):
     uses_fine = True
 
     def __init__(self, models: ModelSet | None = None, locate: LocateConfig = DEFAULT_LOCATE, *,
-                 oracle: tuple[int, ...] = (), skip: tuple[str, ...] = ()) -> None:
-        super().__init__(models, locate)
+                 oracle: tuple[int, ...] = (), skip: tuple[str, ...] = (), hand: str = "right") -> None:
+        super().__init__(models, locate, hand=hand)
         m = self.models.manifest
         n = self.size
         self._lam = np.empty((6, 48, m["lambda_crop"], m["lambda_crop"]), dtype=np.float32)
@@ -292,8 +341,6 @@ class HierSA(Estimator):
         if not set(oracle) <= {0, 1, 2, 3}:
             raise HhpeError(f"oracle={'+'.join(map(str, oracle))}: layers are 0-3")
         self.oracle = tuple(sorted(set(oracle)))
-        #: the frame's true joints (21, 3), camera frame mm: an oracle variant's input, set by hhpe-eval
-        self.truth: np.ndarray | None = None
         self._truth_crop: np.ndarray | None = None   # the truth in this frame's crop coordinates
         self._half = np.empty((1, 1, n // 2, n // 2), dtype=np.float32)
         self._quarter = np.empty((1, 1, n // 4, n // 4), dtype=np.float32)
@@ -325,10 +372,10 @@ class HierSA(Estimator):
     def _estimate(self, crop: HandCrop, lat: dict[str, float], deadline: float | None,
                   degraded: list[str]) -> np.ndarray:
         if self.oracle:
-            if self.truth is None:
+            if self._truth_seen is None:
                 raise HhpeError(f"variant {self.name!r} passes on the ground truth of layers "
                                 f"{self.oracle} and was given none (only hhpe-eval sets est.truth)")
-            self._truth_crop = crop.to_crop(np.asarray(self.truth, np.float64))
+            self._truth_crop = crop.to_crop(np.asarray(self._truth_seen, np.float64))
             rows = [j for layer in self.oracle for j in LAYER_JOINTS[layer]]
             if not np.all(np.isfinite(self._truth_crop[rows])):
                 raise HhpeError(f"variant {self.name!r}: the frame's ground truth lacks joints of layers "
@@ -478,11 +525,11 @@ class HybrHierSA(HierSA):
 
     def __init__(self, models: ModelSet | None = None, locate: LocateConfig = DEFAULT_LOCATE, *,
                  pso: PSOConfig = DEFAULT_PSO, hand_scale: float | str = 1.0, scale_frames: int = 30,
-                 oracle: tuple[int, ...] = (), skip: tuple[str, ...] = ()) -> None:
-        super().__init__(models, locate, oracle=oracle, skip=skip)
+                 oracle: tuple[int, ...] = (), skip: tuple[str, ...] = (), hand: str = "right") -> None:
+        super().__init__(models, locate, oracle=oracle, skip=skip, hand=hand)
         if not (hand_scale == "auto" or (isinstance(hand_scale, (int, float)) and 0.5 <= hand_scale <= 2.0)):
             raise HhpeError(f"hand_scale must be 'auto' or a number in [0.5, 2], got {hand_scale!r}")
-        self.pso = PartialPSO(pso)
+        self.pso = PartialPSO(pso, self.shape)
         self._auto_scale = hand_scale == "auto"
         self._scale_frames = int(scale_frames)
         self._fixed_scale = 1.0 if self._auto_scale else float(hand_scale)
@@ -494,7 +541,7 @@ class HybrHierSA(HierSA):
         self._last_pose: np.ndarray | None = None
         self._scales: list[float] = []
         self.hand_scale = self._fixed_scale
-        self.pso.set_shape(DEFAULT_SHAPE.scaled(self.hand_scale))
+        self.pso.set_shape(self.shape.scaled(self.hand_scale))
 
     def _extras(self, posed: bool) -> dict:
         if not posed:
@@ -529,10 +576,10 @@ class HybrHierSA(HierSA):
     def _observe_scale(self, palm_cnn: np.ndarray) -> None:
         if not np.all(np.isfinite(palm_cnn)):
             return
-        self._scales.append(palm_scale(DEFAULT_SHAPE.palm, palm_cnn))
+        self._scales.append(palm_scale(self.shape.palm, palm_cnn))
         if len(self._scales) == self._scale_frames:
             self.hand_scale = float(np.clip(np.median(self._scales), 0.7, 1.4))
-            self.pso.set_shape(DEFAULT_SHAPE.scaled(self.hand_scale))
+            self.pso.set_shape(self.shape.scaled(self.hand_scale))
 
     def _cut(self, layer: int, out: np.ndarray, crop: HandCrop, degraded: list[str]) -> bool:
         for l in range(layer, 4):

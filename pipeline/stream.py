@@ -26,7 +26,8 @@ Every frame read is accounted for: ``frames_in = published + sum(dropped.values(
     shutdown     still in the hand-off when Ctrl-C or SIGTERM stopped the stream
 
 Latency (ms, ``time.perf_counter``): ``wait`` (in the hand-off), the estimator's own stages,
-``estimate`` (the estimator's total), ``mirror`` and ``smooth`` when used, and ``total``: from the
+``estimate`` (the estimator's total, ``mirror`` in it when the hand in view is not the networks'),
+``smooth`` when used, and ``total``: from the
 frame's hand-over by the producer to the message handed to ZeroMQ. ``read`` (the producer's
 time to get the frame from the source), ``publish`` (encoding and sending) and ``rerun`` are
 measured too (summary only: they happen outside a message's own total).
@@ -59,7 +60,6 @@ from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-import cv2
 import numpy as np
 
 from hhpe.models.camera import Intrinsics
@@ -74,6 +74,9 @@ FALLBACK_VARIANT = "hier_sa"
 #: Frame rate assumed for a source that does not say (for the default budget and pacing).
 FALLBACK_FPS = 30.0
 HANDS = ("right", "left")
+#: The hand a stream expects when neither ``--hand`` nor the source says (the people who use a
+#: depth camera for hand tracking are mostly right-handed, as are NYU's and MSRA's subjects).
+DEFAULT_HAND = "right"
 DROP_REASONS = ("superseded", "stale", "unreadable", "estimator", "sink_full", "shutdown")
 #: Statuses a message can have (hhpe.pipeline.wire.STATUSES).
 STATUS_NAMES = ("ok", "degraded", "no_hand", "no_pose")
@@ -140,40 +143,6 @@ class Budgets:
 
 
 # -- the hand -------------------------------------------------------------------------------
-
-class HandMirror:
-    """A left hand in, a right hand for the models, its joints back out.
-
-    Flipping the image horizontally (column u → W−1−u) and setting ``cx' = W−1−cx`` gives exactly
-    the image of the scene mirrored in the camera's x (x → −x): a left hand becomes a right one.
-    The joints the estimator finds in that mirrored camera are mirrored back with x → −x.
-    Owns one depth buffer (reused while the image size stays the same).
-    """
-
-    def __init__(self) -> None:
-        self._buf: np.ndarray | None = None
-        self._k: tuple[Intrinsics, Intrinsics] | None = None
-
-    @staticmethod
-    def intrinsics(k: Intrinsics) -> Intrinsics:
-        return Intrinsics(fx=k.fx, fy=k.fy, cx=k.width - 1 - k.cx, cy=k.cy, width=k.width, height=k.height)
-
-    def depth_in(self, depth_mm: np.ndarray, k: Intrinsics) -> tuple[np.ndarray, Intrinsics]:
-        """The mirrored depth image (a buffer owned by this object) and its intrinsics."""
-        if self._buf is None or self._buf.shape != depth_mm.shape:
-            self._buf = np.empty_like(depth_mm)
-        cv2.flip(depth_mm, 1, dst=self._buf)
-        if self._k is None or self._k[0] != k:
-            self._k = (k, self.intrinsics(k))
-        return self._buf, self._k[1]
-
-    @staticmethod
-    def points_out(points_mm: np.ndarray) -> np.ndarray:
-        """(..., 3) points of the mirrored camera → the real camera (x → −x), float32."""
-        out = np.array(points_mm, dtype=np.float32, copy=True)
-        out[..., 0] *= -1.0
-        return out
-
 
 def mean_joint_error(joints_mm: np.ndarray, truth_mm: np.ndarray) -> float | None:
     """Mean 3-D distance over the joints both have, mm; None when there is none."""
@@ -482,7 +451,8 @@ class StreamConfig:
         frames: stop after this many frames read (None: end of source).
         budget_ms: end-to-end budget (None: one frame period of the source).
         stage_budget_ms: per-stage budgets, stage name or fnmatch pattern → ms.
-        hand: ``right`` or ``left`` (mirrored in, joints mirrored back out).
+        hand: ``right`` or ``left``: the hand in view (the estimator mirrors it when its networks know
+            the other); None: the source's hand where it knows it (``Source.hand``), else ``right``.
         smooth: One-Euro parameters, or None for no smoothing.
         zmq_bind: ZeroMQ endpoint; ``zmq_insecure`` allows a non-loopback one without CURVE.
         zmq_curve_key: the CURVE secret key (an ``hhpe-keys`` ``.key`` file or the Z85 text):
@@ -501,7 +471,7 @@ class StreamConfig:
     frames: int | None = None
     budget_ms: float | None = None
     stage_budget_ms: Mapping[str, float] = field(default_factory=dict)
-    hand: str = "right"
+    hand: str | None = None
     smooth: OneEuroParams | None = None
     zmq_bind: str = "tcp://127.0.0.1:5556"
     zmq_insecure: bool = False
@@ -511,7 +481,7 @@ class StreamConfig:
     rerun_depth_every: int = 1
 
     def __post_init__(self) -> None:
-        if self.hand not in HANDS:
+        if self.hand is not None and self.hand not in HANDS:
             raise StreamError(f"--hand must be right or left, got {self.hand!r}")
         if self.frames is not None and self.frames < 1:
             raise StreamError(f"--frames must be >= 1, got {self.frames}")
@@ -595,7 +565,9 @@ class Stream:
             if hasattr(self.source, "on_status"):   # a camera: its reconnects go on the stream
                 self.source.on_status = self._on_device_status
                 self._on_device_status(self.source.status)
-            self.estimator = create_estimator(config.variant, ModelSet(config.models))
+            #: the hand in view: --hand, else the source's, else DEFAULT_HAND
+            self.hand = config.hand or (self.source.hand if self.source.hand in HANDS else DEFAULT_HAND)
+            self.estimator = create_estimator(config.variant, ModelSet(config.models), hand=self.hand)
             if getattr(self.estimator, "needs_truth", False):
                 raise StreamError(f"variant {config.variant!r} passes on the ground truth (oracle=): "
                                   "an hhpe-eval diagnostic, not for a stream")
@@ -616,7 +588,6 @@ class Stream:
             raise
         self.stats = StreamStats(self.budgets)
         self.slot = LatestFrameSlot(lossless=not self.realtime)
-        self.mirror = HandMirror() if config.hand == "left" else None
         self.smoother = OneEuroFilter(config.smooth) if config.smooth is not None else None
         locator = getattr(self.estimator, "locator", None)
         self.rerun_worker = None if self.rerun is None else RerunWorker(
@@ -697,7 +668,7 @@ class Stream:
     def summary(self) -> dict[str, Any]:
         s = self.stats.summary()
         c = self.config
-        return {"source": c.source, "variant": c.variant, "hand": c.hand, "fast": c.fast, "loop": c.loop,
+        return {"source": c.source, "variant": c.variant, "hand": self.hand, "fast": c.fast, "loop": c.loop,
                 "smooth": None if c.smooth is None else c.smooth.__dict__, "end": self.end_reason,
                 "zmq_endpoint": self.publisher.endpoint,
                 "rerun": None if self.rerun is None else {"target": self.rerun.describe(),
@@ -729,8 +700,6 @@ class Stream:
         else:
             k = Intrinsics(fx=500.0, fy=500.0, cx=319.5, cy=199.5, width=640, height=400)
             depth = np.zeros(k.shape, dtype=np.uint16)
-        if self.mirror is not None:
-            depth, k = self.mirror.depth_in(depth, k)
         try:
             self.estimator(depth, k)
         except HhpeError:   # a frame the estimator refuses: the stream counts it when its turn comes
@@ -848,9 +817,6 @@ class Stream:
             return
         lat: dict[str, float] = {"wait": wait_ms}
         depth, k = frame.depth_mm, frame.intrinsics
-        if self.mirror is not None:
-            depth, k = self.mirror.depth_in(depth, k)
-            lat["mirror"] = (time.perf_counter() - t0) * 1e3
         try:
             est = self._estimate(depth, k, arrival)
         except HhpeError as e:
@@ -865,9 +831,6 @@ class Stream:
         has_joints = status in ("ok", "degraded")
         joints = est.joints_mm
         centre = est.centre_mm
-        if self.mirror is not None and has_joints:
-            joints = self.mirror.points_out(joints)
-            centre = None if centre is None else self.mirror.points_out(centre)
         raw = None
         if self.smoother is not None:
             t = time.perf_counter()
@@ -889,7 +852,7 @@ class Stream:
                 status = "degraded"
         header: dict[str, Any] = {
             "frame_index": int(frame.index), "capture_ns": int(frame.capture_ns), "status": status,
-            "source": self.config.source, "variant": est.variant or self.config.variant, "hand": self.config.hand,
+            "source": self.config.source, "variant": est.variant or self.config.variant, "hand": self.hand,
             "latency_ms": {s: round(ms, 4) for s, ms in lat.items()},
         }
         if error is not None:

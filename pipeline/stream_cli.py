@@ -100,6 +100,7 @@ class StatusLine:
         self.tty = out.isatty()
         self._shown = False
         self._next = time.monotonic() + every_s
+        self.hand = ""   # the hand in view, once the stream knows it
 
     def tick(self, stats: StreamStats) -> None:
         if self.every_s <= 0 or time.monotonic() < self._next:
@@ -107,7 +108,8 @@ class StatusLine:
         self._next = time.monotonic() + self.every_s
         live = stats.live()
         p50, p99 = (f"{live[k]:.2f}" if math.isfinite(live[k]) else "--" for k in ("p50", "p99"))
-        text = (f"hhpe-stream: {live['frames_in']} in, {live['published']} out  {live['fps']:5.1f} fps  "
+        text = (f"hhpe-stream: {self.hand + ' hand  ' if self.hand else ''}"
+                f"{live['frames_in']} in, {live['published']} out  {live['fps']:5.1f} fps  "
                 f"total p50 {p50} ms p99 {p99} ms  dropped {live['dropped']}  budget misses {live['misses']}")
         if self.tty:
             self.out.write("\r\x1b[2K" + text)
@@ -207,6 +209,10 @@ def run_and_report(args: argparse.Namespace, *, prog: str, rerun: str, status_ev
         stream = holder["stream"] = Stream(_config(args, variant, rerun), notify=notify)
         if notice:  # after the source opened: a missing camera stays a one-line error
             notify(notice)
+        status.hand = stream.hand
+        if getattr(stream.estimator, "mirror", None) is not None:
+            notify(f"{stream.hand} hand: mirrored for the networks, which were trained on "
+                   f"{stream.estimator.models.hand} hands")
         try:
             summary = run_stream(stream, on_tick=status.tick, tick_s=0.1)
         except KeyboardInterrupt:
@@ -242,8 +248,9 @@ def _add_stream_options(p: argparse.ArgumentParser, *, bench: bool) -> None:
                    help="end-to-end latency budget (default: one frame period of the source)")
     p.add_argument("--stage-budget", type=_stage_budget, action="append", metavar="STAGE=MS",
                    help="a stage's budget (name or pattern such as 'layer*'; default: its share of --budget-ms)")
-    p.add_argument("--hand", choices=HANDS, default="right",
-                   help="the hand in view; a left hand is mirrored in and its joints mirrored back out")
+    p.add_argument("--hand", choices=HANDS, default=None,
+                   help="the hand in view (default: the source's hand where it says, else right); when the "
+                        "networks were trained on the other hand, frames are mirrored in and joints back out")
     p.add_argument("--smooth", action="store_true",
                    help="One-Euro smoothing of the published joints (raw joints stay in the message)")
     defaults = OneEuroParams()

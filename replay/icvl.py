@@ -70,6 +70,11 @@ class IcvlSource(IndexedSource):
 
     name = "replay:icvl"
     fps: float | None = NOMINAL_FPS
+    #: ICVL's frames, as stored, show a left hand: its labels have a left hand's chirality (-0.92
+    #: over the 1596 test labels; the images are mirror images of a right hand, or it is a left
+    #: one). Played as they are and tagged ``left``, the estimator mirrors them when its
+    #: networks know right hands, and its joints come out in the stored frames' coordinates.
+    hand = "left"
     notice: str | None = None
 
     def __init__(self, root: str | Path, split: str = "test", *,

@@ -162,6 +162,9 @@ class MsraSource(IndexedSource):
 
     name = "replay:msra"
     fps: float | None = NOMINAL_FPS
+    #: The dataset's documentation does not say which hand its subjects show: ``unknown`` (the
+    #: stream then expects a right hand unless told ``--hand``).
+    hand = "unknown"
     notice: str | None = None
 
     def __init__(self, root: str | Path, subjects: Sequence[str] | None = None,

@@ -266,6 +266,9 @@ class NyuSource(IndexedSource):
 
     name = "replay:nyu"
     fps: float | None = NOMINAL_FPS
+    #: NYU's subjects show their right hand (the labels' chirality: +0.99 over the test set;
+    #: the bundled clip is rendered as a right hand too).
+    hand = "right"
     notice: str | None = None
 
     def __init__(self, root: str | Path, split: str = "test", view: int = 1, *,

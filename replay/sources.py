@@ -25,12 +25,18 @@ from dataclasses import dataclass, field
 from hhpe.replay.errors import DatasetFormatError, DatasetNotFoundError, SourceError
 from hhpe.replay.frame import Frame
 
+#: What a source can say of the hand it shows: ``unknown`` where its data does not say.
+SOURCE_HANDS = ("right", "left", "unknown")
+
 
 class Source(abc.ABC):
-    """A stream of :class:`Frame`. ``fps`` is the recorded rate (None when unknown)."""
+    """A stream of :class:`Frame`. ``fps`` is the recorded rate (None when unknown); ``hand`` the
+    hand its frames show as they are delivered (``SOURCE_HANDS``; the stream's ``--hand`` defaults
+    to it)."""
 
     name: str = "source"
     fps: float | None = None
+    hand: str = "unknown"
 
     @abc.abstractmethod
     def __iter__(self) -> Iterator[Frame]: ...
@@ -101,6 +107,7 @@ class PreloadedSource(IndexedSource):
                  progress: Callable[[int, int], None] | None = None) -> None:
         self.name = source.name
         self.fps = source.fps
+        self.hand = source.hand
         self.notice = getattr(source, "notice", None)
         why = "allowed"
         if max_bytes is None:

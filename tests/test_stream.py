@@ -28,12 +28,12 @@ from hhpe.device import oak
 from hhpe.models.hand import mirror_x
 from hhpe.pipeline.client import subscribe
 from hhpe.pipeline.estimator import Estimate, HierSA, register_estimator
+from hhpe.pipeline.mirror import HandMirror
 from hhpe.pipeline.smooth import OneEuroParams
 from hhpe.pipeline.stream import (
     DEFAULT_VARIANT,
     Arrival,
     Budgets,
-    HandMirror,
     LatestFrameSlot,
     Stream,
     StreamConfig,
@@ -316,10 +316,11 @@ def test_a_camera_that_is_unplugged_reconnects_and_its_status_goes_on_the_stream
 
 # -- overload, budgets, stalled subscribers ------------------------------------------------------
 
-def _write_recording(path: Path, frames: list[Frame], *, fps: float, mirror: bool = False) -> str:
+def _write_recording(path: Path, frames: list[Frame], *, fps: float, mirror: bool = False,
+                     hand: str = "unknown") -> str:
     """An hhpe recording of ``frames`` captured at ``fps``; with ``mirror``, the mirrored scene."""
     k = HandMirror.intrinsics(frames[0].intrinsics) if mirror else frames[0].intrinsics
-    with RecordingWriter(path, intrinsics=k, fps=fps) as w:
+    with RecordingWriter(path, intrinsics=k, fps=fps, hand=hand) as w:
         for i, f in enumerate(frames):
             depth = np.ascontiguousarray(f.depth_mm[:, ::-1]) if mirror else f.depth_mm
             joints = None if f.joints_mm is None else (mirror_x(f.joints_mm).astype(np.float32) if mirror
@@ -443,18 +444,24 @@ def test_mirroring_a_rendered_frame_is_the_mirrored_scene(clip):
     np.testing.assert_array_equal(m.points_out(f.joints_mm), mirror_x(f.joints_mm).astype(np.float32))
 
 
-def test_left_hand_is_mirrored_in_and_its_joints_mirrored_back_out(tmp_path, clip, endpoint):
-    left = _write_recording(tmp_path / "left", clip[:8], fps=30.0, mirror=True)
-    right = _write_recording(tmp_path / "right", clip[:8], fps=30.0)
+def test_each_hand_is_mirrored_to_the_networks_hand_and_its_joints_back_out(tmp_path, clip, endpoint):
+    # The clip shows a right hand; its mirror image is a left hand. Each recording says which.
+    left = _write_recording(tmp_path / "left", clip[:8], fps=30.0, mirror=True, hand="left")
+    right = _write_recording(tmp_path / "right", clip[:8], fps=30.0, hand="right")
     runs = {}
-    for name, uri, hand in (("right", right, "right"), ("left", left, "left"), ("left_as_right", left, "right")):
+    for name, uri, hand in (("right", right, None), ("left", left, None), ("left_as_right", left, "right")):
         # A budget nobody misses: no deadline cuts the estimate short, so runs are deterministic.
-        runs[name] = run_stream(Stream(_config(uri, endpoint, fast=True, hand=hand, budget_ms=1e5)))
+        stream = Stream(_config(uri, endpoint, fast=True, hand=hand, budget_ms=1e5))
+        runs[name] = run_stream(stream)
         _accounted(runs[name])
-    # The models see exactly the right hand's image: the same joints, mirrored, the same error.
+    # --hand defaults to the recording's hand.
+    assert runs["right"]["hand"] == "right" and runs["left"]["hand"] == "left"
+    assert runs["left_as_right"]["hand"] == "right"
+    # The networks see exactly the same image either way (one hand is mirrored to the hand they
+    # know): the same joints, mirrored, the same error.
     assert runs["left"]["mean_error_mm"] == pytest.approx(runs["right"]["mean_error_mm"], abs=1e-3)
     assert runs["left"]["statuses"] == runs["right"]["statuses"]
-    # Without --hand left, a left hand is estimated as if it were a right one: far worse.
+    # Told the wrong hand, a hand is estimated as its mirror image: far worse.
     assert runs["left_as_right"]["mean_error_mm"] > runs["left"]["mean_error_mm"] + 5.0
 
 

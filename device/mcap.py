@@ -8,10 +8,13 @@ output is linked into RecordMessage directly.
 
 Alongside ``NAME.mcap`` the writer puts ``NAME.mcap.json`` (the sidecar)::
 
-    {"format": "hhpe-mcap-sidecar", "version": 1, "stream": "depth", "units": "mm",
+    {"format": "hhpe-mcap-sidecar", "version": 2, "stream": "depth", "units": "mm",
      "intrinsics": {"fx", "fy", "cx", "cy", "width", "height"} or null,
      "fps": float or null, "device": {free-form}, "frames": int or null (unknown for a live
-     OAK, whose recorder may hold frames the host skipped), "created": ISO 8601 UTC}
+     OAK, whose recorder may hold frames the host skipped), "hand": "right" | "left" |
+     "unknown" (the hand the frames show), "created": ISO 8601 UTC}
+
+Version 1 (without ``hand``) still reads, as ``unknown``.
 
 Replay (:class:`McapSource`) plays the file through a host-only pipeline with
 ``dai.node.ReplayMessage``. Not simply with ``setLoop(False)``: at the end of the file
@@ -48,10 +51,11 @@ from hhpe.models.camera import Intrinsics
 from hhpe.replay.errors import DatasetFormatError, HhpeError, SourceError
 from hhpe.replay.frame import Frame
 from hhpe.replay.native import require_file
-from hhpe.replay.sources import Source, SourceSpec
+from hhpe.replay.sources import SOURCE_HANDS, Source, SourceSpec
 
 SIDECAR_FORMAT = "hhpe-mcap-sidecar"
-SIDECAR_VERSION = 1
+SIDECAR_VERSION = 2
+_READABLE_SIDECARS = (1, 2)
 #: Every MCAP file starts and, once complete, ends with these bytes.
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 #: ReplayMessage's rate when not pacing: high enough never to be the bottleneck.
@@ -76,7 +80,7 @@ def sidecar_path(path: str | Path) -> Path:
 
 
 def write_sidecar(path: str | Path, *, intrinsics: Intrinsics | None, fps: float | None, device: dict | None,
-                  frames: int | None) -> Path:
+                  frames: int | None, hand: str = "unknown") -> Path:
     """Write the sidecar of the recording ``path`` (see the module docstring); returns its path.
 
     Raises ``OSError`` if it cannot be written, ``TypeError`` if ``device`` is not JSON.
@@ -84,7 +88,7 @@ def write_sidecar(path: str | Path, *, intrinsics: Intrinsics | None, fps: float
     meta = {"format": SIDECAR_FORMAT, "version": SIDECAR_VERSION, "stream": "depth", "units": "mm",
             "intrinsics": None if intrinsics is None else intrinsics.to_dict(),
             "fps": None if fps is None else float(fps), "device": dict(device or {}),
-            "frames": None if frames is None else int(frames),
+            "frames": None if frames is None else int(frames), "hand": hand,
             "created": datetime.now(UTC).isoformat(timespec="seconds")}
     out = sidecar_path(path)
     out.write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n", encoding="utf-8")
@@ -93,7 +97,7 @@ def write_sidecar(path: str | Path, *, intrinsics: Intrinsics | None, fps: float
 
 def read_sidecar(path: str | Path) -> dict | None:
     """The sidecar of the recording ``path`` as ``{"intrinsics": Intrinsics | None, "fps": float | None,
-    "device": dict, "frames": int | None}``, or None when there is none.
+    "device": dict, "frames": int | None, "hand": str}``, or None when there is none.
 
     Raises ``DatasetFormatError`` for a sidecar that exists but is malformed.
     """
@@ -106,8 +110,12 @@ def read_sidecar(path: str | Path) -> dict | None:
         raise DatasetFormatError(p, f"not a readable JSON file ({e})") from None
     if not isinstance(meta, dict) or meta.get("format") != SIDECAR_FORMAT:
         raise DatasetFormatError(p, f"not an {SIDECAR_FORMAT} file")
-    if meta.get("version") != SIDECAR_VERSION:
-        raise DatasetFormatError(p, f"version {meta.get('version')!r}; this hhpe reads {SIDECAR_VERSION}")
+    version = meta.get("version")
+    if isinstance(version, bool) or version not in _READABLE_SIDECARS:
+        raise DatasetFormatError(p, f"version {version!r}; this hhpe reads {', '.join(map(str, _READABLE_SIDECARS))}")
+    hand = meta.get("hand", "unknown") if version == 1 else meta.get("hand")
+    if hand not in SOURCE_HANDS:
+        raise DatasetFormatError(p, f"hand must be one of {', '.join(SOURCE_HANDS)}, got {hand!r}")
     try:
         k = meta.get("intrinsics")
         intrinsics = None if k is None else Intrinsics.from_dict(k)
@@ -122,7 +130,7 @@ def read_sidecar(path: str | Path) -> dict | None:
         raise DatasetFormatError(p, f"device must be an object, got {device!r}")
     frames = meta.get("frames")
     return {"intrinsics": intrinsics, "fps": None if fps is None else float(fps), "device": device,
-            "frames": frames if isinstance(frames, int) and not isinstance(frames, bool) else None}
+            "frames": frames if isinstance(frames, int) and not isinstance(frames, bool) else None, "hand": hand}
 
 
 _FOOTER_OPCODE = 0x02
@@ -246,8 +254,11 @@ class McapWriter:
     """
 
     def __init__(self, path: str | Path, *, fps: float | None = None, device: dict | None = None,
-                 queue_size: int = 8, compression: str = DEFAULT_COMPRESSION) -> None:
+                 queue_size: int = 8, compression: str = DEFAULT_COMPRESSION, hand: str = "unknown") -> None:
         self.path = Path(path)
+        if hand not in SOURCE_HANDS:
+            raise ValueError(f"hand must be one of {', '.join(SOURCE_HANDS)}, got {hand!r}")
+        self.hand = hand
         if self.path.exists():
             raise McapExistsError(f"{self.path}: exists; refusing to overwrite a recording")
         if not self.path.parent.is_dir():
@@ -314,7 +325,8 @@ class McapWriter:
         self._raise_feeder_error()
         if not self._feeder.finished.is_set() or stuck:
             raise SourceError(f"{self.path}: the recorder did not take every frame within {FLUSH_TIMEOUT_S:g} s")
-        write_sidecar(self.path, intrinsics=self.intrinsics, fps=self.fps, device=self.device, frames=self.count)
+        write_sidecar(self.path, intrinsics=self.intrinsics, fps=self.fps, device=self.device, frames=self.count,
+                      hand=self.hand)
 
     def __enter__(self) -> McapWriter:
         return self
@@ -356,6 +368,7 @@ class McapSource(Source):
         self.fps: float | None = meta["fps"] if meta else None
         self.device: dict = meta["device"] if meta else {}
         self.expected_frames: int | None = meta["frames"] if meta else None
+        self.hand: str = meta["hand"] if meta else "unknown"
         self._pipeline: Any = None
         self._lock = threading.Lock()
 

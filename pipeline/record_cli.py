@@ -135,12 +135,14 @@ def _record(args: argparse.Namespace) -> int:
                 first = frame
                 device = dict(getattr(source, "device_info", None) or getattr(source, "device", None) or {})
                 device.setdefault("source", args.source)
+                hand = args.hand or getattr(source, "hand", "unknown")
                 writer = stack.enter_context(RecordingWriter(out, intrinsics=frame.intrinsics, fps=source.fps,
-                                                             device=device))
+                                                             device=device, hand=hand))
                 if mcap_path is not None and not device_records:
                     from hhpe.device.mcap import McapWriter
 
-                    mcap_writer = stack.enter_context(McapWriter(mcap_path, fps=source.fps, device=device))
+                    mcap_writer = stack.enter_context(McapWriter(mcap_path, fps=source.fps, device=device,
+                                                                 hand=hand))
             try:
                 writer.write(frame)
             except ValueError as e:
@@ -184,6 +186,9 @@ def record_main(argv: Sequence[str] | None = None) -> int:
     g.add_argument("--mcap", dest="mcap", action="store_true", default=None,
                    help="also record DIR.mcap through depthai (default for OAK sources)")
     g.add_argument("--no-mcap", dest="mcap", action="store_false", help="do not record the .mcap")
+    p.add_argument("--hand", choices=("right", "left", "unknown"), default=None,
+                   help="the hand in view, recorded in meta.json (replays then default to it; default: what "
+                        "the source says, else unknown)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     return _run(_record, p, argv)
 

@@ -1,10 +1,11 @@
 """hhpe's own recording format: a directory of 16-bit PNGs plus JSON, and the ``replay:PATH`` source.
 
-Layout (version 1)::
+Layout (version 2)::
 
-    DIR/meta.json       {"format": "hhpe-recording", "version": 1,
+    DIR/meta.json       {"format": "hhpe-recording", "version": 2,
                          "intrinsics": {"fx", "fy", "cx", "cy", "width", "height"},
                          "fps": float or null, "device": {free-form},
+                         "hand": "right" | "left" | "unknown",
                          "joint_order": [the 21 names of hhpe.models.hand.JOINT_NAMES],
                          "created": ISO 8601 time, UTC}          (indented, human-readable)
     DIR/frames.jsonl    one JSON object per frame, appended as frames are written:
@@ -18,6 +19,9 @@ NaN coordinate is a ``null`` inside its triple, so NaN round-trips and the file 
 JSON. Values are written from float32 with Python's shortest repr, so they read back exactly.
 Every frame's PNG is written before its line, and each line is flushed as it is written: a
 recording cut short reads back up to its last complete frame.
+
+``hand`` is the hand the frames show, as recorded (``hhpe-record --hand``); the stream's
+``--hand`` defaults to it. Version 1 (the same without ``hand``) still reads, as ``unknown``.
 """
 
 from __future__ import annotations
@@ -37,10 +41,12 @@ from hhpe.models.hand import JOINT_NAMES, N_JOINTS
 from hhpe.replay.errors import DatasetFormatError, HhpeError, SourceError
 from hhpe.replay.frame import Frame
 from hhpe.replay.native import check_index, read_label_lines, read_png, require_dir, require_file
-from hhpe.replay.sources import IndexedSource, Source, SourceSpec, register_source
+from hhpe.replay.sources import SOURCE_HANDS, IndexedSource, Source, SourceSpec, register_source
 
 RECORDING_FORMAT = "hhpe-recording"
-RECORDING_VERSION = 1
+RECORDING_VERSION = 2
+#: The versions this hhpe reads (1: no ``hand``).
+READABLE_VERSIONS = (1, 2)
 META_FILE = "meta.json"
 FRAMES_FILE = "frames.jsonl"
 DEPTH_DIR = "depth"
@@ -97,16 +103,20 @@ class RecordingWriter:
         intrinsics: the intrinsics every frame must have.
         fps: nominal frame rate, or None when unknown.
         device: free-form JSON-serialisable description of the camera.
+        hand: the hand the frames show, ``right``, ``left`` or ``unknown``.
 
     Raises:
         RecordingExistsError: ``directory`` is a file or a non-empty directory.
+        ValueError: ``fps`` or ``hand`` is not valid.
         TypeError: ``device`` is not JSON-serialisable.
         OSError: a file cannot be written.
     """
 
     def __init__(self, directory: str | Path, *, intrinsics: Intrinsics, fps: float | None = None,
-                 device: dict | None = None) -> None:
+                 device: dict | None = None, hand: str = "unknown") -> None:
         self.directory = Path(directory)
+        if hand not in SOURCE_HANDS:
+            raise ValueError(f"hand must be one of {', '.join(SOURCE_HANDS)}, got {hand!r}")
         if self.directory.exists() and (not self.directory.is_dir() or any(self.directory.iterdir())):
             raise RecordingExistsError(f"{self.directory}: exists and is not an empty directory; "
                                        f"refusing to overwrite a recording")
@@ -119,6 +129,7 @@ class RecordingWriter:
             "intrinsics": intrinsics.to_dict(),
             "fps": None if fps is None else float(fps),
             "device": dict(device or {}),
+            "hand": hand,
             "joint_order": list(JOINT_NAMES),
             "created": datetime.now(UTC).isoformat(timespec="seconds"),
         }
@@ -167,7 +178,7 @@ def _load_json(text: str) -> Any:
     return json.loads(text, parse_constant=_reject_constant)
 
 
-def _read_meta(path: Path) -> tuple[Intrinsics, float | None, dict]:
+def _read_meta(path: Path) -> tuple[Intrinsics, float | None, dict, str]:
     require_file(path, "recording meta.json")
     try:
         meta = _load_json(path.read_text(encoding="utf-8"))
@@ -176,9 +187,10 @@ def _read_meta(path: Path) -> tuple[Intrinsics, float | None, dict]:
     if not isinstance(meta, dict) or meta.get("format") != RECORDING_FORMAT:
         raise DatasetFormatError(path, f"not an {RECORDING_FORMAT} meta file (format is "
                                        f"{meta.get('format') if isinstance(meta, dict) else meta!r})")
-    if meta.get("version") != RECORDING_VERSION:
-        raise DatasetFormatError(path, f"version {meta.get('version')!r}; this hhpe reads "
-                                       f"{RECORDING_VERSION}")
+    version = meta.get("version")
+    if isinstance(version, bool) or version not in READABLE_VERSIONS:
+        raise DatasetFormatError(path, f"version {version!r}; this hhpe reads "
+                                       f"{', '.join(map(str, READABLE_VERSIONS))}")
     try:
         intrinsics = Intrinsics.from_dict(meta["intrinsics"])
     except (KeyError, TypeError, ValueError) as e:
@@ -191,7 +203,10 @@ def _read_meta(path: Path) -> tuple[Intrinsics, float | None, dict]:
     device = meta.get("device", {})
     if not isinstance(device, dict):
         raise DatasetFormatError(path, f"device must be an object, got {device!r}")
-    return intrinsics, None if fps is None else float(fps), device
+    hand = meta.get("hand", "unknown") if version == 1 else meta.get("hand")
+    if hand not in SOURCE_HANDS:
+        raise DatasetFormatError(path, f"hand must be one of {', '.join(SOURCE_HANDS)}, got {hand!r}")
+    return intrinsics, None if fps is None else float(fps), device, hand
 
 
 def _parse_frame_line(line: str, k: int) -> tuple[str, int, np.ndarray | None]:
@@ -214,7 +229,8 @@ class RecordingSource(IndexedSource):
     """Frames of an hhpe recording directory.
 
     ``Frame.joints_mm`` (and ``native_joints_mm``, layout ``"hhpe21"``) are the recorded
-    joints, None for frames recorded without them. ``fps`` and ``device`` come from meta.json.
+    joints, None for frames recorded without them. ``fps``, ``device`` and ``hand`` come from
+    meta.json.
 
     Raises (at open):
         DatasetNotFoundError: missing directory, meta.json or frames.jsonl.
@@ -227,7 +243,7 @@ class RecordingSource(IndexedSource):
 
     def __init__(self, directory: str | Path) -> None:
         self.directory = require_dir(Path(directory), "recording directory")
-        self.intrinsics, self.fps, self.device = _read_meta(self.directory / META_FILE)
+        self.intrinsics, self.fps, self.device, self.hand = _read_meta(self.directory / META_FILE)
         frames_path = self.directory / FRAMES_FILE
         lines = read_label_lines(frames_path, "recording frames.jsonl")
         notices = []

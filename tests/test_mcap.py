@@ -46,7 +46,7 @@ def synthetic_frames() -> list[Frame]:
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory, synthetic_frames) -> Path:
     path = tmp_path_factory.mktemp("mcap") / "clip.mcap"
-    with McapWriter(path, fps=30.0, device={"kind": "synthetic", "preset": "oak"}) as w:
+    with McapWriter(path, fps=30.0, device={"kind": "synthetic", "preset": "oak"}, hand="right") as w:
         for f in synthetic_frames:
             w.write(f)
     assert w.count == N_FRAMES
@@ -58,7 +58,7 @@ def test_round_trip_values_order_timing(recorded, synthetic_frames):
     assert mcap_message_count(recorded) == N_FRAMES
     src = open_mcap(recorded)
     assert src.message_count == N_FRAMES and src.notice is None
-    assert src.fps == 30.0 and src.device == {"kind": "synthetic", "preset": "oak"}
+    assert src.fps == 30.0 and src.device == {"kind": "synthetic", "preset": "oak"} and src.hand == "right"
     assert src.expected_frames == N_FRAMES
     frames = list(src)
     assert len(frames) == N_FRAMES
@@ -155,6 +155,12 @@ def test_broken_files(tmp_path, recorded):
     sidecar_path(bad_sidecar).write_text(json.dumps({"format": "hhpe-mcap-sidecar", "version": 1, "fps": -1}))
     with pytest.raises(DatasetFormatError, match="fps"):
         open_mcap(bad_sidecar)
+    sidecar_path(bad_sidecar).write_text(json.dumps({"format": "hhpe-mcap-sidecar", "version": 2, "hand": "both"}))
+    with pytest.raises(DatasetFormatError, match="hand"):
+        open_mcap(bad_sidecar)
+    # A version-1 sidecar (before the hand was recorded) still reads, its hand unknown.
+    sidecar_path(bad_sidecar).write_text(json.dumps({"format": "hhpe-mcap-sidecar", "version": 1, "fps": 30}))
+    assert open_mcap(bad_sidecar).hand == "unknown"
 
 
 def test_writer_refuses_to_overwrite(recorded, tmp_path, synthetic_frames):

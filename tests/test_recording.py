@@ -68,7 +68,8 @@ def test_files_follow_the_documented_layout(recording):
     meta_text = (directory / "meta.json").read_text()
     assert meta_text.startswith("{\n  ")  # indented
     meta = json.loads(meta_text)
-    assert meta["format"] == "hhpe-recording" and meta["version"] == 1
+    assert meta["format"] == "hhpe-recording" and meta["version"] == 2
+    assert meta["hand"] == "unknown"
     assert meta["intrinsics"] == {"fx": 200.0, "fy": 201.5, "cx": 80.0, "cy": 60.0,
                                   "width": 160, "height": 120}
     assert meta["fps"] == 30.0 and meta["device"] == {"name": "test", "serial": 7}
@@ -96,9 +97,18 @@ def test_reads_a_recording_written_by_hand(tmp_path):
         {"index": 0, "file": "depth/000000.png", "capture_ns": 5, "joints_mm": joints}) + "\n")
     src = open_source(f"replay:{tmp_path}")
     assert isinstance(src, RecordingSource) and src.fps is None
+    assert src.hand == "unknown"   # version 1 does not say which hand it shows
     f = src[0]
     np.testing.assert_array_equal(f.depth_mm, depth)
     assert f.capture_ns == 5 and np.isnan(f.joints_mm[0]).all() and f.joints_mm[20, 0] == 20.0
+
+
+@pytest.mark.parametrize("hand", ["right", "left", "unknown"])
+def test_the_recorded_hand_reads_back(tmp_path, hand):
+    RecordingWriter(tmp_path / "rec", intrinsics=K, hand=hand).close()
+    assert RecordingSource(tmp_path / "rec").hand == hand
+    with pytest.raises(ValueError, match="hand"):
+        RecordingWriter(tmp_path / "other", intrinsics=K, hand="both")
 
 
 def test_empty_recording(tmp_path):
@@ -158,7 +168,9 @@ def test_missing_files(tmp_path, recording):
 @pytest.mark.parametrize("edit, words", [
     (lambda m: "{not json", ("not valid JSON",)),
     (lambda m: json.dumps({**m, "format": "other"}), ("not an hhpe-recording",)),
-    (lambda m: json.dumps({**m, "version": 2}), ("version 2",)),
+    (lambda m: json.dumps({**m, "version": 3}), ("version 3",)),
+    (lambda m: json.dumps({**m, "hand": "ambidextrous"}), ("hand",)),
+    (lambda m: json.dumps({k: v for k, v in m.items() if k != "hand"}), ("hand",)),
     (lambda m: json.dumps({**m, "intrinsics": {"fx": 1}}), ("bad intrinsics",)),
     (lambda m: json.dumps({**m, "fps": -1}), ("fps",)),
     (lambda m: json.dumps({**m, "joint_order": m["joint_order"][::-1]}), ("joint_order",)),

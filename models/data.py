@@ -35,17 +35,19 @@ FIELDS = ("image", "fine", "centre", "camera", "joints", "joints_mm", "located")
 
 @dataclass(frozen=True)
 class ChunkSpec:
-    """Frames [start, start + count) of ``synthetic:<preset>?seed=<seed>&mode=iid``."""
+    """Frames [start, start + count) of ``synthetic:<preset>?seed=<seed>&mode=iid&hand=<hand>&emitter=<emitter>``."""
 
     preset: str
     seed: int
     start: int
     count: int
     hand_scale: tuple[float, float] = (1.0, 1.0)
+    hand: str = "right"
+    emitter: str = "both"
 
     @property
     def name(self) -> str:
-        return f"{self.preset}-s{self.seed}-{self.start:07d}-{self.count}"
+        return f"{self.preset}-s{self.seed}-{self.start:07d}-{self.count}-{self.hand}-{self.emitter}"
 
 
 def encode_image(x: np.ndarray) -> np.ndarray:
@@ -67,7 +69,8 @@ def render_chunk(spec: ChunkSpec, out_dir: Path) -> Path:
     if _complete(final):
         return final
     config = replace(PRESETS[spec.preset], hand_scale=spec.hand_scale)
-    src = SyntheticSource(config, seed=spec.seed, frames=spec.start + spec.count, mode="iid")
+    src = SyntheticSource(config, seed=spec.seed, frames=spec.start + spec.count, mode="iid", hand=spec.hand,
+                          emitter=spec.emitter)
     loc = HandLocator(DEFAULT_LOCATE, size=CROP_SIZE)
     n = spec.count
     data = {

@@ -201,6 +201,9 @@ def export_cascade(c: Cascade, val: Dataset, out_dir: Path, *, workdir: Path, ke
               file=sys.stderr)
     manifest = {
         "format": "hhpe-models", "version": 1, "opset": OPSET,
+        # The hand the renderer drew in training: the run time mirrors the other one to it. A work
+        # folder from before the hand was recorded was rendered with left hands.
+        "hand": meta.get("hand", "left"),
         "quantisation": "static INT8 QDQ, per channel (uint8 activations; weights uint8, or int8 on 7 bits: "
                         "each model's 'weights')",
         "crop": {"size": nets.IMAGE, "fine": nets.FINE, "cube_mm": 300.0}, "lambda": nets.LAMBDA,

@@ -652,16 +652,19 @@ def train_holi_derot(t: Trainer, resume: bool, cascade: Cascade) -> None:
 
 # -- data ---------------------------------------------------------------------------------------
 
-def data_specs(frames: int, val_frames: int, chunk: int = 2000) -> tuple[list[ChunkSpec], list[ChunkSpec]]:
-    """Half NYU-like views, half the full range; hands scaled 0.9–1.1. Seeds disjoint from the
-    test sets (synthetic:nyu-test, synthetic:full-test)."""
+def data_specs(frames: int, val_frames: int, chunk: int = 2000, hand: str = "right",
+               emitter: str = "both") -> tuple[list[ChunkSpec], list[ChunkSpec]]:
+    """Half NYU-like views, half the full range; hands scaled 0.9–1.1, all of side ``hand``, the
+    sensor's emitter on either side (``emitter``, see hhpe.replay.synthetic). Seeds disjoint from
+    the test sets (synthetic:nyu-test, synthetic:full-test)."""
     train, val = [], []
     per = frames // 2
     for preset, seed in TRAIN_SEEDS.items():
         for start in range(0, per, chunk):
-            train.append(ChunkSpec(preset, seed, start, min(chunk, per - start), hand_scale=(0.9, 1.1)))
+            train.append(ChunkSpec(preset, seed, start, min(chunk, per - start), hand_scale=(0.9, 1.1), hand=hand,
+                                   emitter=emitter))
     for preset, seed in VAL_SEEDS.items():
-        val.append(ChunkSpec(preset, seed, 0, val_frames // 2))
+        val.append(ChunkSpec(preset, seed, 0, val_frames // 2, hand=hand, emitter=emitter))
     return train, val
 
 
@@ -727,6 +730,13 @@ def main(argv: list[str] | None = None) -> int:
                         "those epochs (after a short warm-up); default: it continues its schedule "
                         "stretched to the new total, from where that is")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoints in --workdir")
+    p.add_argument("--hand", choices=("right", "left"), default=None,
+                   help="the hand the renderer draws for training, recorded in the manifest (default: the "
+                        "hand of the networks --from-models or --resume continue, else right)")
+    p.add_argument("--emitter", choices=("both", "fixed"), default="both",
+                   help="the rendered sensor's emitter (projector, second camera) on either side at random "
+                        "(both, the default: a hand mirrored at run time then sees the shadows it trained on) "
+                        "or on each preset's side (fixed)")
     p.add_argument("--from-models", type=Path, default=None, metavar="DIR",
                    help="start from the networks of a model folder (its manifest.json and ONNX files, "
                         "e.g. the shipped models/weights): each becomes a checkpoint in --workdir, "
@@ -752,9 +762,10 @@ def main(argv: list[str] | None = None) -> int:
         from hhpe.pipeline.estimator import ModelError, ModelSet
 
         try:
+            source = ModelSet(args.from_models)
             checkpoints_from_models(args.from_models, args.workdir, widths)
-            manifest = ModelSet(args.from_models).manifest
-            names, source_training = manifest["models"], manifest.get("training")
+            manifest = source.manifest
+            names, source_training = manifest["models"], {**manifest.get("training", {}), "hand": source.hand}
         except ModelError as e:
             p.error(f"--from-models: {e}")
         refine = {**refine_of(names), **refine}
@@ -762,6 +773,13 @@ def main(argv: list[str] | None = None) -> int:
     previous = args.workdir / "cascade.json"
     earlier = json.loads(previous.read_text()) if args.resume and previous.is_file() else {}
     widths = resumed_widths(widths, earlier)
+    # Networks trained on one hand continue on that hand: the other is a mirror image they never saw.
+    # (A work folder from before the hand was recorded was rendered with left hands: the renderer's
+    # hand model was a left hand's then.)
+    known = (source_training or {}).get("hand") or (earlier.get("hand", "left") if earlier else None)
+    if known is not None and args.hand not in (None, known):
+        p.error(f"--hand {args.hand}: the networks this run continues were trained on {known} hands")
+    hand = args.hand or known or "right"
     variants = args.variants.split(",")
     if args.frames == 0:
         probe = Trainer(args.workdir, None, None, epochs=epochs)
@@ -769,7 +787,7 @@ def main(argv: list[str] | None = None) -> int:
         if pending:
             p.error(f"--frames 0: nothing to train on, and {', '.join(pending)} not trained to the epochs "
                     "asked in --workdir (--resume, --from-models)")
-    train_specs, val_specs = data_specs(args.frames, args.val_frames)
+    train_specs, val_specs = data_specs(args.frames, args.val_frames, hand=hand, emitter=args.emitter)
     data_dir = args.workdir / "data"
     bar = Progress("render data", len(train_specs) + len(val_specs))
     paths = render_chunks(train_specs + val_specs, data_dir, workers=args.workers,
@@ -803,13 +821,14 @@ def main(argv: list[str] | None = None) -> int:
         train_holi_sa(t, args.resume, cascade)
     if "holi_derot" in variants:
         train_holi_derot(t, args.resume, cascade)
-    record = {"train_frames": len(train), "val_frames": len(val), "data": [s.__dict__ for s in train_specs + val_specs]}
+    record = {"train_frames": len(train), "val_frames": len(val), "data": [s.__dict__ for s in train_specs + val_specs],
+              "hand": hand}
     held = source_training or (earlier if "data" in earlier else None)
     if not train_specs and held:
         # Nothing trained here: the models' training record is that of the folder they came from
         # (or of the run that trained this work folder), what came before it included.
         record = {"train_frames": held.get("train_frames"), "val_frames": len(val), "data": held.get("data"),
-                  **({"continued_from": held["continued_from"]} if "continued_from" in held else {})}
+                  "hand": hand, **({"continued_from": held["continued_from"]} if "continued_from" in held else {})}
     elif source_training:
         # Trained here, from a folder's networks: what those had been trained on, too.
         record["continued_from"] = {"models": str(args.from_models), **source_training}

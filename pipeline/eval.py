@@ -208,14 +208,29 @@ def metrics(pred: np.ndarray, truth: np.ndarray, found: np.ndarray, ms: np.ndarr
 
 
 def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = None,
-             models_dir: str | None = None, progress: bool = True) -> dict:
+             models_dir: str | None = None, progress: bool = True, overlay: str | Path | None = None,
+             overlay_every: int = 1) -> dict:
+    """Each variant's :func:`metrics` on the first ``frames`` frames of ``source_uri``.
+
+    ``overlay``: a folder for overlay pictures (:mod:`hhpe.pipeline.overlay`) of every
+    ``overlay_every``-th frame, ``overlay/<source slug>/<variant slug>/<frame:06d>.png``; the
+    result then also holds ``overlay_dir`` and ``overlays`` (pictures written). Raises HhpeError
+    (an OverlayError when the folder cannot be written, before any frame is estimated).
+    """
     from hhpe.pipeline.estimator import ModelSet, create_estimator
+    from hhpe.pipeline.overlay import frame_overlay, overlay_dir, slug, write_overlay
     from hhpe.replay.sources import open_source
+
+    if overlay_every < 1:
+        raise HhpeError(f"overlay_every must be at least 1, got {overlay_every}")
 
     src = open_source(source_uri)
     n = len(src) if frames is None else min(frames, len(src))
     models = ModelSet(models_dir)
     estimators = {v: create_estimator(v, models) for v in variants}
+    overlay_dirs = ({v: overlay_dir(Path(overlay) / slug(source_uri) / slug(v)) for v in variants}
+                    if overlay is not None else {})
+    overlays = 0
     pred = {v: np.full((n, 21, 3), np.nan) for v in variants}
     ms = {v: np.zeros(n) for v in variants}
     scale: dict[str, float] = {}
@@ -238,12 +253,19 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
                 pred[v][i] = e.joints_mm
             if e.hand_scale is not None:
                 scale[v] = e.hand_scale
+            if overlay_dirs and i % overlay_every == 0:
+                picture = frame_overlay(f, e, title=f"{source_uri} frame {i}  {v}")
+                write_overlay(overlay_dirs[v] / f"{i:06d}.png", picture)
+                overlays += 1
         if progress and (i % 50 == 0 or i == n - 1):
             print(f"\rhhpe-eval {source_uri}: {i + 1}/{n} frames, {time.time() - t0:.0f} s", end="",
                   file=sys.stderr, flush=True)
     if progress:
         print(file=sys.stderr)
     out = {"source": source_uri, "frames": n, "models": str(models.directory), "variants": {}}
+    if overlay is not None:
+        out["overlay_dir"] = str(Path(overlay) / slug(source_uri))
+        out["overlays"] = overlays
     for v in variants:
         found = ~np.all(np.isnan(pred[v]), axis=(1, 2))
         out["variants"][v] = metrics(pred[v], truth, found, ms[v], hidden)
@@ -350,16 +372,26 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
                    help="also write a summary into the model folder's manifest.json, as evaluation.KEY: "
                         "this command, and per source and variant the mean error, the frames within "
                         "20/30/40 mm, the bone-length error and the frames with no hand")
+    p.add_argument("--overlay", metavar="DIR", default=None,
+                   help="also write overlay pictures (depth, estimated and true skeletons, a zoom on the hand) "
+                        "as DIR/<source>/<variant>/<frame:06d>.png; see docs/overlays.md")
+    p.add_argument("--overlay-every", metavar="K", type=int, default=1,
+                   help="with --overlay, a picture of every K-th frame (default 1: every frame)")
     args = p.parse_args(argv)
+    if args.overlay_every < 1:
+        p.error(f"--overlay-every {args.overlay_every}: must be at least 1")
     if args.record is not None and not args.record.replace("_", "").isalnum():
         p.error(f"--record {args.record!r}: a key of letters, digits and _")
     try:
         from hhpe.pipeline.estimator import ModelSet, available_variants
 
         variants = args.variants.split(",") if args.variants else available_variants(ModelSet(args.models))
-        results = [evaluate(s, variants, frames=args.frames, models_dir=args.models) for s in args.source]
+        results = [evaluate(s, variants, frames=args.frames, models_dir=args.models, overlay=args.overlay,
+                            overlay_every=args.overlay_every) for s in args.source]
         for r in results:
             print(f"{r['source']} ({r['frames']} frames)")
+            if "overlays" in r:
+                print(f"  {r['overlays']} overlay pictures in {r['overlay_dir']}")
             print(f"  {'variant':<12} {'mean mm':>8} {'≤20mm':>6} {'≤30mm':>6} {'≤40mm':>6} {'bones mm':>8} "
                   f"{'ms':>6} {'no hand':>7}  layers 0/1/2/3 mm")
             for v, m in r["variants"].items():

@@ -28,9 +28,30 @@ def run_cli(main: Callable[[argparse.Namespace], int], parser: argparse.Argument
 
 # -- hhpe-replay ------------------------------------------------------------------------------
 
+def _replay_overlays(args: argparse.Namespace):
+    """With ``--overlay``: (estimator, folder) for the overlay pictures, the folder created (an
+    OverlayError when it cannot be, before the source is played); else (None, None)."""
+    if args.overlay is None:
+        return None, None
+    from hhpe.pipeline.estimator import ModelSet, create_estimator
+    from hhpe.pipeline.overlay import overlay_dir
+    from hhpe.pipeline.stream_cli import choose_variant
+
+    directory = overlay_dir(args.overlay)
+    variant, notice = choose_variant(args.variant, args.models)
+    if notice:
+        print(f"hhpe-replay: {notice}", file=sys.stderr)
+    return create_estimator(variant, ModelSet(args.models)), directory
+
+
 def _replay(args: argparse.Namespace) -> int:
+    from hhpe.pipeline.overlay import frame_overlay, write_overlay
     from hhpe.replay.sources import open_source
 
+    if args.overlay_every < 1:
+        raise HhpeError(f"--overlay-every {args.overlay_every}: must be at least 1")
+    estimator, directory = _replay_overlays(args)
+    overlays = 0
     with open_source(args.source) as src:
         if getattr(src, "notice", None):
             print(src.notice, file=sys.stderr)
@@ -55,10 +76,20 @@ def _replay(args: argparse.Namespace) -> int:
                 print(f"  frame {frame.index:6d}  t={frame.capture_ns / 1e9:8.3f} s  "
                       f"{frame.intrinsics.width}x{frame.intrinsics.height}  valid "
                       f"{valid.mean() * 100:5.1f} %  depth {depth}  {wrist}")
+            if estimator is not None:
+                # Every frame goes through the estimator, as in a stream (the variants keep state
+                # from frame to frame); every K-th is drawn.
+                e = estimator(frame.depth_mm, frame.intrinsics)
+                if n % args.overlay_every == 0:
+                    write_overlay(directory / f"{frame.index:06d}.png", frame_overlay(frame, e))
+                    overlays += 1
             n += 1
         dt = time.perf_counter() - t0
     summary = {"source": args.source, "frames": n, "labelled": labelled, "seconds": round(dt, 3),
                "fps": round(n / dt, 1) if dt > 0 else None}
+    if directory is not None:
+        summary.update(overlays=overlays, overlay_dir=str(directory), variant=estimator.name)
+        print(f"wrote {overlays} overlay pictures ({estimator.name}) to {directory}")
     print(json.dumps(summary) if args.json else
           f"read {n} frames ({labelled} labelled) in {dt:.2f} s: {summary['fps']} frames/s")
     return 0
@@ -73,6 +104,16 @@ def replay_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=None, help="stop after N frames")
     p.add_argument("--every", type=int, default=30, help="print one line every K frames (0: none)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--overlay", metavar="DIR", default=None,
+                   help="also run the estimator on every frame and write overlay pictures (depth, estimated "
+                        "skeleton, the truth when the source has labels, a zoom on the hand) as "
+                        "DIR/<frame:06d>.png; see docs/overlays.md")
+    p.add_argument("--overlay-every", metavar="K", type=int, default=1,
+                   help="with --overlay, a picture of every K-th frame (default 1: every frame)")
+    p.add_argument("--variant", default=None,
+                   help="with --overlay, the estimator variant (default: hhpe-stream's, hybr_hier_sa, or "
+                        "hier_sa while it has no models)")
+    p.add_argument("--models", default=None, help="with --overlay, the model folder (default: the shipped models)")
     return run_cli(_replay, p, argv)
 
 

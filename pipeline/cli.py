@@ -97,6 +97,8 @@ def _replay(args: argparse.Namespace) -> int:
 
 def replay_main(argv: Sequence[str] | None = None) -> int:
     """``hhpe-replay --source URI``: play a source and show what it holds."""
+    from hhpe.pipeline.stream import DEFAULT_VARIANT, FALLBACK_VARIANT
+
     p = argparse.ArgumentParser(prog="hhpe-replay", description=(
         "Play a source of depth frames (datasets, recordings, the renderer) and print what it "
         "holds. Without a dataset, replay:nyu plays hhpe's bundled synthetic clip."))
@@ -111,8 +113,8 @@ def replay_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--overlay-every", metavar="K", type=int, default=1,
                    help="with --overlay, a picture of every K-th frame (default 1: every frame)")
     p.add_argument("--variant", default=None,
-                   help="with --overlay, the estimator variant (default: hhpe-stream's, hybr_hier_sa, or "
-                        "hier_sa while it has no models)")
+                   help=f"with --overlay, the estimator variant (default, as hhpe-stream's: {DEFAULT_VARIANT}; "
+                        f"{FALLBACK_VARIANT} while it has no models)")
     p.add_argument("--models", default=None, help="with --overlay, the model folder (default: the shipped models)")
     return run_cli(_replay, p, argv)
 

@@ -29,11 +29,10 @@ def run_cli(main: Callable[[argparse.Namespace], int], parser: argparse.Argument
 # -- hhpe-replay ------------------------------------------------------------------------------
 
 def _replay_overlays(args: argparse.Namespace):
-    """With ``--overlay``: (estimator, folder) for the overlay pictures, the folder created (an
+    """With ``--overlay``: (variant, folder) for the overlay pictures, the folder created (an
     OverlayError when it cannot be, before the source is played); else (None, None)."""
     if args.overlay is None:
         return None, None
-    from hhpe.pipeline.estimator import ModelSet, create_estimator
     from hhpe.pipeline.overlay import overlay_dir
     from hhpe.pipeline.stream_cli import choose_variant
 
@@ -41,7 +40,7 @@ def _replay_overlays(args: argparse.Namespace):
     variant, notice = choose_variant(args.variant, args.models)
     if notice:
         print(f"hhpe-replay: {notice}", file=sys.stderr)
-    return create_estimator(variant, ModelSet(args.models)), directory
+    return variant, directory
 
 
 def _replay(args: argparse.Namespace) -> int:
@@ -50,11 +49,17 @@ def _replay(args: argparse.Namespace) -> int:
 
     if args.overlay_every < 1:
         raise HhpeError(f"--overlay-every {args.overlay_every}: must be at least 1")
-    estimator, directory = _replay_overlays(args)
+    variant, directory = _replay_overlays(args)
+    estimator = None
     overlays = 0
     with open_source(args.source) as src:
         if getattr(src, "notice", None):
             print(src.notice, file=sys.stderr)
+        if variant is not None:
+            from hhpe.pipeline.estimator import ModelSet, create_estimator
+            from hhpe.pipeline.mirror import hand_in_view
+
+            estimator = create_estimator(variant, ModelSet(args.models), hand=hand_in_view(src, args.hand))
         total = len(src) if hasattr(src, "__len__") else None
         print(f"{args.source}: {src.name}, "
               f"{total if total is not None else 'unknown number of'} frames"
@@ -116,6 +121,8 @@ def replay_main(argv: Sequence[str] | None = None) -> int:
                    help=f"with --overlay, the estimator variant (default, as hhpe-stream's: {DEFAULT_VARIANT}; "
                         f"{FALLBACK_VARIANT} while it has no models)")
     p.add_argument("--models", default=None, help="with --overlay, the model folder (default: the shipped models)")
+    p.add_argument("--hand", choices=("right", "left"), default=None,
+                   help="with --overlay, the hand in view (default: the source's, else right)")
     return run_cli(_replay, p, argv)
 
 

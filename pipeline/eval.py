@@ -209,15 +209,17 @@ def metrics(pred: np.ndarray, truth: np.ndarray, found: np.ndarray, ms: np.ndarr
 
 def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = None,
              models_dir: str | None = None, progress: bool = True, overlay: str | Path | None = None,
-             overlay_every: int = 1) -> dict:
+             overlay_every: int = 1, hand: str | None = None) -> dict:
     """Each variant's :func:`metrics` on the first ``frames`` frames of ``source_uri``.
 
     ``overlay``: a folder for overlay pictures (:mod:`hhpe.pipeline.overlay`) of every
     ``overlay_every``-th frame, ``overlay/<source slug>/<variant slug>/<frame:06d>.png``; the
-    result then also holds ``overlay_dir`` and ``overlays`` (pictures written). Raises HhpeError
+    result then also holds ``overlay_dir`` and ``overlays`` (pictures written). ``hand``: the hand
+    in view (default: the source's, else right; the result's ``hand``). Raises HhpeError
     (an OverlayError when the folder cannot be written, before any frame is estimated).
     """
     from hhpe.pipeline.estimator import ModelSet, create_estimator
+    from hhpe.pipeline.mirror import hand_in_view
     from hhpe.pipeline.overlay import frame_overlay, overlay_dir, slug, write_overlay
     from hhpe.replay.sources import open_source
 
@@ -227,7 +229,8 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
     src = open_source(source_uri)
     n = len(src) if frames is None else min(frames, len(src))
     models = ModelSet(models_dir)
-    estimators = {v: create_estimator(v, models) for v in variants}
+    hand = hand_in_view(src, hand)
+    estimators = {v: create_estimator(v, models, hand=hand) for v in variants}
     overlay_dirs = ({v: overlay_dir(Path(overlay) / slug(source_uri) / slug(v)) for v in variants}
                     if overlay is not None else {})
     overlays = 0
@@ -262,7 +265,8 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
                   file=sys.stderr, flush=True)
     if progress:
         print(file=sys.stderr)
-    out = {"source": source_uri, "frames": n, "models": str(models.directory), "variants": {}}
+    out = {"source": source_uri, "frames": n, "models": str(models.directory), "hand": hand,
+           "models_hand": models.hand, "variants": {}}
     if overlay is not None:
         out["overlay_dir"] = str(Path(overlay) / slug(source_uri))
         out["overlays"] = overlays
@@ -375,6 +379,8 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--overlay", metavar="DIR", default=None,
                    help="also write overlay pictures (depth, estimated and true skeletons, a zoom on the hand) "
                         "as DIR/<source>/<variant>/<frame:06d>.png; see docs/overlays.md")
+    p.add_argument("--hand", choices=("right", "left"), default=None,
+                   help="the hand in view (default: each source's, else right; mirrored to the networks' hand)")
     p.add_argument("--overlay-every", metavar="K", type=int, default=1,
                    help="with --overlay, a picture of every K-th frame (default 1: every frame)")
     args = p.parse_args(argv)
@@ -387,7 +393,7 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
 
         variants = args.variants.split(",") if args.variants else available_variants(ModelSet(args.models))
         results = [evaluate(s, variants, frames=args.frames, models_dir=args.models, overlay=args.overlay,
-                            overlay_every=args.overlay_every) for s in args.source]
+                            overlay_every=args.overlay_every, hand=args.hand) for s in args.source]
         for r in results:
             print(f"{r['source']} ({r['frames']} frames)")
             if "overlays" in r:

@@ -17,10 +17,24 @@ import cv2
 import numpy as np
 
 from hhpe.models.camera import Intrinsics
-from hhpe.models.hand import mirror_pose
+from hhpe.models.hand import HAND_SIDES, mirror_pose
 
 if TYPE_CHECKING:
     from hhpe.pipeline.estimator import Estimate
+
+
+#: The hand to expect when neither the user nor the source says (NYU's and MSRA's subjects, and
+#: most people, hold up a right hand).
+DEFAULT_HAND = "right"
+
+
+def hand_in_view(source: object, given: str | None = None) -> str:
+    """The hand an estimator should expect: ``given`` (``--hand``), else the source's own
+    (``Source.hand``, where it knows), else ``DEFAULT_HAND``."""
+    if given is not None:
+        return given
+    hand = getattr(source, "hand", "unknown")
+    return hand if hand in HAND_SIDES else DEFAULT_HAND
 
 
 class HandMirror:

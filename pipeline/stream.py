@@ -63,6 +63,7 @@ from typing import Any
 import numpy as np
 
 from hhpe.models.camera import Intrinsics
+from hhpe.pipeline.mirror import hand_in_view
 from hhpe.pipeline.smooth import OneEuroFilter, OneEuroParams
 from hhpe.replay.errors import DatasetFormatError, DatasetNotFoundError, HhpeError
 from hhpe.replay.frame import Frame
@@ -74,9 +75,6 @@ FALLBACK_VARIANT = "hier_sa"
 #: Frame rate assumed for a source that does not say (for the default budget and pacing).
 FALLBACK_FPS = 30.0
 HANDS = ("right", "left")
-#: The hand a stream expects when neither ``--hand`` nor the source says (the people who use a
-#: depth camera for hand tracking are mostly right-handed, as are NYU's and MSRA's subjects).
-DEFAULT_HAND = "right"
 DROP_REASONS = ("superseded", "stale", "unreadable", "estimator", "sink_full", "shutdown")
 #: Statuses a message can have (hhpe.pipeline.wire.STATUSES).
 STATUS_NAMES = ("ok", "degraded", "no_hand", "no_pose")
@@ -566,7 +564,7 @@ class Stream:
                 self.source.on_status = self._on_device_status
                 self._on_device_status(self.source.status)
             #: the hand in view: --hand, else the source's, else DEFAULT_HAND
-            self.hand = config.hand or (self.source.hand if self.source.hand in HANDS else DEFAULT_HAND)
+            self.hand = hand_in_view(self.source, config.hand)
             self.estimator = create_estimator(config.variant, ModelSet(config.models), hand=self.hand)
             if getattr(self.estimator, "needs_truth", False):
                 raise StreamError(f"variant {config.variant!r} passes on the ground truth (oracle=): "

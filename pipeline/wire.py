@@ -33,7 +33,7 @@ Header keys (all required unless marked optional; clients must ignore keys they 
     "degraded"     [str, ...] (optional) what the latency budget degraded for this frame
     "raw_joints"   bool (optional, default false) a 4th frame holds the unsmoothed joints
     "pso_energy"   number or {str: number} (optional) PSO energy, per layer when an object
-    "hand"         "right" | "left" (optional) the hand the stream was told to expect (--hand)
+    "hand"         "right" | "left" (optional) the hand the stream expects (--hand, else the source's, else right)
     "reason"       str (optional) why there is no pose, with "no_pose"
 
 A status message (device reconnects, end of stream) is two frames: topic ``b"hhpe.status"``

@@ -14,11 +14,12 @@ from hhpe.pipeline.eval import eval_main, hidden_joints, metrics
 
 
 def _hands(n: int) -> np.ndarray:
-    """``n`` copies of the model hand in its rest pose, 500 mm in front of the camera."""
+    """``n`` copies of a left hand in the rest pose, 500 mm in front of the camera: its palm (−z of
+    its hand frame) towards the camera, so the thumb curls across the view, not away from it."""
     pose = np.zeros(52)
     pose[0] = 1.0
     pose[4:7] = [0, 0, 500]
-    return np.broadcast_to(forward_kinematics(pose, DEFAULT_SHAPE), (n, 21, 3)).copy()
+    return np.broadcast_to(forward_kinematics(pose, DEFAULT_SHAPE.with_side("left")), (n, 21, 3)).copy()
 
 
 def test_metrics_on_known_errors():

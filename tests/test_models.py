@@ -101,3 +101,53 @@ def test_shipped_int8_weights_fit_every_x86_kernel():
         _weights_fit_every_x86_kernel(ms.verify(name))
         assert entry["weights"] == ("uint8" if name in ("hier_sa.init", "holi", "holi_derot.rot", "holi_derot.pose")
                                     else "int7"), name
+
+
+def test_a_model_folder_must_say_which_hand_it_knows(tmp_path):
+    import json
+    import shutil
+
+    import pytest
+
+    from hhpe.pipeline.estimator import ModelError
+
+    shipped = ModelSet()
+    assert shipped.hand == "left"   # trained on the renderer's hand before it was corrected
+    folder = tmp_path / "models"
+    shutil.copytree(shipped.directory, folder)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    for bad in (None, "both"):
+        if bad is None:
+            manifest.pop("hand")
+        else:
+            manifest["hand"] = bad
+        (folder / "manifest.json").write_text(json.dumps(manifest))
+        with pytest.raises(ModelError, match="which hand"):
+            ModelSet(folder)
+
+
+def test_a_hand_the_networks_do_not_know_is_mirrored_to_theirs_exactly():
+    """A right hand through networks of left hands is the left hand's estimate, mirrored: the
+    estimator mirrors the frame in (x → −x) and the joints, centre and pose back."""
+    from hhpe.models.hand import DEFAULT_SHAPE, forward_kinematics, mirror_x
+    from hhpe.pipeline.mirror import HandMirror
+
+    right = open_source("synthetic:nyu-test?frames=6")
+    models = ModelSet()
+    for variant in ("hier_sa", "hybr_hier_sa"):
+        mirrored = create_estimator(variant, models, hand="right")
+        own = create_estimator(variant, models, hand=models.hand)
+        assert mirrored.mirror is not None and own.mirror is None
+        m = HandMirror()
+        for i in range(len(right)):
+            f = right[i]
+            a = mirrored(f.depth_mm, f.intrinsics)
+            depth, k = m.depth_in(f.depth_mm, f.intrinsics)
+            b = own(depth, k)
+            assert a.status == b.status and a.hand == "right" and b.hand == models.hand
+            np.testing.assert_array_equal(a.joints_mm, HandMirror.points_out(b.joints_mm))
+            np.testing.assert_allclose(a.centre_mm, mirror_x(b.centre_mm), atol=1e-4)
+            assert "mirror" in a.latency_ms and a.latency_ms["total"] >= a.latency_ms["mirror"]
+            if a.pose is not None:   # the PSO's pose is a right hand's, and places the joints
+                np.testing.assert_allclose(forward_kinematics(a.pose, DEFAULT_SHAPE.scaled(a.hand_scale)),
+                                           a.joints_mm, atol=1e-3)

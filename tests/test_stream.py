@@ -116,6 +116,7 @@ def test_subscriber_receives_every_frame_with_seq_status_shapes_and_errors(e2e):
     assert [h["seq"] for h in headers] == list(range(E2E_FRAMES))           # --fast: nothing dropped
     assert [h["frame_index"] for h in headers] == list(range(E2E_FRAMES))
     assert all(h["source"] == "replay:nyu" and h["variant"] == "hier_sa" for h in headers)
+    assert all(h["hand"] == "right" for h in headers)     # NYU's hand, the source says, no --hand
     assert {h["status"] for h in headers} <= set(STATUSES)
     assert sum(h["status"] in ("ok", "degraded") for h in headers) >= E2E_FRAMES // 2
     for r in records:

@@ -1,12 +1,34 @@
 """Hand localisation and the metric crop around it, as at run time (no ground truth).
 
-1. The nearest blob: on a subsampled grid, the first depth bin (10 mm) with enough support
-   inside the working range is the nearest surface; a flood fill over depth-continuous pixels
-   within ``band_mm`` of it is the hand (with some forearm). A blob covering more than
-   ``max_area_m2`` at its depth (a wall, a body) is no hand.
-2. Its centre of mass, refined a few times as the mean of all valid pixels inside a metric cube
-   around the current centre (the usual refinement of DeepPrior-style pipelines).
-3. The crop: the cube (``cube_mm`` on a side, centred on the hand) projected into the image,
+1. Candidate blobs and their hand score. On a subsampled grid (every ``step``-th pixel), a grid
+   pixel is *solid* when most of its step×step cell (``solid_fraction``) measures within
+   ``continuity_mm / 2`` of it; flying pixels at a depth edge and speckle are not. Depth bins
+   (10 mm) with ``min_support`` solid pixels seed flood fills, nearest bin first, over
+   depth-continuous pixels (``continuity_mm``) within ``band_mm`` behind the bin; each pixel joins
+   the first blob that reaches it. A blob of at least ``min_pixels`` grid pixels and at most
+   ``max_area_m2`` (a wall, a body) is a candidate, scored as a hand by three factors in [0, 1]:
+
+   - *area*: the metric area (each grid pixel covers (step·z/f)² mm²) of the solid pixels of its
+     near part (within ``com_band_mm`` of its bin, the hand rather than the arm), over
+     ``hand_area_cm2`` (a hand at its smallest: a fist, a hand edge-on), capped at 1;
+   - *ends freely*: ``(1 + free) / 2``, where ``free`` is the share of the near part's outline
+     that is a depth edge (no depth, or a jump) rather than a surface going on (a body or the arm
+     the band cut, the image border). A hand held up ends in depth edges but at the wrist; a body,
+     or an arm coming at the camera at the edge of the view, goes on;
+   - *nearness*: ``exp(-(z - z_nearest) / depth_scale_mm)`` behind the nearest candidate (the hand
+     is held in front of the body).
+
+   The best score wins. Pieces of one hand (fingers cut off the palm by a depth jump) have their
+   centres within one crop cube of the winner's: the nearest of them gives the centre.
+2. Tracking (``track``, a stream of frames): the candidate whose centre lies within
+   ``track_radius_mm`` of the last frame's hand, with area × ends-freely at least
+   ``track_min_score`` and a score at least ``track_share`` of the best, is taken instead (the hand
+   stays the hand when another blob scores about as well); else the full search decides. A frame
+   with no hand forgets it; :meth:`HandLocator.reset` too (a new stream, independent frames).
+3. The centre: the mean of the chosen blob's near part, refined a few times as the mean of all
+   valid pixels inside a metric cube around the current centre (the usual refinement of
+   DeepPrior-style pipelines).
+4. The crop: the cube (``cube_mm`` on a side, centred on the hand) projected into the image,
    resampled to ``size``×``size`` with depth normalised to [-1, 1] (``(d - z_c) / (cube/2)``;
    no depth or outside the cube → 1, the background).
 
@@ -53,98 +75,239 @@ def check_depth(depth_mm: object, intrinsics: Intrinsics) -> None:
 
 @dataclass(frozen=True)
 class LocateConfig:
-    """Hand localisation settings (mm, pixels)."""
+    """Hand localisation settings (mm, pixels, cm²); the module docstring says how each is used."""
 
     z_min_mm: float = 150.0
     z_max_mm: float = 1500.0
-    band_mm: float = 200.0       # the blob: depth-continuous pixels this far behind the nearest
-    com_band_mm: float = 120.0   # its centre: only pixels this far behind the nearest (not the arm)
+    band_mm: float = 200.0       # a blob: depth-continuous pixels this far behind its seed bin
+    com_band_mm: float = 120.0   # its near part (the hand, not the arm): pixels this far behind the seed bin
     continuity_mm: float = 40.0
     step: int = 4
-    min_support: int = 3         # subsampled pixels in the nearest bin to accept it
-    min_pixels: int = 40         # subsampled pixels in the blob to call it a hand
+    min_support: int = 3         # solid grid pixels in a depth bin for the bin to seed blobs
+    min_pixels: int = 40         # grid pixels in a blob for it to be a candidate at all
     max_area_m2: float = 0.3     # a larger blob is a wall or a body, not a hand (hand + arm: < 0.15)
     cube_mm: float = 300.0
     refine_iters: int = 3
+    # The hand score of a blob: area × ends freely × nearness (module docstring, 1.).
+    solid_fraction: float = 0.5  # of a grid pixel's step×step cell within continuity/2 of it to be a
+    #                              surface (a seed); flying pixels and speckle are not
+    hand_area_cm2: float = 60.0  # near-part area of a whole hand at its smallest (a fist, a hand edge-on);
+    #                              a smaller blob scores in proportion (speckle: a few cm²)
+    depth_scale_mm: float = 150.0  # nearness: the score falls by 1/e per this much behind the nearest blob
+    # Tracking (module docstring, 2.): a stream looks near the last frame's hand first.
+    track: bool = True
+    track_radius_mm: float = 100.0  # how far the hand's centre moves between frames (3 m/s at 30 fps)
+    track_min_score: float = 0.5    # area × ends-freely a blob there needs to be taken
+    track_share: float = 0.7        # ... and its score this share of the best blob's: tracking breaks near-ties,
+    #                                 it never holds on to something clearly less like a hand
 
 
 DEFAULT_LOCATE = LocateConfig()
 
+#: Depth bins of the seed order, mm.
+BIN_MM = 10.0
+#: What ``HandLocator.last_info`` holds, in this order (the chosen blob; ``blobs``: candidates scored).
+INFO_FIELDS = ("score", "near_area_cm2", "free", "z_near_mm", "tracked", "pixels", "area_cm2", "blobs")
+
 
 @kernel
-def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min_support,
-            min_pixels, cube_half, iters, mask, queue):
-    """Centre (x, y, z) mm of the nearest blob, and the number of its grid pixels (0: none)."""
+def _solid_order(depth, z_min, z_max, cont, step, solid_fraction, label, seed_bin, order, bins):
+    """Find the solid grid pixels (every ``step``-th pixel) in range and sort them by depth bin.
+
+    A grid pixel is solid when at least ``solid_fraction`` of its step×step cell measures within
+    ``cont / 2`` of it: a surface. Flying pixels at a depth edge and sparse speckle have cells of no
+    depth or of other depths. Fills ``order`` with their flat indices ``gv * gw + gu``, bin after bin
+    of ``BIN_MM``; bin b is ``order[bins[1, b]:bins[1, b + 1]]`` and holds ``bins[0, b]`` pixels.
+    ``label`` is reset to -1 (no blob)."""
     H, W = depth.shape
     gh, gw = (H + step - 1) // step, (W + step - 1) // step
-    nbins = int((z_max - z_min) / 10.0) + 1
-    hist = np.zeros(nbins, dtype=np.int64)
+    nbins = bins.shape[1] - 1
+    bins[:, :] = 0
+    half = cont / 2.0
     for gv in range(gh):
         for gu in range(gw):
-            d = depth[gv * step, gu * step]
-            if z_min <= d < z_max:
-                hist[int((d - z_min) / 10.0)] += 1
-    out = np.zeros(3)
-    mask[:gh, :gw] = 0
-    best_n = 0
-    z_near = z_min
-    # The nearest bin with support seeds flood fills over depth-continuous neighbours within the
-    # band; when none of its blobs is big enough to be a hand (a speck of flying pixels, a
-    # fingertip cut off by a depth jump), the next bin with support seeds again, its pixels not
-    # yet filled: the nearest blob big enough to be a hand.
-    b = 0
-    while best_n < min_pixels:
-        while b < nbins and hist[b] < min_support:
-            b += 1
-        if b >= nbins:
-            break
-        z_near = z_min + 10.0 * b
+            label[gv, gu] = -1
+            seed_bin[gv, gu] = -1
+            d = float(depth[gv * step, gu * step])
+            if not (z_min <= d < z_max):
+                continue
+            v0, u0 = gv * step, gu * step
+            v1, u1 = min(v0 + step, H), min(u0 + step, W)
+            same = 0
+            for v in range(v0, v1):
+                for u in range(u0, u1):
+                    x = float(depth[v, u])
+                    if x > 0 and abs(x - d) <= half:
+                        same += 1
+            b = min(int((d - z_min) / BIN_MM), nbins - 1)
+            bins[0, b] += 1
+            seed_bin[gv, gu] = b if same >= solid_fraction * (v1 - v0) * (u1 - u0) else -2 - b
+    total = 0
+    for b in range(nbins):
+        bins[1, b] = total
+        bins[2, b] = total
+        total += bins[0, b]
+    bins[1, nbins] = total
+    for gv in range(gh):
+        for gu in range(gw):
+            b = seed_bin[gv, gu]
+            if b != -1:
+                b = b if b >= 0 else -2 - b
+                order[bins[2, b]] = gv * gw + gu
+                bins[2, b] += 1
+
+
+#: Columns of the candidate table (one row per blob that passes the gates, in sweep order).
+_X, _Y, _Z, _ZNEAR, _N, _AREA, _NEAR, _EDGE, _CUT, _SCORE = range(10)
+_CANDIDATE_COLUMNS = 10
+
+
+@kernel
+def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min_support, min_pixels,
+            max_area_mm2, cube_half, iters, solid_fraction, hand_area_mm2, depth_scale, tracking, last,
+            track_radius, track_min_score, track_share, label, seed_bin, queue, order, bins, table, out, info):
+    """Centre (x, y, z) mm of the best-scoring hand into ``out``; returns its grid pixels (0: none).
+
+    ``last`` (3,) mm: the hand's centre in the previous frame, used when ``tracking``. ``table``
+    (R, _CANDIDATE_COLUMNS): scratch, a row per candidate blob. ``info`` (len(INFO_FIELDS),)
+    describes the chosen one."""
+    H, W = depth.shape
+    gh, gw = (H + step - 1) // step, (W + step - 1) // step
+    nbins = bins.shape[1] - 1
+    _solid_order(depth, z_min, z_max, cont, step, solid_fraction, label, seed_bin, order, bins)
+    info[:] = 0.0
+    out[:] = 0.0
+    cell_mm2 = step * step / (fx * fy)   # × z²: the area a grid pixel covers at depth z
+    rows = 0
+    k = 0
+    for b in range(nbins):
+        if bins[0, b] < min_support:
+            continue
+        z_near = z_min + BIN_MM * b
         z_far = z_near + band
-        b += 1
-        for gv in range(gh):
-            for gu in range(gw):
-                d = depth[gv * step, gu * step]
-                if mask[gv, gu] or not (z_near <= d < z_near + 10.0):
+        z_com = z_near + com_band
+        for j in range(bins[1, b], bins[1, b + 1]):
+            sv, su = order[j] // gw, order[j] % gw
+            if label[sv, su] >= 0:
+                continue
+            # Flood fill over depth-continuous neighbours within the band.
+            head, tail = 0, 1
+            queue[0, 0], queue[0, 1] = sv, su
+            label[sv, su] = k
+            m = 0
+            sx = sy = sz = 0.0
+            area = near_area = 0.0
+            while head < tail:
+                v, u = queue[head, 0], queue[head, 1]
+                head += 1
+                dv = float(depth[v * step, u * step])
+                area += dv * dv
+                if dv < z_com:
+                    m += 1
+                    sx += (u * step - cx) * dv / fx
+                    sy += (v * step - cy) * dv / fy
+                    sz += dv
+                    if seed_bin[v, u] >= 0:
+                        near_area += dv * dv
+                for q in range(4):
+                    nv, nu = v, u
+                    if q == 0:
+                        nv = v - 1
+                    elif q == 1:
+                        nv = v + 1
+                    elif q == 2:
+                        nu = u - 1
+                    else:
+                        nu = u + 1
+                    if nv < 0 or nv >= gh or nu < 0 or nu >= gw or label[nv, nu] >= 0:
+                        continue
+                    dn = float(depth[nv * step, nu * step])
+                    if dn < z_near or dn >= z_far or abs(dn - dv) > cont:
+                        continue
+                    label[nv, nu] = k
+                    queue[tail, 0], queue[tail, 1] = nv, nu
+                    tail += 1
+            n = tail
+            area *= cell_mm2
+            near_area *= cell_mm2
+            if n < min_pixels or m == 0 or area > max_area_mm2:
+                k += 1
+                continue
+            # Ends freely: the share of the near part's outline that is a depth edge (no depth, or a
+            # jump), not a surface that goes on (the arm, a body cut by the band) or the image border.
+            edge = cut = 0
+            for i in range(tail):
+                v, u = queue[i, 0], queue[i, 1]
+                dv = float(depth[v * step, u * step])
+                if dv >= z_com:
                     continue
-                head, tail = 0, 1
-                queue[0, 0], queue[0, 1] = gv, gu
-                mask[gv, gu] = 1
-                n = 0
-                m = 0
-                sx = sy = sz = 0.0
-                while head < tail:
-                    v, u = queue[head, 0], queue[head, 1]
-                    head += 1
-                    dv = float(depth[v * step, u * step])
-                    n += 1
-                    if dv < z_near + com_band:
-                        m += 1
-                        sx += (u * step - cx) * dv / fx
-                        sy += (v * step - cy) * dv / fy
-                        sz += dv
-                    for k in range(4):
-                        nv, nu = v, u
-                        if k == 0:
-                            nv = v - 1
-                        elif k == 1:
-                            nv = v + 1
-                        elif k == 2:
-                            nu = u - 1
-                        else:
-                            nu = u + 1
-                        if nv < 0 or nv >= gh or nu < 0 or nu >= gw or mask[nv, nu]:
-                            continue
-                        dn = float(depth[nv * step, nu * step])
-                        if dn < z_near or dn >= z_far or abs(dn - dv) > cont:
-                            continue
-                        mask[nv, nu] = 1
-                        queue[tail, 0], queue[tail, 1] = nv, nu
-                        tail += 1
-                if n > best_n:
-                    best_n = n
-                    out[0], out[1], out[2] = sx / m, sy / m, sz / m
-    if best_n < min_pixels:
-        return out, best_n
+                for q in range(4):
+                    nv, nu = v, u
+                    if q == 0:
+                        nv = v - 1
+                    elif q == 1:
+                        nv = v + 1
+                    elif q == 2:
+                        nu = u - 1
+                    else:
+                        nu = u + 1
+                    if nv < 0 or nv >= gh or nu < 0 or nu >= gw:
+                        cut += 1
+                        continue
+                    dn = float(depth[nv * step, nu * step])
+                    if label[nv, nu] == k and dn < z_com:
+                        continue
+                    if dn <= 0 or abs(dn - dv) > cont:
+                        edge += 1
+                    else:
+                        cut += 1
+            if rows == table.shape[0]:
+                k += 1
+                continue
+            t = table[rows]
+            t[_X], t[_Y], t[_Z] = sx / m, sy / m, sz / m
+            t[_ZNEAR], t[_N], t[_AREA], t[_NEAR], t[_EDGE], t[_CUT] = z_near, n, area, near_area, edge, cut
+            rows += 1
+            k += 1
+    # Score every candidate: near-part area (up to a hand's) × how freely it ends × how near it is.
+    best = best_t = -1.0
+    pick = pick_t = -1
+    for j in range(rows):
+        r = table[j]
+        free = r[_EDGE] / max(r[_EDGE] + r[_CUT], 1.0)
+        # A hand touching the body loses much of its free outline: the outline alone at most halves.
+        shape = min(r[_NEAR] / hand_area_mm2, 1.0) * 0.5 * (1.0 + free)
+        score = shape * np.exp(-(r[_ZNEAR] - table[0, _ZNEAR]) / depth_scale)
+        r[_SCORE] = score
+        if score > best:
+            best, pick = score, j
+        if tracking and shape > best_t:
+            dx, dy, dz = r[_X] - last[0], r[_Y] - last[1], r[_Z] - last[2]
+            if dx * dx + dy * dy + dz * dz <= track_radius * track_radius:
+                best_t, pick_t = shape, j
+    info[7] = rows
+    tracked = False
+    if pick_t >= 0 and best_t >= track_min_score and table[pick_t, _SCORE] >= track_share * best:
+        pick, tracked = pick_t, True
+    if pick < 0:
+        return 0
+    # Pieces of one hand (fingers cut off the palm by a depth jump) have centres within one crop cube:
+    # the nearest of them (of two in one bin, the bigger) gives the centre, as it did in training.
+    w = table[pick]
+    rep = pick
+    for j in range(rows):
+        r = table[j]
+        if abs(r[_X] - w[_X]) > cube_half or abs(r[_Y] - w[_Y]) > cube_half or abs(r[_Z] - w[_Z]) > cube_half:
+            continue
+        q = table[rep]
+        if r[_ZNEAR] < q[_ZNEAR] or (r[_ZNEAR] == q[_ZNEAR] and r[_N] > q[_N]):
+            rep = j
+    r = table[rep]
+    out[0], out[1], out[2] = r[_X], r[_Y], r[_Z]
+    info[0], info[1], info[2] = w[_SCORE], w[_NEAR] / 100.0, w[_EDGE] / max(w[_EDGE] + w[_CUT], 1.0)
+    info[3], info[4], info[5], info[6] = r[_ZNEAR], 1.0 if tracked else 0.0, r[_N], w[_AREA] / 100.0
+    n_out = int(r[_N])
+    z_com = r[_ZNEAR] + com_band
     # Refine: mean of the valid pixels inside the cube around the centre (every other pixel).
     for _ in range(iters):
         zc = out[2]
@@ -161,7 +324,7 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
         for v in range(v0, v1, 2):
             for u in range(u0, u1, 2):
                 d = float(depth[v, u])
-                if d <= 0 or abs(d - zc) > cube_half or d >= z_near + com_band:
+                if d <= 0 or abs(d - zc) > cube_half or d >= z_com:
                     continue
                 x = (u - cx) * d / fx
                 y = (v - cy) * d / fy
@@ -174,7 +337,7 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
         if n == 0:
             break
         out[0], out[1], out[2] = sx / n, sy / n, sz / n
-    return out, best_n
+    return n_out
 
 
 @kernel
@@ -250,13 +413,38 @@ def crop_to_camera(crop_xyz: np.ndarray, centre_mm: np.ndarray, cube_mm: float, 
 
 
 class HandLocator:
-    """Finds the hand and crops it; owns its scratch buffers (one per thread)."""
+    """Finds the hand and crops it; owns its scratch buffers (one per thread, one per stream).
+
+    It remembers where the hand was (with ``config.track``): call :meth:`reset` when the frames
+    that follow are not a continuation of the last ones (a new stream, a jump in a replay, frames
+    drawn independently).
+    """
 
     def __init__(self, config: LocateConfig = DEFAULT_LOCATE, size: int = 64) -> None:
         self.config = config
         self.size = size
-        self._mask = np.zeros((1, 1), dtype=np.uint8)
+        self._label = np.zeros((1, 1), dtype=np.int32)
+        self._seed_bin = np.zeros((1, 1), dtype=np.int32)
         self._queue = np.zeros((1, 2), dtype=np.int64)
+        self._order = np.zeros(1, dtype=np.int64)
+        nbins = int((config.z_max_mm - config.z_min_mm) / BIN_MM) + 1
+        self._bins = np.zeros((3, nbins + 1), dtype=np.int64)
+        self._table = np.zeros((1, _CANDIDATE_COLUMNS))
+        self._out = np.zeros(3)
+        self._info = np.zeros(len(INFO_FIELDS))
+        self._last = np.zeros(3)
+        self._has_last = False
+
+    def reset(self) -> None:
+        """Forget where the hand was: the next frame is searched in full."""
+        self._has_last = False
+
+    @property
+    def last_info(self) -> dict[str, float]:
+        """What the last :meth:`locate` chose (``INFO_FIELDS``: its score, near-part area cm²,
+        ends-freely share, seed depth mm, whether the tracked search gave it, grid pixels,
+        area cm², candidates scored); all 0 but ``blobs`` when it found no hand."""
+        return dict(zip(INFO_FIELDS, self._info.tolist(), strict=True))
 
     def locate(self, depth_mm: np.ndarray, intrinsics: Intrinsics) -> np.ndarray | None:
         """Centre of the hand (3,) mm, camera frame, or None when there is no hand.
@@ -268,19 +456,26 @@ class HandLocator:
         c = self.config
         H, W = depth_mm.shape
         gh, gw = (H + c.step - 1) // c.step, (W + c.step - 1) // c.step
-        if self._mask.shape != (gh, gw):
-            self._mask = np.zeros((gh, gw), dtype=np.uint8)
+        if self._label.shape != (gh, gw):
+            self._label = np.zeros((gh, gw), dtype=np.int32)
+            self._seed_bin = np.zeros((gh, gw), dtype=np.int32)
             self._queue = np.zeros((gh * gw, 2), dtype=np.int64)
+            self._order = np.zeros(gh * gw, dtype=np.int64)
+            self._table = np.zeros((gh * gw // max(c.min_pixels, 1) + 1, _CANDIDATE_COLUMNS))
         K = intrinsics
-        centre, n = _locate(depth_mm, K.fx, K.fy, K.cx, K.cy, c.z_min_mm, c.z_max_mm, c.band_mm,
-                            c.com_band_mm, c.continuity_mm, c.step, c.min_support, c.min_pixels, c.cube_mm / 2,
-                            c.refine_iters, self._mask, self._queue)
-        if n < c.min_pixels or not np.all(np.isfinite(centre)) or centre[2] <= 0:
+        tracking = c.track and self._has_last
+        n = _locate(depth_mm, K.fx, K.fy, K.cx, K.cy, c.z_min_mm, c.z_max_mm, c.band_mm, c.com_band_mm,
+                    c.continuity_mm, c.step, c.min_support, c.min_pixels, c.max_area_m2 * 1e6, c.cube_mm / 2,
+                    c.refine_iters, c.solid_fraction, c.hand_area_cm2 * 100.0, c.depth_scale_mm, tracking,
+                    self._last, c.track_radius_mm, c.track_min_score, c.track_share, self._label, self._seed_bin,
+                    self._queue, self._order, self._bins, self._table, self._out, self._info)
+        centre = self._out
+        if n == 0 or not np.all(np.isfinite(centre)) or centre[2] <= 0:
+            self._has_last = False
             return None
-        # The blob's area at its depth: every grid pixel covers (step · z / f)² mm².
-        if n * (c.step * centre[2]) ** 2 / (K.fx * K.fy) > c.max_area_m2 * 1e6:
-            return None
-        return centre
+        self._last[:] = centre
+        self._has_last = True
+        return centre.copy()
 
     def crop(self, depth_mm: np.ndarray, intrinsics: Intrinsics, centre_mm: np.ndarray,
              out: np.ndarray | None = None, fine: np.ndarray | None = None) -> HandCrop:

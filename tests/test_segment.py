@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from hhpe.models.camera import NYU_KINECT
-from hhpe.pipeline.segment import HandLocator, camera_to_crop, crop_to_camera
+from hhpe.pipeline.segment import HandLocator, LocateConfig, camera_to_crop, crop_to_camera
 from hhpe.replay.sources import open_source
 
 
@@ -69,3 +69,60 @@ def test_crop_coordinates_round_trip():
     q = camera_to_crop(p, centre, 300.0, NYU_KINECT)
     np.testing.assert_allclose(crop_to_camera(q, centre, 300.0, NYU_KINECT), p, atol=1e-9)
     np.testing.assert_allclose(camera_to_crop(centre[None], centre, 300.0, NYU_KINECT), 0, atol=1e-12)
+
+
+def _two_hands(z_left: int, z_right: int | None) -> np.ndarray:
+    """Two hand-sized slabs (about 90 × 120 mm at 600 mm) on no background; None: the left one only."""
+    depth = np.zeros((480, 640), np.uint16)
+    depth[180:300, 100:190] = z_left
+    if z_right is not None:
+        depth[180:300, 450:540] = z_right
+    return depth
+
+
+def _side(centre) -> str:
+    return "left" if NYU_KINECT.project(centre)[0] < 320 else "right"
+
+
+def test_tracking_keeps_the_hand_when_another_blob_scores_about_as_well():
+    loc = HandLocator()
+    assert _side(loc.locate(_two_hands(600, 590), NYU_KINECT)) == "right"    # the nearer, all else equal
+    loc.reset()
+    assert _side(loc.locate(_two_hands(600, None), NYU_KINECT)) == "left"
+    assert _side(loc.locate(_two_hands(600, 590), NYU_KINECT)) == "left"     # tracked
+    assert loc.last_info["tracked"] == 1.0
+    # Clearly better elsewhere (200 mm nearer): the full search wins even when tracking.
+    assert _side(loc.locate(_two_hands(600, 400), NYU_KINECT)) == "right"
+    loc.reset()
+    loc.locate(_two_hands(600, None), NYU_KINECT)
+    loc.reset()                                                                 # forgets the hand
+    assert _side(loc.locate(_two_hands(600, 590), NYU_KINECT)) == "right"
+    # A frame with no hand forgets it too.
+    loc.locate(_two_hands(600, None), NYU_KINECT)
+    assert loc.locate(np.zeros((480, 640), np.uint16), NYU_KINECT) is None
+    assert _side(loc.locate(_two_hands(600, 590), NYU_KINECT)) == "right"
+    off = HandLocator(LocateConfig(track=False))
+    off.locate(_two_hands(600, None), NYU_KINECT)
+    assert _side(off.locate(_two_hands(600, 590), NYU_KINECT)) == "right"
+
+
+def test_a_blob_that_goes_on_loses_to_one_that_ends_freely():
+    # A surface receding from the camera (an arm coming at it from the image corner, a body cut by
+    # the band) is nearer than the hand but does not end in depth edges.
+    depth = _two_hands(600, None)
+    ramp = np.linspace(560, 900, 300).astype(np.uint16)      # 340 mm deep over 300 px: cut by the band
+    depth[180:480, 400:640] = ramp[:, None]
+    loc = HandLocator()
+    assert _side(loc.locate(depth, NYU_KINECT)) == "left"
+    assert loc.last_info["free"] > 0.9
+
+
+def test_tracked_stream_is_localised_near_the_palm():
+    src = open_source("synthetic:nyu?seed=5&frames=200")
+    loc = HandLocator()
+    for i in range(0, 200, 4):
+        f = src[i]
+        centre = loc.locate(f.depth_mm, f.intrinsics)
+        assert centre is not None, i
+        palm = f.joints_mm[[0, 2, 3, 4, 5]].mean(axis=0)
+        assert np.linalg.norm(centre - palm) < 150, i

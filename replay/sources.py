@@ -5,6 +5,8 @@ URI grammar (options after ``?`` as ``key=value`` pairs joined by ``&``)::
     replay:nyu[:PATH][?split=test&view=1]    NYU hand pose dataset (bundled clip without PATH)
     replay:icvl:PATH[?split=test]           ICVL
     replay:msra:PATH[?subjects=P0,P1&gestures=1,IP]   MSRA 2015
+    replay:png:DIR[?unit_mm=U&fx=&fy=&cx=&cy=&fps=30&hand=right]   16-bit depth PNGs of any camera
+                                             (or the keys in DIR/camera.json; hhpe.replay.png)
     replay:PATH                              our own recording (a directory with meta.json)
     replay:PATH.mcap[?paced=1]               a depthai .mcap recording (host-only ReplayMessage)
     oak[:MXID][?fps=30&size=640x400]         a Luxonis OAK camera (hhpe.device.oak)
@@ -174,6 +176,7 @@ _BUILTIN_MODULES = (
     "hhpe.replay.nyu",
     "hhpe.replay.icvl",
     "hhpe.replay.msra",
+    "hhpe.replay.png",
     "hhpe.replay.recording",
     "hhpe.replay.synthetic",
     "hhpe.device.oak",

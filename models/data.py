@@ -86,6 +86,7 @@ def render_chunk(spec: ChunkSpec, out_dir: Path) -> Path:
         K = f.intrinsics
         data["camera"][k] = (K.fx, K.fy, K.cx, K.cy)
         data["joints_mm"][k] = f.joints_mm
+        loc.reset()  # independent frames: no tracking from one to the next
         centre = loc.locate(f.depth_mm, K)
         if centre is None:
             continue

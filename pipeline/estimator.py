@@ -262,7 +262,8 @@ class Estimator:
                         hand=self.hand, **self._extras(True))
 
     def reset(self) -> None:
-        """Forget what earlier frames taught (a new stream)."""
+        """Forget what earlier frames taught (a new stream): where the hand was, too."""
+        self.locator.reset()
 
     def _extras(self, posed: bool) -> dict:
         """Variant-specific fields of the Estimate (``posed``: the frame has joints)."""
@@ -455,6 +456,7 @@ class HierSA(Estimator):
         return joints
 
     def reset(self) -> None:
+        super().reset()
         self._last = None
 
 

@@ -73,3 +73,27 @@ def test_the_raised_hand_is_found_in_every_sr305_frame(track):
     assert len(dist) == 19
     far = {k: round(d, 1) for k, d in dist.items() if not d <= WITHIN_PX}
     assert not far, f"centres further than {WITHIN_PX} px from the marked palm: {far}"
+
+
+@needs_sr305
+def test_a_folder_of_sr305_pngs_streams_every_frame_with_its_hand(tmp_path):
+    """``hhpe-stream --source replay:png:…/20210326-231615?…`` as a user runs it: every frame is
+    published to a real ZeroMQ subscriber, each header names the hand (the folder does not say,
+    so the stream expects a right hand), and the raised hand is found in every frame."""
+    from hhpe.pipeline.client import subscribe
+    from hhpe.pipeline.stream import Stream, StreamConfig, run_stream
+
+    k = SR305_INTRINSICS
+    uri = (f"replay:png:{SR305 / '20210326-231615'}?unit_mm=0.125&fx={k.fx}&fy={k.fy}&cx={k.cx}&cy={k.cy}")
+    endpoint = f"ipc://{tmp_path / 's'}" if len(str(tmp_path)) < 90 else "tcp://127.0.0.1:5599"
+    stream = Stream(StreamConfig(source=uri, variant="hier_sa", fast=True, zmq_bind=endpoint, rerun="off",
+                                 wait_subscriber_s=20.0))
+    with subscribe(endpoint, timeout_s=20.0) as messages:
+        summary = run_stream(stream)
+        got = [next(messages) for _ in range(11)]
+    assert summary["frames_in"] == summary["published"] == 11 and summary["hand"] == "right"
+    assert [m.header["frame_index"] for m in got] == list(range(11))
+    assert all(m.header["hand"] == "right" for m in got), [m.header.get("hand") for m in got]
+    # A hand in every frame (``degraded`` only says a frame went over the latency budget).
+    assert all(m.status in ("ok", "degraded") for m in got), [m.status for m in got]
+    assert all(np.isfinite(m.joints).all() for m in got)

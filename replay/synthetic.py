@@ -17,7 +17,8 @@ left-hand set is the exact mirror image of frame i of the right-hand one, sensor
 see ``hhpe.replay.sampler``), ``emitter`` (``fixed``, the default: the sensor's projector or
 second camera on the preset's side; ``both``: on either side at random, each frame in ``iid``
 mode, each sequence otherwise: a hand and its mirror image then see the same shadows, which the
-run time's mirroring needs, and real cameras are mounted either way). The test sets take
+run time's mirroring needs, and real cameras are mounted either way; ``other``: on the other
+side from the preset's, what a mirrored frame shows the networks). The test sets take
 ``frames``, ``hand`` and ``emitter``.
 
 Frame ``i`` depends only on (preset, seed, mode, i): random access is deterministic.
@@ -38,8 +39,9 @@ from hhpe.replay.errors import SourceError
 from hhpe.replay.frame import Frame
 from hhpe.replay.sources import IndexedSource, SourceSpec, register_source
 
-#: Where a synthetic source's sensor has its emitter: the preset's side, or either at random.
-EMITTERS = ("fixed", "both")
+#: Where a synthetic source's sensor has its emitter: the preset's side, either at random, or
+#: the other side.
+EMITTERS = ("fixed", "both", "other")
 
 
 @dataclass(frozen=True)
@@ -94,7 +96,7 @@ class SyntheticSource(IndexedSource):
         if hand not in HAND_SIDES:
             raise SourceError(f"synthetic: hand must be 'right' or 'left', got {hand!r}")
         if emitter not in EMITTERS:
-            raise SourceError(f"synthetic: emitter must be 'fixed' or 'both', got {emitter!r}")
+            raise SourceError(f"synthetic: emitter must be one of {', '.join(EMITTERS)}, got {emitter!r}")
         if mode not in ("sequence", "iid"):
             raise SourceError(f"synthetic: mode must be 'sequence' or 'iid', got {mode!r}")
         if frames < 1:
@@ -112,11 +114,12 @@ class SyntheticSource(IndexedSource):
         self.fps = config.fps
         self.intrinsics = config.intrinsics
         self.emitter = emitter
-        # The preset's sensor and, for emitter=both, the same with its emitter on the other side.
-        self._renderers = [R.Renderer(config.intrinsics, config.sensor)]
+        # The preset's sensor and, for emitter=both, the same with its emitter on the other side
+        # (for emitter=other, that one alone).
+        other = replace(config.sensor, shadow_side=-config.sensor.shadow_side)
+        self._renderers = [R.Renderer(config.intrinsics, other if emitter == "other" else config.sensor)]
         if emitter == "both" and config.sensor.shadow_side:
-            self._renderers.append(R.Renderer(config.intrinsics,
-                                              replace(config.sensor, shadow_side=-config.sensor.shadow_side)))
+            self._renderers.append(R.Renderer(config.intrinsics, other))
         self._keyframes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._scene: R.Scene | None = None
         self._shape: HandShape | None = None

@@ -97,3 +97,20 @@ def test_every_preset_renders_a_hand(preset):
     assert hand.sum() > 300
     assert (s.frame.depth_mm[hand] > 0).mean() > 0.5
     assert s.frame.depth_mm.shape == src.intrinsics.shape
+
+
+def test_emitter_and_hand_options():
+    fixed = open_source("synthetic:nyu?mode=iid&frames=12&seed=4")
+    other = open_source("synthetic:nyu?mode=iid&frames=12&seed=4&emitter=other")
+    both = open_source("synthetic:nyu?mode=iid&frames=12&seed=4&emitter=both")
+    side = fixed[0].extras["emitter_side"]
+    assert side != 0 and all(fixed[i].extras["emitter_side"] == side for i in range(12))
+    assert all(other[i].extras["emitter_side"] == -side for i in range(12))
+    assert {both[i].extras["emitter_side"] for i in range(12)} == {side, -side}
+    # The same scene and hand either way: only the sensor's shadows differ.
+    np.testing.assert_array_equal(other[0].joints_mm, fixed[0].joints_mm)
+    assert (other[0].depth_mm != fixed[0].depth_mm).any()
+    assert open_source("synthetic:nyu-test?frames=2&emitter=other")[0].extras["emitter_side"] == -side
+    for uri in ("synthetic:nyu?hand=both", "synthetic:nyu?emitter=left", "synthetic:nyu-test?hand=x"):
+        with pytest.raises(SourceError):
+            open_source(uri)

@@ -162,6 +162,18 @@ _X, _Y, _Z, _ZNEAR, _N, _AREA, _NEAR, _EDGE, _CUT, _SCORE = range(10)
 _CANDIDATE_COLUMNS = 10
 
 
+@kernel(inline="always")
+def _neighbour(v, u, q):
+    """The ``q``-th (0..3) 4-neighbour of grid pixel (v, u): up, down, left, right."""
+    if q == 0:
+        return v - 1, u
+    if q == 1:
+        return v + 1, u
+    if q == 2:
+        return v, u - 1
+    return v, u + 1
+
+
 @kernel
 def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min_support, min_pixels,
             max_area_mm2, cube_half, iters, solid_fraction, hand_area_mm2, depth_scale, tracking, last,
@@ -210,15 +222,7 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
                     if seed_bin[v, u] >= 0:
                         near_area += dv * dv
                 for q in range(4):
-                    nv, nu = v, u
-                    if q == 0:
-                        nv = v - 1
-                    elif q == 1:
-                        nv = v + 1
-                    elif q == 2:
-                        nu = u - 1
-                    else:
-                        nu = u + 1
+                    nv, nu = _neighbour(v, u, q)
                     if nv < 0 or nv >= gh or nu < 0 or nu >= gw or label[nv, nu] >= 0:
                         continue
                     dn = float(depth[nv * step, nu * step])
@@ -242,15 +246,7 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
                 if dv >= z_com:
                     continue
                 for q in range(4):
-                    nv, nu = v, u
-                    if q == 0:
-                        nv = v - 1
-                    elif q == 1:
-                        nv = v + 1
-                    elif q == 2:
-                        nu = u - 1
-                    else:
-                        nu = u + 1
+                    nv, nu = _neighbour(v, u, q)
                     if nv < 0 or nv >= gh or nu < 0 or nu >= gw:
                         cut += 1
                         continue

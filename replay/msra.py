@@ -34,6 +34,7 @@ from hhpe.replay.native import (
     check_index,
     dataset_frame,
     parse_rows,
+    read_bytes,
     read_label_lines,
     require_dir,
 )
@@ -68,12 +69,7 @@ def read_msra_bin(path: Path, intrinsics: Intrinsics = MSRA_CAMERA) -> np.ndarra
         DatasetFormatError: truncated header or data, trailing bytes, an image size other
             than ``intrinsics``', or a box outside the image.
     """
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise DatasetNotFoundError(path, "MSRA depth file not found") from None
-    except OSError as e:
-        raise DatasetFormatError(path, f"cannot read MSRA depth file: {e.strerror or e}") from None
+    data = read_bytes(path, "MSRA depth file")
     if len(data) < _HEADER_BYTES:
         raise DatasetFormatError(path, f"truncated: {len(data)} bytes, shorter than the "
                                        f"{_HEADER_BYTES}-byte header")

@@ -191,6 +191,36 @@ def _describe(img: np.ndarray) -> str:
     return f"{img.dtype} with {channels} channel(s), {img.shape[1]}x{img.shape[0]}"
 
 
+def read_bytes(path: Path, what: str) -> bytes:
+    """The bytes of ``path``; ``DatasetNotFoundError`` when it is missing, ``DatasetFormatError``
+    when it cannot be read (``what`` names the file's kind in the message)."""
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise DatasetNotFoundError(path, f"{what} not found") from None
+    except OSError as e:
+        raise DatasetFormatError(path, f"cannot read {what}: {e.strerror or e}") from None
+
+
+def decode_png(path: Path, what: str) -> np.ndarray:
+    """A PNG exactly as stored (``cv2.IMREAD_UNCHANGED``), any dtype and shape.
+
+    Raises:
+        DatasetNotFoundError: the file does not exist.
+        DatasetFormatError: not a PNG, truncated or undecodable.
+    """
+    data = read_bytes(path, what)
+    if not data.startswith(PNG_SIGNATURE):
+        raise DatasetFormatError(path, f"{what} is not a PNG file (bad signature, {len(data)} bytes)")
+    if not data.endswith(PNG_IEND):
+        raise DatasetFormatError(path, f"{what} is truncated ({len(data)} bytes, not ending with the "
+                                       f"IEND chunk)")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DatasetFormatError(path, f"{what} is corrupt (OpenCV cannot decode it)")
+    return img
+
+
 def read_png(path: Path, *, shape: tuple[int, ...], dtype: type[np.generic], what: str) -> np.ndarray:
     """Read a PNG exactly as stored (``cv2.IMREAD_UNCHANGED``) and check it.
 
@@ -204,20 +234,7 @@ def read_png(path: Path, *, shape: tuple[int, ...], dtype: type[np.generic], wha
         DatasetNotFoundError: the file does not exist.
         DatasetFormatError: not a PNG, truncated, undecodable, or of another dtype or shape.
     """
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise DatasetNotFoundError(path, f"{what} not found") from None
-    except OSError as e:
-        raise DatasetFormatError(path, f"cannot read {what}: {e.strerror or e}") from None
-    if not data.startswith(PNG_SIGNATURE):
-        raise DatasetFormatError(path, f"{what} is not a PNG file (bad signature, {len(data)} bytes)")
-    if not data.endswith(PNG_IEND):
-        raise DatasetFormatError(path, f"{what} is truncated ({len(data)} bytes, not ending with the "
-                                       f"IEND chunk)")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise DatasetFormatError(path, f"{what} is corrupt (OpenCV cannot decode it)")
+    img = decode_png(path, what)
     if img.dtype != dtype or img.shape != shape:
         want = _describe(np.empty(shape, dtype))
         raise DatasetFormatError(path, f"{what} is {_describe(img)}; expected {want}")

@@ -35,13 +35,12 @@ import math
 import os
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from hhpe.models.camera import Intrinsics
 from hhpe.replay.errors import DatasetFormatError, DatasetNotFoundError, SourceError
 from hhpe.replay.frame import Frame
-from hhpe.replay.native import NOMINAL_FPS, PNG_IEND, PNG_SIGNATURE, check_index, require_dir
+from hhpe.replay.native import NOMINAL_FPS, check_index, decode_png, require_dir
 from hhpe.replay.sources import IndexedSource, SourceSpec, register_source
 
 #: The sidecar of a PNG folder: its camera, in the keys of :data:`KEYS`.
@@ -106,19 +105,7 @@ class PngFolderSource(IndexedSource):
     @staticmethod
     def _decode(path: Path) -> np.ndarray:
         """The PNG's counts, (H, W) uint16, exactly as stored."""
-        try:
-            data = path.read_bytes()
-        except FileNotFoundError:
-            raise DatasetNotFoundError(path, "depth PNG not found (removed since the folder was listed?)") from None
-        except OSError as e:
-            raise DatasetFormatError(path, f"cannot read the depth PNG: {e.strerror or e}") from None
-        if not data.startswith(PNG_SIGNATURE):
-            raise DatasetFormatError(path, f"is not a PNG file (bad signature, {len(data)} bytes)")
-        if not data.endswith(PNG_IEND):
-            raise DatasetFormatError(path, f"is a truncated PNG ({len(data)} bytes, not ending with the IEND chunk)")
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise DatasetFormatError(path, "is a corrupt PNG (OpenCV cannot decode it)")
+        img = decode_png(path, "depth PNG")
         if img.ndim != 2:
             kind = "colour" if img.shape[2] >= 3 else "grey + alpha"
             raise DatasetFormatError(path, f"is a {img.shape[2]}-channel ({kind}) PNG; a depth PNG has one "

@@ -31,32 +31,32 @@ from __future__ import annotations
 
 import datetime as _dt
 import os
-import threading
-from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
+from hhpe.device.reconnect import (  # noqa: F401 (re-exported: hhpe.device.oak's public names)
+    DEFAULT_RECONNECT,
+    STATUS_HISTORY,
+    DeviceDescription,
+    DeviceGone,
+    DeviceLostError,
+    DeviceNotFoundError,
+    DeviceState,
+    DeviceStatus,
+    ReconnectingSource,
+    ReconnectPolicy,
+)
 from hhpe.models.camera import Intrinsics
 from hhpe.replay.errors import SourceError
 from hhpe.replay.frame import Frame
-from hhpe.replay.sources import Source, SourceSpec, register_source
+from hhpe.replay.sources import SourceSpec, register_source
 
 #: Queue size of the depth output: the newest frame only (latest-frame semantics on the host).
 OUTPUT_QUEUE_SIZE = 1
-#: Statuses an OakSource keeps in ``status_history``.
-STATUS_HISTORY = 256
-
-
-class DeviceNotFoundError(SourceError):
-    """No OAK is connected (or not the one asked for)."""
-
-
-class DeviceLostError(SourceError):
-    """The OAK went away and did not come back within the reconnect policy."""
 
 
 def import_depthai() -> Any:
@@ -157,61 +157,6 @@ class OakConfig:
     first_frame_timeout_s: float = 15.0  # the same for a session's first frame (the device boots)
 
 
-@dataclass(frozen=True)
-class ReconnectPolicy:
-    """Exponential backoff between reconnect attempts.
-
-    Attempt ``k`` (from 1) waits ``min(initial_delay_s * factor**(k-1), max_delay_s)`` seconds
-    first; after ``max_attempts`` failed attempts (None: never) the source gives up.
-    """
-
-    initial_delay_s: float = 0.5
-    factor: float = 2.0
-    max_delay_s: float = 5.0
-    max_attempts: int | None = 30
-
-    def __post_init__(self) -> None:
-        if self.initial_delay_s < 0 or self.max_delay_s < 0 or self.factor < 1:
-            raise ValueError(f"bad reconnect policy {self}: delays must be >= 0 and factor >= 1")
-        if self.max_attempts is not None and self.max_attempts < 1:
-            raise ValueError(f"max_attempts must be >= 1 or None, got {self.max_attempts}")
-
-    def delay_s(self, attempt: int) -> float:
-        """Seconds to wait before attempt ``attempt`` (1-based)."""
-        if attempt < 1:
-            raise ValueError(f"attempts count from 1, got {attempt}")
-        # Bounded exponent: a policy that runs forever must not overflow the float.
-        return min(self.initial_delay_s * self.factor ** min(attempt - 1, 64), self.max_delay_s)
-
-
-DeviceState = Literal["connecting", "streaming", "reconnecting", "lost", "closed"]
-
-
-@dataclass(frozen=True)
-class DeviceStatus:
-    """Where the device connection stands, for the stream to publish.
-
-    ``attempt`` and ``retry_in_s`` are set while reconnecting; ``message`` is one line.
-    """
-
-    state: DeviceState
-    message: str
-    device_id: str | None = None
-    attempt: int = 0
-    retry_in_s: float | None = None
-
-
-@dataclass(frozen=True)
-class DeviceDescription:
-    """One OAK as depthai lists it."""
-
-    device_id: str
-    name: str = ""
-    state: str = ""
-    protocol: str = ""
-    platform: str = ""
-
-
 class OakSession:
     """An open device pipeline: its depth output queue and what stops it.
 
@@ -248,10 +193,6 @@ class OakSession:
             self.queue.close()
         except RuntimeError:
             pass
-
-
-class DeviceGone(Exception):
-    """Raised by :meth:`OakSession.get` when the device stops delivering (internal to this module)."""
 
 
 DeviceFinder = Callable[[], list[DeviceDescription]]
@@ -314,8 +255,9 @@ def open_device(device_id: str | None, config: OakConfig, record_mcap: Path | No
 
 # -- the source --------------------------------------------------------------------------------
 
-class OakSource(Source):
-    """Depth frames from an OAK, reconnecting after an unplug (see the module docstring).
+class OakSource(ReconnectingSource):
+    """Depth frames from an OAK, reconnecting after an unplug (see the module docstring and
+    :class:`~hhpe.device.reconnect.ReconnectingSource`).
 
     Args:
         device_id: MXID / device id to open; None for the first one found.
@@ -340,34 +282,18 @@ class OakSource(Source):
     name = "oak"
 
     def __init__(self, device_id: str | None = None, *, config: OakConfig = OakConfig(),
-                 reconnect: ReconnectPolicy = ReconnectPolicy(), record_mcap: str | Path | None = None,
+                 reconnect: ReconnectPolicy = DEFAULT_RECONNECT, record_mcap: str | Path | None = None,
                  on_status: Callable[[DeviceStatus], None] | None = None,
                  find: DeviceFinder | None = None, open_session: SessionOpener | None = None) -> None:
-        self.device_id = device_id
         self.name = f"oak:{device_id}" if device_id else "oak"
         self.config = config
         self.fps = config.fps
-        self.policy = reconnect
         self.record_mcap = None if record_mcap is None else Path(record_mcap)
-        self.on_status = on_status
         # Looked up at call time, so a test can replace the module's functions for a whole CLI run.
         self._find = find or (lambda: find_devices())
         self._open = open_session or (lambda *args: open_device(*args))
-        self._stop = threading.Event()
-        self._lock = threading.Lock()
-        self._sessions = 0
-        self._session: OakSession | None = None
-        self._history: deque[DeviceStatus] = deque(maxlen=STATUS_HISTORY)
-        self.reconnects = 0
-        self.status = DeviceStatus("connecting", f"{self._label()} opening", device_id)
-        self._check_present()
-        self.device_info = self._open_session().device_info
-        self._set_status(DeviceStatus("streaming", f"{self._label()} streaming", self.device_id))
-
-    @property
-    def status_history(self) -> list[DeviceStatus]:
-        """The last ``STATUS_HISTORY`` statuses reported, oldest first."""
-        return list(self._history)
+        super().__init__(device_id, reconnect=reconnect, frame_timeout_s=config.frame_timeout_s,
+                         first_frame_timeout_s=config.first_frame_timeout_s, on_status=on_status)
 
     def _label(self) -> str:
         return f"OAK {self.device_id}" if self.device_id else "OAK"
@@ -388,93 +314,11 @@ class OakSource(Source):
             return self.record_mcap
         return self.record_mcap.with_suffix(f".{self._sessions}{self.record_mcap.suffix}")
 
-    def _open_session(self) -> OakSession:
-        """Open a session and make it current; DeviceGone if the source was closed meanwhile."""
-        session = self._open(self.device_id, self.config, self._mcap_path())
-        self._sessions += 1
-        with self._lock:
-            closed = self._stop.is_set()
-            if not closed:
-                self._session = session
-        if closed:
-            session.close()
-            raise DeviceGone("closed")
-        return session
+    def _start_session(self) -> OakSession:
+        return self._open(self.device_id, self.config, self._mcap_path())
 
-    def _set_status(self, status: DeviceStatus) -> None:
-        self.status = status
-        self._history.append(status)
-        if self.on_status is not None:
-            self.on_status(status)
-
-    def _reconnect(self, reason: str) -> bool:
-        """Open a new session after a loss; False when the source was closed meanwhile.
-
-        Raises DeviceLostError when the policy's attempts run out.
-        """
-        attempt = 0
-        last_error = reason
-        while True:
-            attempt += 1
-            if self.policy.max_attempts is not None and attempt > self.policy.max_attempts:
-                msg = (f"{self._label()} lost ({reason}) and not back after {self.policy.max_attempts} "
-                       f"attempts (last: {last_error})")
-                self._set_status(DeviceStatus("lost", msg, self.device_id, attempt - 1))
-                raise DeviceLostError(f"{self.name}: {msg}")
-            delay = self.policy.delay_s(attempt)
-            self._set_status(DeviceStatus("reconnecting", f"{self._label()} lost ({reason}); attempt {attempt} "
-                                          f"in {delay:g} s", self.device_id, attempt, delay))
-            if self._stop.wait(delay):
-                return False
-            try:
-                self._check_present()
-                session = self._open_session()
-            except DeviceGone:
-                return False
-            except SourceError as e:  # DeviceNotFoundError included: not back yet
-                last_error = str(e)
-                continue
-            self.reconnects += 1
-            self.device_info = session.device_info
-            self._set_status(DeviceStatus("streaming", f"{self._label()} back after {attempt} attempt"
-                                          f"{'s' if attempt > 1 else ''}", self.device_id, attempt))
-            return True
-
-    def __iter__(self) -> Iterator[Frame]:
-        """Frames until :meth:`close`; raises :class:`DeviceLostError` if the device does not come back."""
-        index = 0
-        fresh: OakSession | None = None   # the last session that delivered a frame
-        while not self._stop.is_set():
-            session = self._session
-            if session is None:
-                return
-            timeout = self.config.frame_timeout_s if session is fresh else self.config.first_frame_timeout_s
-            try:
-                msg = session.get(timeout)
-            except DeviceGone as e:
-                if self._stop.is_set():
-                    return
-                with self._lock:
-                    if self._session is session:
-                        self._session = None
-                session.close()
-                if not self._reconnect(str(e)):
-                    return
-                continue
-            fresh = session
-            yield frame_from_imgframe(msg, index=index, source=self.name)
-            index += 1
-
-    def close(self) -> None:
-        """Stop the device pipeline; an iteration in another thread ends. Idempotent."""
-        with self._lock:
-            first = not self._stop.is_set()
-            self._stop.set()
-            session, self._session = self._session, None
-        if session is not None:
-            session.close()
-        if first:
-            self._set_status(DeviceStatus("closed", f"{self._label()} closed", self.device_id))
+    def _frame(self, session: OakSession, msg: Any, index: int) -> Frame:
+        return frame_from_imgframe(msg, index=index, source=self.name)
 
 
 def _parse_size(spec: SourceSpec, raw: str) -> tuple[int, int]:

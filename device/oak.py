@@ -40,6 +40,7 @@ import numpy as np
 
 from hhpe.device.reconnect import (  # noqa: F401 (re-exported: hhpe.device.oak's public names)
     DEFAULT_RECONNECT,
+    RECONNECT_OPTIONS,
     STATUS_HISTORY,
     DeviceDescription,
     DeviceGone,
@@ -49,6 +50,8 @@ from hhpe.device.reconnect import (  # noqa: F401 (re-exported: hhpe.device.oak'
     DeviceStatus,
     ReconnectingSource,
     ReconnectPolicy,
+    float_option,
+    policy_from_spec,
 )
 from hhpe.models.camera import Intrinsics
 from hhpe.replay.errors import SourceError
@@ -332,38 +335,19 @@ def _parse_size(spec: SourceSpec, raw: str) -> tuple[int, int]:
     return size
 
 
-def _float_option(spec: SourceSpec, key: str, default: float, *, minimum: float) -> float:
-    raw = spec.option(key)
-    if raw is None:
-        return default
-    try:
-        value = float(raw)
-    except ValueError:
-        raise SourceError(f"{spec.uri}: option {key}={raw!r} is not a number") from None
-    if not value >= minimum:
-        raise SourceError(f"{spec.uri}: option {key} must be >= {minimum:g}, got {raw}")
-    return value
-
-
 def config_from_spec(spec: SourceSpec) -> tuple[OakConfig, ReconnectPolicy]:
     """The device configuration and reconnect policy of an ``oak[:MXID]?...`` URI.
 
     Raises ``SourceError`` for unknown or malformed options.
     """
-    spec.check_options({"fps", "size", "preset", "attempts", "backoff", "max_backoff", "timeout"})
+    spec.check_options({"fps", "size", "preset", "timeout", *RECONNECT_OPTIONS})
     config = OakConfig(
         size=_parse_size(spec, spec.option("size", "640x400")),
-        fps=_float_option(spec, "fps", 30.0, minimum=1.0),
+        fps=float_option(spec, "fps", 30.0, minimum=1.0),
         preset=spec.option("preset", "DEFAULT").upper(),
-        frame_timeout_s=_float_option(spec, "timeout", 2.0, minimum=0.05),
+        frame_timeout_s=float_option(spec, "timeout", 2.0, minimum=0.05),
     )
-    attempts = spec.int_option("attempts", 30)
-    if attempts < 0:
-        raise SourceError(f"{spec.uri}: attempts must be >= 0 (0 = forever), got {attempts}")
-    policy = ReconnectPolicy(initial_delay_s=_float_option(spec, "backoff", 0.5, minimum=0.0),
-                             max_delay_s=_float_option(spec, "max_backoff", 5.0, minimum=0.0),
-                             max_attempts=attempts or None)
-    return config, policy
+    return config, policy_from_spec(spec)
 
 
 @register_source("oak")

@@ -20,7 +20,7 @@ from typing import Any, Literal, Protocol
 
 from hhpe.replay.errors import SourceError
 from hhpe.replay.frame import Frame
-from hhpe.replay.sources import Source
+from hhpe.replay.sources import Source, SourceSpec
 
 #: Statuses a ReconnectingSource keeps in ``status_history``.
 STATUS_HISTORY = 256
@@ -94,6 +94,38 @@ class DeviceDescription:
     state: str = ""
     protocol: str = ""
     platform: str = ""
+
+
+#: The URI options of :func:`policy_from_spec`, which every camera source takes.
+RECONNECT_OPTIONS = frozenset({"attempts", "backoff", "max_backoff"})
+
+
+def float_option(spec: SourceSpec, key: str, default: float, *, minimum: float) -> float:
+    """A numeric URI option (``default`` when absent); raises ``SourceError`` if malformed or < ``minimum``."""
+    raw = spec.option(key)
+    if raw is None:
+        return default
+    try:
+        value = float(raw)
+    except ValueError:
+        raise SourceError(f"{spec.uri}: option {key}={raw!r} is not a number") from None
+    if not value >= minimum:
+        raise SourceError(f"{spec.uri}: option {key} must be >= {minimum:g}, got {raw}")
+    return value
+
+
+def policy_from_spec(spec: SourceSpec) -> ReconnectPolicy:
+    """The reconnect policy of a camera URI: ``attempts`` (before giving up, default 30; 0 = forever),
+    ``backoff`` (first delay, s, default 0.5), ``max_backoff`` (s, default 5).
+
+    Raises ``SourceError`` for malformed values.
+    """
+    attempts = spec.int_option("attempts", 30)
+    if attempts < 0:
+        raise SourceError(f"{spec.uri}: attempts must be >= 0 (0 = forever), got {attempts}")
+    return ReconnectPolicy(initial_delay_s=float_option(spec, "backoff", 0.5, minimum=0.0),
+                           max_delay_s=float_option(spec, "max_backoff", 5.0, minimum=0.0),
+                           max_attempts=attempts or None)
 
 
 class DeviceSession(Protocol):

@@ -9,7 +9,10 @@ URI grammar (options after ``?`` as ``key=value`` pairs joined by ``&``)::
                                              (or the keys in DIR/camera.json; hhpe.replay.png)
     replay:PATH                              our own recording (a directory with meta.json)
     replay:PATH.mcap[?paced=1]               a depthai .mcap recording (host-only ReplayMessage)
+    replay:bag:FILE[?paced=0]                a RealSense .bag / .db3 recording (hhpe.device.realsense)
     oak[:MXID][?fps=30&size=640x400]         a Luxonis OAK camera (hhpe.device.oak)
+    realsense[:SERIAL][?width=640&height=480&fps=30&filters=spatial,temporal,holes&hand=unknown]
+                                             an Intel RealSense camera (hhpe.device.realsense)
     synthetic[:PRESET][?seed=0&frames=1000]  the synthetic renderer
 
 A module registers a factory with ``@register_source("replay:nyu")``; the factory receives the
@@ -187,6 +190,7 @@ _BUILTIN_MODULES = (
     "hhpe.replay.recording",
     "hhpe.replay.synthetic",
     "hhpe.device.oak",
+    "hhpe.device.realsense",
 )
 _builtins_loaded = False
 

@@ -47,6 +47,7 @@ a missing or unreadable recording, opening raises one typed one-line error.
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -473,10 +474,43 @@ def _reason(e: RuntimeError) -> str:
     return text.partition("Reason: ")[2] or text
 
 
+class _HandOff:
+    """SDK frames handed from the playback's thread to the reader through a small blocking queue.
+
+    The callback blocks while the queue is full, which holds the (non-real-time) playback back:
+    a slow reader loses no frame. ``try_wait_for_frame`` is the SDK's frame-queue call, so a
+    :class:`RealSenseSession` reads it.
+    """
+
+    def __init__(self, size: int = 4) -> None:
+        self._queue: queue.Queue[Any] = queue.Queue(maxsize=size)
+        self.closed = threading.Event()
+
+    def put(self, frame: Any) -> None:
+        while not self.closed.is_set():
+            try:
+                self._queue.put(frame, timeout=POLL_S)
+                return
+            except queue.Full:
+                continue
+
+    def try_wait_for_frame(self, timeout_ms: int) -> tuple[bool, Any]:
+        try:
+            return True, self._queue.get(timeout=timeout_ms / 1000)
+        except queue.Empty:
+            return False, None
+
+    def empty(self) -> bool:
+        return self._queue.empty()
+
+
 class BagSource(Source):
     """Depth frames of a RealSense recording (``.bag`` or ``.db3``), played by the SDK (module docstring).
 
-    Iterating again plays the file again; frames are numbered from 0 in file order.
+    Iterating again plays the file again; frames are numbered from 0 in file order. The file is
+    opened as a playback device (``context.load_device``) whose ``set_real_time`` is set before its
+    depth sensor starts: set after ``pipeline.start``, as with ``config.enable_device_from_file``,
+    it comes too late (measured: a second playback of the same file then delivered only its last frame).
 
     Raises (at open):
         RealSenseUnavailableError: pyrealsense2 is missing or cannot load.
@@ -497,49 +531,42 @@ class BagSource(Source):
         self.hand = hand
         self.dropped_frames = 0
         self._lock = threading.Lock()
-        self._pipeline: Any = None
+        self._playing: tuple[Any, _HandOff] | None = None
         self._closed = False
-        pipeline, profile = self._start()   # once now, so that a bad file fails at open
-        try:
-            depth = self._depth_profile(profile)
-            self.fps: float | None = float(depth.fps()) or None
-            dev = profile.get_device()
-            rs = import_realsense()
-            self.device = {"name": _info(rs, dev, "name"), "device_id": _info(rs, dev, "serial_number"),
-                           "duration_s": dev.as_playback().get_duration().total_seconds()}
-        finally:
-            pipeline.stop()
-
-    def _start(self) -> tuple[Any, Any]:
         rs = import_realsense()
-        cfg = rs.config()
-        pipeline = rs.pipeline()
+        dev, _, profile = self._load()   # now, so that a bad file fails at open
+        self.fps: float | None = float(profile.fps()) or None
+        self.device = {"name": _info(rs, dev, "name"), "device_id": _info(rs, dev, "serial_number"),
+                       "duration_s": dev.as_playback().get_duration().total_seconds()}
+
+    def _load(self) -> tuple[Any, Any, Any]:
+        """(playback device, its depth sensor, the z16 depth profile) of the file."""
+        rs = import_realsense()
         try:
-            cfg.enable_device_from_file(str(self.path), repeat_playback=False)
-            profile = pipeline.start(cfg)
+            dev = rs.context().load_device(str(self.path))
         except RuntimeError as e:
             raise DatasetFormatError(self.path, f"the RealSense SDK cannot play it ({_reason(e)})") from None
-        profile.get_device().as_playback().set_real_time(self.paced)
-        return pipeline, profile
-
-    def _depth_profile(self, profile: Any) -> Any:
-        rs = import_realsense()
-        for s in profile.get_streams():
-            if s.stream_type() == rs.stream.depth and s.format() == rs.format.z16:
-                return s
-        raise DatasetFormatError(self.path, f"holds no z16 depth stream (it has "
-                                            f"{', '.join(s.stream_name() for s in profile.get_streams()) or 'none'})")
+        streams = []
+        for sensor in dev.query_sensors():
+            for p in sensor.get_stream_profiles():
+                streams.append(p.stream_name())
+                if p.stream_type() == rs.stream.depth and p.format() == rs.format.z16:
+                    return dev, sensor, p
+        raise DatasetFormatError(self.path, f"holds no z16 depth stream (it has {', '.join(streams) or 'none'})")
 
     def __iter__(self) -> Iterator[Frame]:
         rs = import_realsense()
-        pipeline, profile = self._start()
+        dev, sensor, profile = self._load()
+        playback = dev.as_playback()
+        playback.set_real_time(self.paced)
+        handoff = _HandOff()
         with self._lock:
             if self._closed:
-                pipeline.stop()
                 return
-            self._pipeline = pipeline
-        playback = profile.get_device().as_playback()
-        session = RealSenseSession(pipeline, device_info=self.device)
+            self._playing = (sensor, handoff)
+        sensor.open(profile)
+        sensor.start(handoff.put)
+        session = RealSenseSession(handoff, device_info=self.device)
         index = 0
         waited_s = 0.0
         try:
@@ -547,8 +574,8 @@ class BagSource(Source):
                 try:
                     frame = session.get(POLL_S)
                 except DeviceGone:
-                    # The SDK ends a playback by stopping it; frames still queued came before that.
-                    if self._closed or playback.current_status() == rs.playback_status.stopped:
+                    # The playback stops after handing over its last frame (the hand-off holds it back).
+                    if self._closed or (playback.current_status() == rs.playback_status.stopped and handoff.empty()):
                         return
                     waited_s += POLL_S
                     if waited_s >= REPLAY_STALL_S:
@@ -559,26 +586,30 @@ class BagSource(Source):
                 self.dropped_frames += session.dropped_before
                 yield frame_from_rs(frame, index=index, source=self.name, dropped_before=session.dropped_before,
                                     label=f"{self.path} frame {frame.get_frame_number()}")
+                del frame   # the SDK's frame pool is small: hold no frame longer than needed
                 index += 1
         finally:
             with self._lock:
-                self._pipeline = None
-            session.close()
-            try:
-                pipeline.stop()
-            except RuntimeError:   # close() stopped it already
-                pass
+                self._playing = None
+            _stop_playback(sensor, handoff)
 
     def close(self) -> None:
         """Stop a playback in progress (an iteration in another thread ends). Idempotent."""
         with self._lock:
             self._closed = True
-            pipeline = self._pipeline
-        if pipeline is not None:
-            try:
-                pipeline.stop()
-            except RuntimeError:
-                pass
+            playing, self._playing = self._playing, None
+        if playing is not None:
+            _stop_playback(*playing)
+
+
+def _stop_playback(sensor: Any, handoff: _HandOff) -> None:
+    """Stop a playback's sensor (idempotent): release the callback first, which may wait on the hand-off."""
+    handoff.closed.set()
+    try:
+        sensor.stop()
+        sensor.close()
+    except RuntimeError:   # already stopped
+        pass
 
 
 @register_source("replay:bag")

@@ -11,6 +11,7 @@ older SDK once (``tests/data/realsense_sw.bag``, see ``realsense_bag_fixture.py`
 
 from __future__ import annotations
 
+import builtins
 import subprocess
 import sys
 import threading
@@ -241,6 +242,19 @@ def test_missing_sdk_is_a_typed_error(monkeypatch):
         open_source("realsense")
     with pytest.raises(DeviceNotFoundError):   # the same class the CLI reports for a missing camera
         open_source("replay:bag:" + str(BAG))
+
+
+def test_an_sdk_that_cannot_load_says_why(monkeypatch):
+    real_import = builtins.__import__
+
+    def no_libusb(name, *args, **kwargs):   # what the wheel raises on a machine without libusb-1.0
+        if name == "pyrealsense2":
+            raise ImportError("libusb-1.0.so.0: cannot open shared object file: No such file or directory")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_libusb)
+    with pytest.raises(RealSenseUnavailableError, match=r"cannot load \(libusb-1\.0\.so\.0.*apt-get install libusb"):
+        import_realsense()
 
 
 def test_importing_the_registry_does_not_import_the_sdk():

@@ -34,7 +34,7 @@ def _replay_overlays(args: argparse.Namespace):
     if args.overlay is None:
         return None, None
     from hhpe.pipeline.overlay import overlay_dir
-    from hhpe.pipeline.stream_cli import choose_variant
+    from hhpe.pipeline.stream import choose_variant
 
     directory = overlay_dir(args.overlay)
     variant, notice = choose_variant(args.variant, args.models)

@@ -63,7 +63,6 @@ from typing import Any
 import numpy as np
 
 from hhpe.models.camera import Intrinsics
-from hhpe.pipeline.mirror import hand_in_view
 from hhpe.pipeline.smooth import OneEuroFilter, OneEuroParams
 from hhpe.replay.errors import DatasetFormatError, DatasetNotFoundError, HhpeError
 from hhpe.replay.frame import Frame
@@ -75,6 +74,8 @@ FALLBACK_VARIANT = "hier_sa"
 #: Frame rate assumed for a source that does not say (for the default budget and pacing).
 FALLBACK_FPS = 30.0
 HANDS = ("right", "left")
+#: Sources that are cameras: they pace themselves (never paced from their timestamps).
+LIVE_SCHEMES = ("oak", "realsense")
 DROP_REASONS = ("superseded", "stale", "unreadable", "estimator", "sink_full", "shutdown")
 #: Statuses a message can have (hhpe.pipeline.wire.STATUSES).
 STATUS_NAMES = ("ok", "degraded", "no_hand", "no_pose")
@@ -98,6 +99,18 @@ STAGE_SHARES: tuple[tuple[str, float], ...] = (
 )
 #: Stages that come after the estimator within a message's total (reserved from its deadline).
 _AFTER_ESTIMATE = ("smooth", "publish")
+
+
+def choose_variant(requested: str | None, models: str | None = None) -> tuple[str, str | None]:
+    """(variant, notice): ``requested``, or the default variant, or its fallback (with a notice)
+    while the default has no models (``models``: a model folder, None for the shipped ones)."""
+    if requested is not None:
+        return requested, None
+    from hhpe.pipeline.estimator import ModelSet, available_variants
+
+    if DEFAULT_VARIANT in available_variants(ModelSet(models)):
+        return DEFAULT_VARIANT, None
+    return FALLBACK_VARIANT, f"variant {DEFAULT_VARIANT} is not available (no models for it); using {FALLBACK_VARIANT}"
 
 
 class StreamError(HhpeError):
@@ -441,7 +454,8 @@ class StreamConfig:
 
     Attributes:
         source: source URI (``hhpe.replay.sources``).
-        variant: estimator variant (``hhpe.pipeline.estimator``).
+        variant: estimator variant (``hhpe.pipeline.estimator``); None: ``DEFAULT_VARIANT``, or
+            ``FALLBACK_VARIANT`` while the models have none for it (``choose_variant``).
         models: model folder (None: the shipped models).
         fast: replays as fast as the estimator takes them (no pacing, nothing dropped).
         loop: replays start again at the end.
@@ -461,7 +475,7 @@ class StreamConfig:
     """
 
     source: str = "replay:nyu"
-    variant: str = DEFAULT_VARIANT
+    variant: str | None = DEFAULT_VARIANT
     models: str | None = None
     fast: bool = False
     loop: bool = False
@@ -517,9 +531,8 @@ class Stream:
     """
 
     def __init__(self, config: StreamConfig, *, notify: Callable[[str], None] = lambda s: None) -> None:
-        from hhpe.pipeline.estimator import ModelSet, create_estimator
-        from hhpe.pipeline.rerun_sink import open_rerun
-        from hhpe.pipeline.zmq_sink import ZmqPublisher
+        # The source first, before the estimator's, ZeroMQ's and Rerun's imports (numba, onnxruntime,
+        # rerun: most of a second): a camera that is not there says so at once.
         from hhpe.replay.sources import IndexedSource, PreloadedSource, open_source, parse_uri
 
         self.config = config
@@ -531,7 +544,7 @@ class Stream:
         self._error: BaseException | None = None
         self.end_reason = "end_of_source"
         try:
-            live = parse_uri(config.source).scheme == "oak"
+            live = parse_uri(config.source).scheme in LIVE_SCHEMES
             self.source = open_source(config.source)
             self._closers.append(self.source.close)
             if getattr(self.source, "notice", None):
@@ -564,10 +577,19 @@ class Stream:
                 self.source.on_status = self._on_device_status
                 self._on_device_status(self.source.status)
             #: the hand in view: --hand, else the source's, else DEFAULT_HAND
+            from hhpe.pipeline.estimator import ModelSet, create_estimator
+            from hhpe.pipeline.mirror import hand_in_view
+            from hhpe.pipeline.rerun_sink import open_rerun
+            from hhpe.pipeline.zmq_sink import ZmqPublisher
+
             self.hand = hand_in_view(self.source, config.hand)
-            self.estimator = create_estimator(config.variant, ModelSet(config.models), hand=self.hand)
+            # The variant is chosen once the source is open: a missing camera stays a one-line error.
+            self.variant, notice = choose_variant(config.variant, config.models)
+            if notice:
+                notify(notice)
+            self.estimator = create_estimator(self.variant, ModelSet(config.models), hand=self.hand)
             if getattr(self.estimator, "needs_truth", False):
-                raise StreamError(f"variant {config.variant!r} passes on the ground truth (oracle=): "
+                raise StreamError(f"variant {self.variant!r} passes on the ground truth (oracle=): "
                                   "an hhpe-eval diagnostic, not for a stream")
             self.takes_deadline = "deadline" in inspect.signature(self.estimator).parameters
             self.publisher = ZmqPublisher(config.zmq_bind, insecure=config.zmq_insecure,
@@ -666,7 +688,7 @@ class Stream:
     def summary(self) -> dict[str, Any]:
         s = self.stats.summary()
         c = self.config
-        return {"source": c.source, "variant": c.variant, "hand": self.hand, "fast": c.fast, "loop": c.loop,
+        return {"source": c.source, "variant": self.variant, "hand": self.hand, "fast": c.fast, "loop": c.loop,
                 "smooth": None if c.smooth is None else c.smooth.__dict__, "end": self.end_reason,
                 "zmq_endpoint": self.publisher.endpoint,
                 "rerun": None if self.rerun is None else {"target": self.rerun.describe(),
@@ -850,7 +872,7 @@ class Stream:
                 status = "degraded"
         header: dict[str, Any] = {
             "frame_index": int(frame.index), "capture_ns": int(frame.capture_ns), "status": status,
-            "source": self.config.source, "variant": est.variant or self.config.variant, "hand": self.hand,
+            "source": self.config.source, "variant": est.variant or self.variant, "hand": self.hand,
             "latency_ms": {s: round(ms, 4) for s, ms in lat.items()},
         }
         if error is not None:

@@ -68,18 +68,6 @@ def _stop_on_signals(stop: Callable[[], bool]) -> Iterator[None]:
             signal.signal(sig, old)
 
 
-def choose_variant(requested: str | None, models: str | None = None) -> tuple[str, str | None]:
-    """(variant, notice): ``requested``, or the default variant, or its fallback (with a notice)
-    while the default has no models."""
-    if requested is not None:
-        return requested, None
-    from hhpe.pipeline.estimator import ModelSet, available_variants
-
-    if DEFAULT_VARIANT in available_variants(ModelSet(models)):
-        return DEFAULT_VARIANT, None
-    return FALLBACK_VARIANT, f"variant {DEFAULT_VARIANT} is not available (no models for it); using {FALLBACK_VARIANT}"
-
-
 def _stage_budget(text: str) -> tuple[str, float]:
     name, eq, ms = text.partition("=")
     try:
@@ -159,7 +147,7 @@ def summary_text(s: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _config(args: argparse.Namespace, variant: str, rerun: str) -> StreamConfig:
+def _config(args: argparse.Namespace, variant: str | None, rerun: str) -> StreamConfig:
     smooth = None
     if args.smooth:
         try:
@@ -196,7 +184,6 @@ def run_and_report(args: argparse.Namespace, *, prog: str, rerun: str, status_ev
 
     status = StatusLine(sys.stderr, every_s=status_every_s)
     _check_writable(args.summary_json)
-    variant, notice = choose_variant(args.variant, args.models)
     holder: dict[str, Stream] = {}
 
     def stop() -> bool:
@@ -206,9 +193,7 @@ def run_and_report(args: argparse.Namespace, *, prog: str, rerun: str, status_ev
         return True
 
     with _stop_on_signals(stop):
-        stream = holder["stream"] = Stream(_config(args, variant, rerun), notify=notify)
-        if notice:  # after the source opened: a missing camera stays a one-line error
-            notify(notice)
+        stream = holder["stream"] = Stream(_config(args, args.variant, rerun), notify=notify)
         status.hand = stream.hand
         if getattr(stream.estimator, "mirror", None) is not None:
             notify(f"{stream.hand} hand: mirrored for the networks, which were trained on "

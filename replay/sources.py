@@ -16,7 +16,8 @@ URI grammar (options after ``?`` as ``key=value`` pairs joined by ``&``)::
     synthetic[:PRESET][?seed=0&frames=1000]  the synthetic renderer
 
 A module registers a factory with ``@register_source("replay:nyu")``; the factory receives the
-parsed :class:`SourceSpec`.
+parsed :class:`SourceSpec`. The built-in ones are listed in ``BUILTIN_SCHEMES`` and imported
+when a URI of their scheme is first opened.
 """
 
 from __future__ import annotations
@@ -182,17 +183,19 @@ class SourceSpec:
 
 SourceFactory = Callable[[SourceSpec], Source]
 _REGISTRY: dict[str, SourceFactory] = {}
-_BUILTIN_MODULES = (
-    "hhpe.replay.nyu",
-    "hhpe.replay.icvl",
-    "hhpe.replay.msra",
-    "hhpe.replay.png",
-    "hhpe.replay.recording",
-    "hhpe.replay.synthetic",
-    "hhpe.device.oak",
-    "hhpe.device.realsense",
-)
-_builtins_loaded = False
+#: Where each built-in scheme's factory lives. A module is imported only when a URI of its scheme
+#: is opened, so a camera that is not there says so without waiting for numba and scipy to load.
+BUILTIN_SCHEMES: dict[str, str] = {
+    "replay:nyu": "hhpe.replay.nyu",
+    "replay:icvl": "hhpe.replay.icvl",
+    "replay:msra": "hhpe.replay.msra",
+    "replay:png": "hhpe.replay.png",
+    "replay:bag": "hhpe.device.realsense",
+    "replay": "hhpe.replay.recording",
+    "synthetic": "hhpe.replay.synthetic",
+    "oak": "hhpe.device.oak",
+    "realsense": "hhpe.device.realsense",
+}
 
 
 def register_source(scheme: str) -> Callable[[SourceFactory], SourceFactory]:
@@ -207,24 +210,28 @@ def register_source(scheme: str) -> Callable[[SourceFactory], SourceFactory]:
     return deco
 
 
-def _load_builtins() -> None:
-    global _builtins_loaded
-    if not _builtins_loaded:
-        for module in _BUILTIN_MODULES:
-            importlib.import_module(module)
-        _builtins_loaded = True
+def _known() -> set[str]:
+    return set(_REGISTRY) | set(BUILTIN_SCHEMES)
+
+
+def _factory(scheme: str) -> SourceFactory:
+    """The factory of ``scheme``, importing its built-in module the first time."""
+    if scheme not in _REGISTRY:
+        importlib.import_module(BUILTIN_SCHEMES[scheme])
+        if scheme not in _REGISTRY:   # a module that does not register what the table says
+            raise RuntimeError(f"{BUILTIN_SCHEMES[scheme]} does not register source scheme {scheme!r}")
+    return _REGISTRY[scheme]
 
 
 def registered_schemes() -> list[str]:
-    _load_builtins()
-    return sorted(_REGISTRY)
+    return sorted(_known())
 
 
 def parse_uri(uri: str) -> SourceSpec:
     """Split a URI into scheme, path and options (no file is touched)."""
     if not isinstance(uri, str) or not uri.strip():
         raise SourceError(f"empty source URI {uri!r}")
-    _load_builtins()
+    known = _known()
     body, _, query = uri.partition("?")
     options: dict[str, str] = {}
     if query:
@@ -235,14 +242,14 @@ def parse_uri(uri: str) -> SourceSpec:
             options[key] = value
     head, _, rest = body.partition(":")
     sub, _, subrest = rest.partition(":")
-    if f"{head}:{sub}" in _REGISTRY:
+    if f"{head}:{sub}" in known:
         return SourceSpec(uri, f"{head}:{sub}", subrest or None, options)
-    if head in _REGISTRY:
+    if head in known:
         return SourceSpec(uri, head, rest or None, options)
-    raise SourceError(f"unknown source {uri!r}; known: {', '.join(sorted(_REGISTRY))}")
+    raise SourceError(f"unknown source {uri!r}; known: {', '.join(sorted(known))}")
 
 
 def open_source(uri: str) -> Source:
     """Open a source by URI. Raises :class:`SourceError` (or a subclass) with a clear message."""
     spec = parse_uri(uri)
-    return _REGISTRY[spec.scheme](spec)
+    return _factory(spec.scheme)(spec)

@@ -30,6 +30,20 @@ def test_registry_knows_every_source_uri():
         open_source("synthetic?frames=many")
 
 
+def test_each_builtin_module_registers_the_schemes_the_table_gives_it():
+    """Modules are imported when their scheme is first opened: the table must be right. In a fresh
+    interpreter, parsing URIs imports no source module; importing each registers its schemes."""
+    import subprocess
+    import sys
+
+    code = ("import importlib, sys; from hhpe.replay import sources as s; "
+            "s.parse_uri('realsense'); s.parse_uri('replay:nyu:/x'); "
+            "assert not [m for m in set(s.BUILTIN_SCHEMES.values()) if m in sys.modules]; "
+            "[importlib.import_module(m) for m in set(s.BUILTIN_SCHEMES.values())]; "
+            "assert set(s._REGISTRY) == set(s.BUILTIN_SCHEMES), sorted(set(s._REGISTRY) ^ set(s.BUILTIN_SCHEMES))")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
 @pytest.mark.parametrize("mode", ["sequence", "iid"])
 def test_synthetic_frames_are_deterministic_and_random_access(mode):
     a = open_source(f"synthetic:nyu?seed=3&frames=40&mode={mode}")

@@ -686,6 +686,13 @@ def parse_refine(spec: str, parser: argparse.ArgumentParser) -> tuple[dict[int, 
     return out, widths
 
 
+def resumed_refine(given: dict[int, int], earlier: dict) -> dict[int, int]:
+    """{layer: K_l} for a resumed run: the refinement stages the earlier run trained (its
+    cascade.json), then those given (``--refine 1=0`` drops one). Without it, resuming a cascade
+    with refinement stages would train the layers after them on a cascade without them."""
+    return {**refine_of(earlier.get("params", {})), **given}
+
+
 def resumed_widths(given: dict[int, int], earlier: dict) -> dict[int, int]:
     """{layer: H} for a resumed run: the widths given, and for the other layers the ones their
     refinement stages were trained with (the earlier run's cascade.json). A checkpoint of another
@@ -772,6 +779,7 @@ def main(argv: list[str] | None = None) -> int:
         args.resume = True
     previous = args.workdir / "cascade.json"
     earlier = json.loads(previous.read_text()) if args.resume and previous.is_file() else {}
+    refine = resumed_refine(refine, earlier)
     widths = resumed_widths(widths, earlier)
     # Networks trained on one hand continue on that hand: the other is a mirror image they never saw.
     # (A work folder from before the hand was recorded was rendered with left hands: the renderer's

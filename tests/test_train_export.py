@@ -285,6 +285,16 @@ def test_refinement_widths_are_parsed_and_kept_on_resume():
     assert resumed_widths({}, {}) == {}
 
 
+def test_a_resumed_run_keeps_the_refinement_stages_it_trained():
+    from hhpe.models.train import resumed_refine
+
+    earlier = {"params": {"hier_sa.init": 1, "hier_sa.l1": 1, "hier_sa.l1.ref1": 1, "hier_sa.l3.ref1": 1,
+                          "hier_sa.l3.ref2": 1}}
+    assert resumed_refine({}, earlier) == {1: 1, 3: 2}
+    assert resumed_refine({1: 0, 2: 1}, earlier) == {1: 0, 2: 1, 3: 2}   # what is given wins
+    assert resumed_refine({2: 1}, {}) == {2: 1}
+
+
 def test_only_the_sized_stages_take_a_width():
     from hhpe.models import nets
 

@@ -26,6 +26,7 @@ rs = pytest.importorskip("pyrealsense2", reason="pyrealsense2 (the [realsense] e
                                                 "cannot load (libusb-1.0 missing?)")
 
 import realsense_bag_fixture as fixture  # noqa: E402 (after the skip: it needs nothing, but is only for these)
+from test_realdata import SR305  # noqa: E402 (the shared real frames, found as that test finds them)
 
 from hhpe.device.realsense import (  # noqa: E402
     BagSource,
@@ -445,16 +446,6 @@ def test_a_recording_without_depth_is_refused(tmp_path):
 
 # -- real SR305 frames -----------------------------------------------------------------------
 
-def _realdata_dir(name: str) -> Path | None:
-    """``shared/realdata/<name>`` in the repository's parent folder or one above it (as test_realdata does)."""
-    for parent in REPO.parents:
-        folder = parent / "shared" / "realdata" / name
-        if folder.is_dir():
-            return folder
-    return None
-
-
-SR305 = _realdata_dir("realsense_sr305")
 SR305_URI = "?unit_mm=0.125&fx=476.007&fy=476.007&cx=313.683&cy=242.755"
 
 

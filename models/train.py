@@ -41,7 +41,7 @@ from torch import nn
 from hhpe.models import nets
 from hhpe.models import torch_attention as TA
 from hhpe.models.data import ChunkSpec, Dataset, decode_image, render_chunks
-from hhpe.models.hand import LAYER_JOINTS
+from hhpe.models.hand import HAND_SIDES, LAYER_JOINTS
 
 WRIST, MIDDLE_MCP = 0, 3
 TRAIN_SEEDS = {"nyu": 100, "full": 200}
@@ -737,7 +737,7 @@ def main(argv: list[str] | None = None) -> int:
                         "those epochs (after a short warm-up); default: it continues its schedule "
                         "stretched to the new total, from where that is")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoints in --workdir")
-    p.add_argument("--hand", choices=("right", "left"), default=None,
+    p.add_argument("--hand", choices=HAND_SIDES, default=None,
                    help="the hand the renderer draws for training, recorded in the manifest (default: the "
                         "hand of the networks --from-models or --resume continue, else right)")
     p.add_argument("--emitter", choices=("both", "fixed"), default="both",

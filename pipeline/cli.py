@@ -102,6 +102,7 @@ def _replay(args: argparse.Namespace) -> int:
 
 def replay_main(argv: Sequence[str] | None = None) -> int:
     """``hhpe-replay --source URI``: play a source and show what it holds."""
+    from hhpe.models.hand import HAND_SIDES
     from hhpe.pipeline.stream import DEFAULT_VARIANT, FALLBACK_VARIANT
 
     p = argparse.ArgumentParser(prog="hhpe-replay", description=(
@@ -121,7 +122,7 @@ def replay_main(argv: Sequence[str] | None = None) -> int:
                    help=f"with --overlay, the estimator variant (default, as hhpe-stream's: {DEFAULT_VARIANT}; "
                         f"{FALLBACK_VARIANT} while it has no models)")
     p.add_argument("--models", default=None, help="with --overlay, the model folder (default: the shipped models)")
-    p.add_argument("--hand", choices=("right", "left"), default=None,
+    p.add_argument("--hand", choices=HAND_SIDES, default=None,
                    help="with --overlay, the hand in view (default: the source's, else right)")
     return run_cli(_replay, p, argv)
 

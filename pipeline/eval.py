@@ -22,6 +22,7 @@ import numpy as np
 from hhpe.models.hand import (
     BONES,
     FINGER_NAMES,
+    HAND_SIDES,
     JOINT_FINGER,
     JOINT_NAMES,
     LAYER_JOINTS,
@@ -379,13 +380,11 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--overlay", metavar="DIR", default=None,
                    help="also write overlay pictures (depth, estimated and true skeletons, a zoom on the hand) "
                         "as DIR/<source>/<variant>/<frame:06d>.png; see docs/overlays.md")
-    p.add_argument("--hand", choices=("right", "left"), default=None,
+    p.add_argument("--hand", choices=HAND_SIDES, default=None,
                    help="the hand in view (default: each source's, else right; mirrored to the networks' hand)")
     p.add_argument("--overlay-every", metavar="K", type=int, default=1,
                    help="with --overlay, a picture of every K-th frame (default 1: every frame)")
     args = p.parse_args(argv)
-    if args.overlay_every < 1:
-        p.error(f"--overlay-every {args.overlay_every}: must be at least 1")
     if args.record is not None and not args.record.replace("_", "").isalnum():
         p.error(f"--record {args.record!r}: a key of letters, digits and _")
     try:

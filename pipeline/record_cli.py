@@ -24,6 +24,7 @@ from typing import Any, TextIO
 
 from hhpe.pipeline.cli import run_cli as _run
 from hhpe.replay.errors import HhpeError
+from hhpe.replay.sources import SOURCE_HANDS
 
 
 def mcap_path_for(out: Path) -> Path:
@@ -186,7 +187,7 @@ def record_main(argv: Sequence[str] | None = None) -> int:
     g.add_argument("--mcap", dest="mcap", action="store_true", default=None,
                    help="also record DIR.mcap through depthai (default for OAK sources)")
     g.add_argument("--no-mcap", dest="mcap", action="store_false", help="do not record the .mcap")
-    p.add_argument("--hand", choices=("right", "left", "unknown"), default=None,
+    p.add_argument("--hand", choices=SOURCE_HANDS, default=None,
                    help="the hand in view, recorded in meta.json (replays then default to it; default: what "
                         "the source says, else unknown)")
     p.add_argument("--quiet", action="store_true", help="no progress output")

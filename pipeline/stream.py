@@ -63,6 +63,7 @@ from typing import Any
 import numpy as np
 
 from hhpe.models.camera import Intrinsics
+from hhpe.models.hand import HAND_SIDES
 from hhpe.pipeline.smooth import OneEuroFilter, OneEuroParams
 from hhpe.replay.errors import DatasetFormatError, DatasetNotFoundError, HhpeError
 from hhpe.replay.frame import Frame
@@ -73,7 +74,7 @@ DEFAULT_VARIANT = "hybr_hier_sa"
 FALLBACK_VARIANT = "hier_sa"
 #: Frame rate assumed for a source that does not say (for the default budget and pacing).
 FALLBACK_FPS = 30.0
-HANDS = ("right", "left")
+HANDS = HAND_SIDES
 #: Sources that are cameras: they pace themselves (never paced from their timestamps).
 LIVE_SCHEMES = ("oak", "realsense")
 DROP_REASONS = ("superseded", "stale", "unreadable", "estimator", "sink_full", "shutdown")

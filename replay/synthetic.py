@@ -223,7 +223,7 @@ def _from_spec(spec: SourceSpec) -> SyntheticSource:
         frames = spec.int_option("frames", n)
         if not 1 <= frames <= n:
             raise SourceError(f"{spec.uri}: the test set has {n} frames; frames must be 1..{n}")
-        src = SyntheticSource(PRESETS[base], seed=seed, frames=frames, mode="iid", hand=_hand(spec),
+        src = SyntheticSource(PRESETS[base], seed=seed, frames=frames, mode="iid", hand=spec.option("hand", "right"),
                               emitter=spec.option("emitter", "fixed"))
         src.name = f"synthetic:{preset}"
         return src
@@ -239,12 +239,6 @@ def _from_spec(spec: SourceSpec) -> SyntheticSource:
             raise SourceError(f"{spec.uri}: hand_scale must be 'LO,HI' or 'S'") from None
     return SyntheticSource(config, seed=spec.int_option("seed", 0), frames=spec.int_option("frames", 3000),
                            mode=spec.option("mode", "sequence"),
-                           keyframe_every=spec.int_option("keyframe_every", 30), hand=_hand(spec),
+                           keyframe_every=spec.int_option("keyframe_every", 30), hand=spec.option("hand", "right"),
                            emitter=spec.option("emitter", "fixed"))
 
-
-def _hand(spec: SourceSpec) -> str:
-    hand = spec.option("hand", "right")
-    if hand not in HAND_SIDES:
-        raise SourceError(f"{spec.uri}: hand must be right or left, got {hand!r}")
-    return hand

@@ -42,6 +42,7 @@ from hhpe.models import nets
 from hhpe.models import torch_attention as TA
 from hhpe.models.data import ChunkSpec, Dataset, decode_image, render_chunks
 from hhpe.models.hand import HAND_SIDES, LAYER_JOINTS
+from hhpe.replay.synthetic import EMITTERS
 
 WRIST, MIDDLE_MCP = 0, 3
 TRAIN_SEEDS = {"nyu": 100, "full": 200}
@@ -740,10 +741,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hand", choices=HAND_SIDES, default=None,
                    help="the hand the renderer draws for training, recorded in the manifest (default: the "
                         "hand of the networks --from-models or --resume continue, else right)")
-    p.add_argument("--emitter", choices=("both", "fixed"), default="both",
+    p.add_argument("--emitter", choices=EMITTERS, default="both",
                    help="the rendered sensor's emitter (projector, second camera) on either side at random "
-                        "(both, the default: a hand mirrored at run time then sees the shadows it trained on) "
-                        "or on each preset's side (fixed)")
+                        "(both, the default: a hand mirrored at run time then sees the shadows it trained on), "
+                        "on each preset's side (fixed), or on the other side (other: a left hand drawn so is "
+                        "the exact mirror image of a right hand as the preset's sensor sees it, the data for "
+                        "left-hand networks that run mirrored on right hands)")
     p.add_argument("--from-models", type=Path, default=None, metavar="DIR",
                    help="start from the networks of a model folder (its manifest.json and ONNX files, "
                         "e.g. the shipped models/weights): each becomes a checkpoint in --workdir, "

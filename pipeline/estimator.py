@@ -244,6 +244,7 @@ class Estimator:
         now = time.perf_counter()
         lat["segment"] = (now - t) * 1e3
         if centre is None:
+            self.forget_motion()
             lat["total"] = (now - t0) * 1e3
             return Estimate("no_hand", NO_JOINTS, self.name, lat, hand=self.hand)
         t = now
@@ -254,6 +255,7 @@ class Estimator:
         try:
             joints = self._estimate(crop, lat, deadline, degraded).astype(np.float32)
         except NoValidPose as e:
+            self.forget_motion()
             lat["total"] = (time.perf_counter() - t0) * 1e3
             return Estimate("no_pose", NO_JOINTS, self.name, lat, centre, reason=str(e), hand=self.hand,
                             **self._extras(False))
@@ -264,6 +266,11 @@ class Estimator:
     def reset(self) -> None:
         """Forget what earlier frames taught (a new stream): where the hand was, too."""
         self.locator.reset()
+        self.forget_motion()
+
+    def forget_motion(self) -> None:
+        """Forget the previous frame's pose (the hand was lost, or the next frame is unrelated:
+        hhpe-eval on a source of independent frames); the variants with a temporal prior use it."""
 
     def _extras(self, posed: bool) -> dict:
         """Variant-specific fields of the Estimate (``posed``: the frame has joints)."""
@@ -536,6 +543,8 @@ class HybrHierSA(HierSA):
         self._scale_frames = int(scale_frames)
         self._fixed_scale = 1.0 if self._auto_scale else float(hand_scale)
         self._gen_ms = np.full(4, 0.02)  # measured time per PSO generation, per layer
+        #: the previous frame's pose, for the PSO's temporal prior (None: no previous frame)
+        self._prev_pose: np.ndarray | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -555,6 +564,7 @@ class HybrHierSA(HierSA):
                    deadline: float | None, degraded: list[str]) -> np.ndarray:
         t = time.perf_counter()
         if layer == 0:
+            self.pso.set_previous(self._prev_pose)
             self.pso.observe(crop)
             lat["pso.observe"] = lat["pso"] = (time.perf_counter() - t) * 1e3
             t = time.perf_counter()
@@ -597,7 +607,11 @@ class HybrHierSA(HierSA):
         if not cut:
             self._last = joints
             self._last_pose = self.pso.pose.copy()
+        self._prev_pose = None if cut else self._last_pose
         return joints
+
+    def forget_motion(self) -> None:
+        self._prev_pose = None
 
 
 ESTIMATORS: dict[str, Callable[..., Estimator]] = {
@@ -618,6 +632,12 @@ def available_variants(models: ModelSet | None = None) -> list[str]:
     return [n for n, f in sorted(ESTIMATORS.items()) if all(models.has(r) for r in getattr(f, "required", ()))]
 
 
+def _flag(v: str) -> bool:
+    if v not in ("0", "1"):
+        raise ValueError(v)
+    return v == "1"
+
+
 def _layers_list(v: str) -> tuple[int, ...]:
     return tuple(int(x) for x in v.split("+"))
 
@@ -626,9 +646,13 @@ def _layers_list(v: str) -> tuple[int, ...]:
 VARIANT_OPTIONS: dict[str, Callable[[str], object]] = {
     "hand_scale": lambda v: v if v == "auto" else float(v),
     "particles": int, "generations": int, "seed": int,
+    **{k: _flag for k in ("data", "surface", "collision", "temporal")},
+    **{k: float for k in ("data_weight", "data_finger_weight", "data_sigma_mm", "data_tau_mm", "collision_sigma_mm", "temporal_sigma")},
+    "data_points": int,
     "oracle": _layers_list, "skip": lambda v: tuple(filter(None, v.split("+"))),
 }
-_PSO_OPTIONS = ("particles", "generations", "seed")
+_PSO_OPTIONS = ("particles", "generations", "seed", "data", "surface", "collision", "temporal", "data_weight",
+                "data_finger_weight", "data_sigma_mm", "data_tau_mm", "collision_sigma_mm", "temporal_sigma", "data_points")
 #: The variants that take each option.
 _OPTION_VARIANTS = {**{k: ("hybr_hier_sa",) for k in ("hand_scale", *_PSO_OPTIONS)},
                     "oracle": ("hier_sa", "hybr_hier_sa"), "skip": ("hier_sa", "hybr_hier_sa")}

@@ -240,6 +240,8 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
     scale: dict[str, float] = {}
     truth = np.full((n, 21, 3), np.nan)
     hidden = np.zeros((n, 21), bool)
+    # Frames drawn independently (the synthetic test sets): no frame's pose informs the next.
+    independent = getattr(src, "mode", "sequence") == "iid"
     t0 = time.time()
     for i in range(n):
         f = src[i]
@@ -250,6 +252,8 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
         for v, est in estimators.items():
             if getattr(est, "needs_truth", False):
                 est.truth = f.joints_mm      # an oracle variant (``hier_sa?oracle=0``)
+            if independent:
+                est.forget_motion()
             t = time.perf_counter()
             e = est(f.depth_mm, f.intrinsics)
             ms[v][i] = (time.perf_counter() - t) * 1e3

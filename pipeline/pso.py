@@ -42,6 +42,7 @@ depends only on its input and the seed.
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 from dataclasses import dataclass
 
 import cv2
@@ -77,13 +78,29 @@ class PSOConfig:
     front_margin_mm: float = 6.0
     front_sigma_mm: float = 8.0
     seed: int = 0
+    # The terms of ours (the paper's Q looks at joints only): see the module docstring.
+    data: bool = True
+    data_points: int = 64
+    data_tau_mm: float = 10.0
+    data_sigma_mm: float = 5.0
+    data_weight: float = 8.0
+    data_finger_weight: float = 8.0
+    surface: bool = True
+    collision: bool = True
+    collision_sigma_mm: float = 3.0
+    collision_radius: float = 0.5
+    temporal: bool = True
+    temporal_sigma: float = 0.5
 
     def __post_init__(self) -> None:
         if self.particles < 1 or self.generations < 1:
             raise ValueError(f"PSO needs at least 1 particle and 1 generation, got N = {self.particles}, "
                              f"G = {self.generations}")
+        if not 8 <= self.data_points <= 512:
+            raise ValueError(f"PSOConfig.data_points must be in 8..512, got {self.data_points}")
         for name in ("sigma_rot_rad", "sigma_xyz_mm", "sigma_range_fraction", "silhouette_tau_mm",
-                     "depth_sigma_mm", "front_sigma_mm"):
+                     "depth_sigma_mm", "front_sigma_mm", "data_tau_mm", "data_sigma_mm", "data_weight", "data_finger_weight",
+                     "collision_sigma_mm", "collision_radius", "temporal_sigma"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PSOConfig.{name} must be positive, got {getattr(self, name)}")
 
@@ -94,7 +111,23 @@ DEFAULT_PSO = PSOConfig()
 # 0-3 ax, bx, ay, by (camera → crop pixel), 4 zc, 5 r, 6-7 z_lo, z_hi (widened), 8 1/τ (px),
 # 9 depth margin, 10 1/depth σ, 11 front margin, 12 1/front σ, 13 pixel mm,
 # 14-21 fx, fy, cx, cy, cu, cv, su, sv (crop coordinates ↔ camera)
-_OBS = 22
+_OBS = 23   # 22: the number of data points of the frame
+
+# The terms of ours, one float64 array ``Fit.terms``: the number of data points, the data
+# term's truncation τ (mm) and weight (n_eff / 2σ², n_eff points' worth), the collision weight
+# (1/σ²) and radius factor, the temporal prior's 1/σ factor, the surface term on (1) or off
+# (0), and per layer whether a previous frame's φ is known (_T_PREV + layer).
+_T_NPTS, _T_TAU, _T_WDATA, _T_WCOLL, _T_COLLR, _T_WTEMP, _T_SURF, _T_PREV, _T_WDATA_F = 0, 1, 2, 3, 4, 5, 6, 7, 11
+_TERMS = 12
+
+#: The arrays of those terms, passed to the kernels as one named tuple:
+#: ``pts`` (M, 3) the frame's data points (camera mm), ``dfix`` (M,) each point's distance to the
+#: part of the model fixed so far, ``fidx`` (5, M) / ``fcnt`` (5,) the points each finger's bone
+#: of the current layer may explain, ``grid`` / ``gmeta`` the palm's distance grid (hand frame),
+#: ``terms``, ``prev`` (4, 10) the previous frame's φ per layer, ``radii`` (4, 5) the fingers'
+#: radii at each layer's joint, and scratch: ``ends`` (5, 3, N) the bones' ends per particle,
+#: ``acc`` / ``coll`` (N,) the data and collision sums, ``oldP`` (5, 3).
+Fit = namedtuple("Fit", "pts dfix fidx fcnt grid gmeta terms prev radii ends acc coll oldP")
 
 
 # -- small numba helpers ------------------------------------------------------------------------
@@ -176,15 +209,47 @@ def _cos(x):
 
 
 @kernel(inline="always")
-def _evaluate(layer, X, n, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, Q, E):
-    """log E = log P + log Q of particles ``X[:, :n]`` (parameter-major) into ``E[:n]``.
+def _palm_distance(x, y, z, grid, gmeta, tau):
+    """Distance (mm, at most ``tau``) from a hand-frame point to the palm volume's surface: the
+    nearest voxel of the precomputed grid (``gmeta``: origin xyz, 1/voxel), ``tau`` outside it."""
+    ix = int((x - gmeta[0]) * gmeta[3] + 0.5)
+    iy = int((y - gmeta[1]) * gmeta[3] + 0.5)
+    iz = int((z - gmeta[2]) * gmeta[3] + 0.5)
+    if 0 <= ix < grid.shape[0] and 0 <= iy < grid.shape[1] and 0 <= iz < grid.shape[2]:
+        return grid[ix, iy, iz]
+    return tau
+
+
+@kernel(inline="always")
+def _cone_distance(qx, qy, qz, ax, ay, az, vx, vy, vz, inv_l2, ra, rb):
+    """|distance| (mm) from point q to the surface of the round cone from a along v (radius ra at
+    a, rb at a + v), the radius interpolated at the axis point nearest q."""
+    dx, dy, dz = qx - ax, qy - ay, qz - az
+    t = min(max((dx * vx + dy * vy + dz * vz) * inv_l2, 0.0), 1.0)
+    ex, ey, ez = dx - t * vx, dy - t * vy, dz - t * vz
+    return abs(math.sqrt(ex * ex + ey * ey + ez * ez) - (ra + (rb - ra) * t))
+
+
+@kernel(inline="always")
+def _evaluate(layer, X, n, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, fit, Q, E):
+    """log E of particles ``X[:, :n]`` (parameter-major) into ``E[:n]``: log P + log Q (the
+    paper's) + the data, collision and temporal terms of ``fit`` (see the module docstring).
 
     Layer 0: the palm rotated by ``R0 · exp(ω)`` (Rodrigues with series coefficients, exact to
     1e-9 for |ω| < 1) and moved by Δt; layers 1-3: each finger's bone from its parent joint
-    ``P`` in its parent frame ``F``. Loops run over particles innermost (vectorised)."""
+    ``P`` in its parent frame ``F``. Loops run over particles innermost (vectorised) where they
+    can; the data term loops over the points of each particle."""
     S = int(math.sqrt(bmap.shape[0]) + 0.5)
+    terms, acc, coll = fit.terms, fit.acc, fit.coll
+    n_pts = int(terms[_T_NPTS])
+    tau = terms[_T_TAU]
+    tau2 = tau * tau
+    w_data = terms[_T_WDATA if layer == 0 else _T_WDATA_F] / max(n_pts, 1)
+    surf = terms[_T_SURF]
     for s in range(n):
         Q[s] = 0.0
+        acc[s] = 0.0
+        coll[s] = 0.0
     if layer == 0:
         for s in range(n):
             wx, wy, wz = X[0, s], X[1, s], X[2, s]
@@ -212,9 +277,19 @@ def _evaluate(layer, X, n, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front
                 q += _joint_score(t00 * a0 + t01 * a1 + t02 * a2 + ox, t10 * a0 + t11 * a1 + t12 * a2 + oy,
                                   t20 * a0 + t21 * a1 + t22 * a2 + oz, bmap, front, obs, S)
             Q[s] = q * (1.0 / 12.0)
+            if w_data > 0.0:
+                a = 0.0
+                for k in range(n_pts):
+                    qx, qy, qz = fit.pts[k, 0] - ox, fit.pts[k, 1] - oy, fit.pts[k, 2] - oz
+                    dk = _palm_distance(t00 * qx + t10 * qy + t20 * qz, t01 * qx + t11 * qy + t21 * qz,
+                                        t02 * qx + t12 * qy + t22 * qz, fit.grid, fit.gmeta, tau)
+                    a += dk * dk
+                acc[s] = a
     else:
+        radii, ends = fit.radii, fit.ends
         for f in range(5):
             b = bones[layer - 1, f]
+            ra, rb = radii[layer - 1, f], radii[layer, f]
             f00, f01, f02 = F[f, 0, 0] * b, F[f, 0, 1] * b, F[f, 0, 2] * b
             f10, f11, f12 = F[f, 1, 0] * b, F[f, 1, 1] * b, F[f, 1, 2] * b
             f20, f21, f22 = F[f, 2, 0] * b, F[f, 2, 1] * b, F[f, 2, 2] * b
@@ -224,8 +299,51 @@ def _evaluate(layer, X, n, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front
                 ca, sa, cf, sf = _cos(ab), _sin(ab), _cos(fl), _sin(fl)
                 # Column 1 of Rx(flex) @ Rz(abd): the bone's direction in its parent frame.
                 d0, d1, d2 = -sa, cf * ca, sf * ca
-                Q[s] += 0.1 * _joint_score(p0 + f00 * d0 + f01 * d1 + f02 * d2, p1 + f10 * d0 + f11 * d1 + f12 * d2,
-                                           p2 + f20 * d0 + f21 * d1 + f22 * d2, bmap, front, obs, S)
+                ex = p0 + f00 * d0 + f01 * d1 + f02 * d2
+                ey = p1 + f10 * d0 + f11 * d1 + f12 * d2
+                ez = p2 + f20 * d0 + f21 * d1 + f22 * d2
+                ends[f, 0, s], ends[f, 1, s], ends[f, 2, s] = ex, ey, ez
+                # The paper's: the joint (on the bone's axis). With the surface term: the joint
+                # and the bone's middle, each on the surface facing the camera.
+                qj = _joint_score(ex, ey, ez - surf * rb, bmap, front, obs, S)
+                qm = _joint_score(0.5 * (p0 + ex), 0.5 * (p1 + ey), 0.5 * (p2 + ez) - 0.5 * (ra + rb),
+                                  bmap, front, obs, S)
+                Q[s] += 0.1 * qj if surf == 0.0 else 0.05 * (qj + qm)
+            cnt = fit.fcnt[f]
+            if w_data > 0.0 and cnt > 0:
+                inv_l2 = 1.0 / (b * b)
+                for s in range(n):
+                    vx, vy, vz = ends[f, 0, s] - p0, ends[f, 1, s] - p1, ends[f, 2, s] - p2
+                    a = 0.0
+                    for k in range(cnt):
+                        i = fit.fidx[f, k]
+                        dk = min(_cone_distance(fit.pts[i, 0], fit.pts[i, 1], fit.pts[i, 2], p0, p1, p2,
+                                                vx, vy, vz, inv_l2, ra, rb), fit.dfix[i])
+                        a += min(dk * dk, tau2)
+                    acc[s] += a
+        w_coll = terms[_T_WCOLL]
+        if w_coll > 0.0:
+            # Neighbouring fingers of this layer must not pass through each other: their bones,
+            # sampled at 1/3, 2/3 and the end (the roots sit side by side by construction).
+            for f in range(1, 4):
+                g = f + 1
+                rr = terms[_T_COLLR] * 0.5 * (radii[layer - 1, f] + radii[layer, f] + radii[layer - 1, g]
+                                              + radii[layer, g])
+                for s in range(n):
+                    m = 1e30
+                    for i in range(1, 4):
+                        u = i / 3.0
+                        ax = P[f, 0] + u * (ends[f, 0, s] - P[f, 0])
+                        ay = P[f, 1] + u * (ends[f, 1, s] - P[f, 1])
+                        az = P[f, 2] + u * (ends[f, 2, s] - P[f, 2])
+                        for j in range(1, 4):
+                            v = j / 3.0
+                            dx = ax - (P[g, 0] + v * (ends[g, 0, s] - P[g, 0]))
+                            dy = ay - (P[g, 1] + v * (ends[g, 1, s] - P[g, 1]))
+                            dz = az - (P[g, 2] + v * (ends[g, 2, s] - P[g, 2]))
+                            m = min(m, dx * dx + dy * dy + dz * dz)
+                    pen = max(rr - math.sqrt(m), 0.0)
+                    coll[s] += w_coll * pen * pen
     for s in range(n):
         E[s] = 0.0
     for k in range(mu.shape[0]):
@@ -233,13 +351,20 @@ def _evaluate(layer, X, n, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front
         for s in range(n):
             e = (X[k, s] - m) * w
             E[s] -= 0.5 * e * e
+    if terms[_T_PREV + layer] > 0.0:
+        wt = terms[_T_WTEMP]
+        for k in range(mu.shape[0]):
+            m, w = fit.prev[layer, k], inv_sigma[k] * wt
+            for s in range(n):
+                e = (X[k, s] - m) * w
+                E[s] -= 0.5 * e * e
     for s in range(n):
-        E[s] += math.log(max(Q[s], 1e-300))
+        E[s] += math.log(max(Q[s], 1e-300)) - w_data * acc[s] - coll[s]
 
 
 @kernel(inline="always")
 def _swarm(layer, mu, sigma, inv_sigma, lo, hi, generations, cfg, Z, R0, t0, F, P, palm, bones, bmap,
-           front, obs, X, V, PB, PBE, E, Q, best):
+           front, obs, fit, X, V, PB, PBE, E, Q, best):
     """Maximise E = P·Q over φ_layer (``mu.shape[0]`` parameters) with N = ``X.shape[1]``
     particles; the optimum goes to ``best``; returns log E of it. ``cfg``: seed, w0, w1, c1, c2;
     ``Z`` (10, N) standard normal draws (fixed per seed and layer) place the first generation."""
@@ -253,7 +378,7 @@ def _swarm(layer, mu, sigma, inv_sigma, lo, hi, generations, cfg, Z, R0, t0, F, 
             X[k, s] = min(max(m + sg * Z[k, s], a), b)
             V[k, s] = 0.0
         X[k, 0] = m  # particle 0 is the CNN's φl itself
-    _evaluate(layer, X, N, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, Q, E)
+    _evaluate(layer, X, N, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, fit, Q, E)
     g_best, g_idx = -np.inf, 0
     for s in range(N):
         PBE[s] = E[s]
@@ -278,7 +403,7 @@ def _swarm(layer, mu, sigma, inv_sigma, lo, hi, generations, cfg, Z, R0, t0, F, 
                 hit = (xn < a) | (xn > b)
                 X[k, s] = min(max(xn, a), b)
                 V[k, s] = 0.0 if hit else v
-        _evaluate(layer, X, N, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, Q, E)
+        _evaluate(layer, X, N, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, fit, Q, E)
         for s in range(N):
             if E[s] > PBE[s]:
                 PBE[s] = E[s]
@@ -416,7 +541,7 @@ STATUS_TEXT = {NON_FINITE: "layer-0 joints are not finite", COLLAPSED: "layer-0 
 
 @kernel
 def run_layer(layer, cnn_in, mode, generations, cfg, bounds, Z, R0, t0, F, P, palm, root_frames, bones, bmap, front,
-              obs, centre, X, V, PB, PBE, work, vec, joints, pose, energy, out_crop):
+              obs, fit, centre, X, V, PB, PBE, work, vec, joints, pose, energy, out_crop):
     """One layer of the partial PSO: φ_layer from the CNN's joints ``cnn_in`` (camera mm in
     mode 0, crop coordinates in mode 2) or held at ``vec[0]`` (mode 1), searched for
     ``generations`` (0: none), committed to the chain; the layer's joints also go to
@@ -433,7 +558,7 @@ def run_layer(layer, cnn_in, mode, generations, cfg, bounds, Z, R0, t0, F, P, pa
             for i in range(3):
                 cnn[p, i] = cnn_in[p, i]
     status = _run_layer(layer, cnn, mode, generations, cfg, bounds, Z, R0, t0, F, P, palm, root_frames, bones, bmap,
-                        front, obs, centre, X, V, PB, PBE, work, vec, joints, pose, energy)
+                        front, obs, fit, centre, X, V, PB, PBE, work, vec, joints, pose, energy)
     if status == OK:
         first = 0 if layer == 0 else 5 * layer + 1
         for p in range(out_crop.shape[0]):
@@ -446,7 +571,7 @@ def run_layer(layer, cnn_in, mode, generations, cfg, bounds, Z, R0, t0, F, P, pa
 
 @kernel(inline="always")
 def _run_layer(layer, cnn, mode, generations, cfg, bounds, Z, R0, t0, F, P, palm, root_frames, bones, bmap, front,
-               obs, centre, X, V, PB, PBE, work, vec, joints, pose, energy):
+               obs, fit, centre, X, V, PB, PBE, work, vec, joints, pose, energy):
     mu, best = vec[0], vec[1]
     D = 6 if layer == 0 else 10
     lo, hi, sigma, inv_sigma = bounds[layer, 0, :D], bounds[layer, 1, :D], bounds[layer, 2, :D], bounds[layer, 3, :D]
@@ -477,24 +602,108 @@ def _run_layer(layer, cnn, mode, generations, cfg, bounds, Z, R0, t0, F, P, palm
             return OUTSIDE
         for k in range(D):
             mu[k] = 0.0
+        if fit.terms[_T_PREV] > 0.0:
+            _palm_previous(R0, t0, fit.prev)
     elif mode != 1:
         _finger_prior(layer, cnn, F, P, lo, hi, mu[:D])
+    data = fit.terms[_T_WDATA] > 0.0
+    for f in range(5):
+        fit.fcnt[f] = 0
+    if layer > 0 and mode != 1 and data:
+        _assign(layer, cnn, P, bones, fit)
     if generations > 0:
         e = _swarm(layer, mu[:D], sigma, inv_sigma, lo, hi, generations, cfg, Z[layer], R0, t0, F, P, palm, bones,
-                   bmap, front, obs, X, V, PB, PBE, work[0], work[1], best)
+                   bmap, front, obs, fit, X, V, PB, PBE, work[0], work[1], best)
     else:
         for k in range(D):
             best[k] = mu[k]
             X[k, 0] = mu[k]
-        _evaluate(layer, X, 1, mu[:D], inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, work[1], work[0])
+        _evaluate(layer, X, 1, mu[:D], inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, fit, work[1],
+                  work[0])
         e = work[0, 0]
     energy[layer] = math.exp(e)
+    for f in range(5):
+        for i in range(3):
+            fit.oldP[f, i] = P[f, i]
     _commit(layer, best, R0, t0, F, P, root_frames, palm, bones, joints, pose)
+    if data:
+        _fix(layer, R0, t0, P, bones, fit)
     return OK
 
 
+@kernel(inline="always")
+def _palm_previous(R0, t0, prev):
+    """The previous frame's palm (``prev[4, :7]``: quaternion, wrist) as φ_0 = (ω, Δt) about
+    this frame's fitted palm (``R0``, ``t0``), into ``prev[0, :6]``."""
+    Rp = np.empty((3, 3))
+    _quat_matrix(prev[4, 0], prev[4, 1], prev[4, 2], prev[4, 3], Rp)
+    M = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            M[i, j] = R0[0, i] * Rp[0, j] + R0[1, i] * Rp[1, j] + R0[2, i] * Rp[2, j]
+    c = min(max(0.5 * (M[0, 0] + M[1, 1] + M[2, 2] - 1.0), -1.0), 1.0)
+    th = math.acos(c)
+    k = 0.5 if th < 1e-6 else 0.5 * th / math.sin(th)
+    prev[0, 0], prev[0, 1], prev[0, 2] = k * (M[2, 1] - M[1, 2]), k * (M[0, 2] - M[2, 0]), k * (M[1, 0] - M[0, 1])
+    for i in range(3):
+        prev[0, 3 + i] = prev[4, 4 + i] - t0[i]
+
+
+@kernel(inline="always")
+def _assign(layer, cnn, P, bones, fit):
+    """The data points that the bones of ``layer`` may explain, each to one finger: points not
+    explained by the model fixed so far (farther than 3 mm from it), within reach of the
+    finger's bone, to the finger whose CNN bone (parent joint → the CNN's joint) lies nearest."""
+    tau = fit.terms[_T_TAU]
+    for k in range(int(fit.terms[_T_NPTS])):
+        if fit.dfix[k] < 3.0:
+            continue
+        qx, qy, qz = fit.pts[k, 0], fit.pts[k, 1], fit.pts[k, 2]
+        best, bd = -1, 1e30
+        for f in range(5):
+            b = bones[layer - 1, f]
+            ax, ay, az = P[f, 0], P[f, 1], P[f, 2]
+            dx, dy, dz = qx - ax, qy - ay, qz - az
+            if dx * dx + dy * dy + dz * dz > (b + fit.radii[layer - 1, f] + tau) ** 2:
+                continue
+            vx, vy, vz = cnn[f, 0] - ax, cnn[f, 1] - ay, cnn[f, 2] - az
+            l2 = vx * vx + vy * vy + vz * vz
+            if not (l2 > 1e-6):   # also a non-finite CNN joint: the distance to the root
+                vx = vy = vz = 0.0
+                l2 = 1.0
+            d = _cone_distance(qx, qy, qz, ax, ay, az, vx, vy, vz, 1.0 / l2, 0.0, 0.0)
+            if d < bd:
+                best, bd = f, d
+        if best >= 0:
+            fit.fidx[best, fit.fcnt[best]] = k
+            fit.fcnt[best] += 1
+
+
+@kernel(inline="always")
+def _fix(layer, R0, t0, P, bones, fit):
+    """After ``layer`` is committed: each data point's distance to the model fixed so far
+    (layer 0: the palm; then the minimum with the layer's five bones, ``oldP`` → ``P``)."""
+    n = int(fit.terms[_T_NPTS])
+    tau = fit.terms[_T_TAU]
+    if layer == 0:
+        for k in range(n):
+            qx, qy, qz = fit.pts[k, 0] - t0[0], fit.pts[k, 1] - t0[1], fit.pts[k, 2] - t0[2]
+            fit.dfix[k] = _palm_distance(R0[0, 0] * qx + R0[1, 0] * qy + R0[2, 0] * qz,
+                                         R0[0, 1] * qx + R0[1, 1] * qy + R0[2, 1] * qz,
+                                         R0[0, 2] * qx + R0[1, 2] * qy + R0[2, 2] * qz, fit.grid, fit.gmeta, tau)
+        return
+    for f in range(5):
+        ax, ay, az = fit.oldP[f, 0], fit.oldP[f, 1], fit.oldP[f, 2]
+        vx, vy, vz = P[f, 0] - ax, P[f, 1] - ay, P[f, 2] - az
+        b = bones[layer - 1, f]
+        for k in range(n):
+            d = _cone_distance(fit.pts[k, 0], fit.pts[k, 1], fit.pts[k, 2], ax, ay, az, vx, vy, vz, 1.0 / (b * b),
+                               fit.radii[layer - 1, f], fit.radii[layer, f])
+            fit.dfix[k] = min(fit.dfix[k], d)
+
+
 @kernel
-def observe(img, dt, obs, bmap, front):
+def observe(img, dt, obs, bmap, front, pts):
     """Per-frame maps of the energy, flattened S×S: ``bmap`` (B of each crop pixel from the
     distance transform ``dt``), ``front`` (the depth, mm, a joint may not be in front of; -inf
     off the hand); and the depth range (obs[6:8]): 2nd and 98th percentile depth (mm) of the
@@ -516,6 +725,7 @@ def observe(img, dt, obs, bmap, front):
                 front[i * S + j] = -np.inf
     if n == 0:
         obs[6], obs[7] = obs[4] - obs[5], obs[4] + obs[5]
+        obs[22] = 0
         return 0
     lo_n, hi_n = 0.02 * n, 0.98 * n
     acc = 0
@@ -530,6 +740,23 @@ def observe(img, dt, obs, bmap, front):
             break
     obs[6] = obs[4] + obs[5] * (lo_b / 128.0 - 1.0) - obs[9]
     obs[7] = obs[4] + obs[5] * ((hi_b + 1) / 128.0 - 1.0) + obs[9]
+    # The data points: every k-th in-cube pixel in raster order, back-projected (camera mm).
+    M = pts.shape[0]
+    step = max(n // M, 1)
+    seen = m = 0
+    first = step // 2
+    for i in range(S):
+        for j in range(S):
+            t = img[i, j]
+            if t < 1.0:
+                if seen >= first and (seen - first) % step == 0 and m < M:
+                    z = zc + r * t
+                    pts[m, 0] = (j - obs[1]) * z / obs[0]
+                    pts[m, 1] = (i - obs[3]) * z / obs[2]
+                    pts[m, 2] = z
+                    m += 1
+                seen += 1
+    obs[22] = m
     return n
 
 
@@ -540,6 +767,7 @@ class PartialPSO:
 
     def __init__(self, config: PSOConfig = DEFAULT_PSO, shape: HandShape = DEFAULT_SHAPE) -> None:
         c = self.config = config
+        self._fit: Fit | None = None
         self.set_shape(shape)
         N = c.particles
         # Particles parameter-major (10, N): the loops over particles vectorise.
@@ -571,11 +799,40 @@ class PartialPSO:
         self._bounds[0, 2, 6:] = 1.0
         self._bounds[:, 3] = 1.0 / self._bounds[:, 2]
         self._Z = np.random.default_rng([c.seed, 0x9E3779B9]).standard_normal((4, 10, N))
+        terms = np.zeros(_TERMS)
+        terms[_T_TAU] = c.data_tau_mm
+        terms[_T_WDATA] = c.data_weight / (2.0 * c.data_sigma_mm ** 2) if c.data else 0.0
+        terms[_T_WDATA_F] = c.data_finger_weight / (2.0 * c.data_sigma_mm ** 2) if c.data else 0.0
+        terms[_T_WCOLL] = 1.0 / c.collision_sigma_mm ** 2 if c.collision else 0.0
+        terms[_T_COLLR] = c.collision_radius
+        terms[_T_WTEMP] = 1.0 / c.temporal_sigma
+        terms[_T_SURF] = 1.0 if c.surface else 0.0
+        M = c.data_points
+        self._fit = Fit(pts=np.zeros((M, 3)), dfix=np.zeros(M), fidx=np.zeros((5, M), dtype=np.int64),
+                        fcnt=np.zeros(5, dtype=np.int64), grid=self._grid, gmeta=self._gmeta, terms=terms,
+                        prev=np.zeros((5, 10)), radii=self._radii, ends=np.zeros((5, 3, N)), acc=np.zeros(N),
+                        coll=np.zeros(N), oldP=np.zeros((5, 3)))
 
     def set_shape(self, shape: HandShape) -> None:
         """The hand model the forward kinematics uses (e.g. after a hand-scale estimate)."""
         self.shape = shape
         self._palm, self._root_frames, self._bones = shape_arrays(shape)
+        self._radii = np.ascontiguousarray(shape.radii, dtype=np.float64)
+        self._grid, self._gmeta = palm_distance_grid(shape, self.config.data_tau_mm)
+        if self._fit is not None:
+            self._fit = self._fit._replace(grid=self._grid, gmeta=self._gmeta, radii=self._radii)
+
+    def set_previous(self, pose: np.ndarray | None) -> None:
+        """The previous frame's pose (52,) for the temporal prior, or None (the first frame, or
+        the hand was lost): each layer's swarm is then drawn towards it as well as the CNN's."""
+        t = self._fit.terms
+        if pose is None or not self.config.temporal:
+            t[_T_PREV:_T_PREV + 4] = 0.0
+            return
+        prev = self._fit.prev
+        prev[4, :7] = pose[:7]
+        prev[1:4] = pose[7:].reshape(3, 5, 3)[:, :, :2].reshape(3, 10)
+        t[_T_PREV:_T_PREV + 4] = 1.0
 
     def observe(self, crop: HandCrop) -> int:
         """The energy's maps of ``crop`` (silhouette distance, depth range); returns its hand pixels."""
@@ -607,13 +864,16 @@ class PartialPSO:
         o[9], o[10], o[11], o[12] = c.depth_margin_mm, 1 / c.depth_sigma_mm, c.front_margin_mm, 1 / c.front_sigma_mm
         o[13] = pixel_mm
         o[14:22] = K.fx, K.fy, K.cx, K.cy, cu, cv, su, sv
-        return int(observe(img, self._dt, o, self._bmap, self._front))
+        n = int(observe(img, self._dt, o, self._bmap, self._front, self._fit.pts))
+        self._fit.terms[_T_NPTS] = o[22]
+        return n
 
     def _call(self, layer: int, cnn: np.ndarray, mode: int, generations: int | None) -> int:
         g = self.config.generations if generations is None else generations
         out = self._out_crop[0] if layer == 0 else self._out_crop[1, :5]
         return run_layer(layer, cnn, mode, g, self._cfg, self._bounds, self._Z, self.R0, self.t0, self.F, self.P,
-                         self._palm, self._root_frames, self._bones, self._bmap, self._front, self._obs, self._centre,
+                         self._palm, self._root_frames, self._bones, self._bmap, self._front, self._obs, self._fit,
+                         self._centre,
                          self._X, self._V, self._PB, self._PBE, self._work, self._vec, self.joints, self.pose,
                          self.energy, out)
 
@@ -660,13 +920,46 @@ class PartialPSO:
         m = X[:, 0].copy() if mu is None else np.ascontiguousarray(mu, dtype=np.float64)
         work = np.empty((2, 1))
         _energy_kernel(layer, X, m, np.ascontiguousarray(self._bounds[layer, 3, :D]), self.R0, self.t0, self.F,
-                       self.P, self._palm, self._bones, self._bmap, self._front, self._obs, work)
+                       self.P, self._palm, self._bones, self._bmap, self._front, self._obs, self._fit, work)
         return math.exp(work[0, 0])
 
 
 @kernel
-def _energy_kernel(layer, X, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, work):
-    _evaluate(layer, X, X.shape[1], mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, work[1], work[0])
+def _energy_kernel(layer, X, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, fit, work):
+    _evaluate(layer, X, X.shape[1], mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, fit, work[1],
+              work[0])
+
+
+def palm_distance_grid(shape: HandShape, tau_mm: float, voxel_mm: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """Cached per (side, scale, τ, voxel): see :func:`_palm_distance_grid`."""
+    key = (shape.side, float(shape.scale), float(tau_mm), float(voxel_mm))
+    if key not in _GRIDS:
+        _GRIDS[key] = _palm_distance_grid(shape, tau_mm, voxel_mm)
+    return _GRIDS[key]
+
+
+_GRIDS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _palm_distance_grid(shape: HandShape, tau_mm: float, voxel_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """The palm volume of ``shape`` (the renderer's round cones, at its side and scale) as a
+    grid of |distance to its surface| in the hand frame, mm, clipped to ``tau_mm``: (grid
+    (nx, ny, nz) float64, meta (origin xyz, 1/voxel)). Built once per hand shape."""
+    from hhpe.replay.render import palm_primitives  # the renderer's hand, not its machinery
+    prims = palm_primitives(shape.side) * shape.scale
+    a, ra, b, rb = prims[:, 0:3], prims[:, 3], prims[:, 4:7], prims[:, 7]
+    lo = np.minimum(a - ra[:, None], b - rb[:, None]).min(0) - tau_mm
+    hi = np.maximum(a + ra[:, None], b + rb[:, None]).max(0) + tau_mm
+    axes = [np.arange(lo[i], hi[i] + voxel_mm, voxel_mm) for i in range(3)]
+    g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 1, 3)
+    v = b - a
+    t = np.clip(np.einsum("pki,ki->pk", g - a, v) / np.einsum("ki,ki->k", v, v), 0.0, 1.0)
+    d = np.linalg.norm(g - (a + t[..., None] * v), axis=-1) - (ra + (rb - ra) * t)
+    # The union's surface: outside, the nearest cone's; inside (any cone's d < 0), how deep.
+    inside = d.min(1) < 0
+    dist = np.where(inside, -np.where(d < 0, d, 0.0).min(1), d.min(1))
+    grid = np.minimum(dist, tau_mm).reshape(len(axes[0]), len(axes[1]), len(axes[2]))
+    return np.ascontiguousarray(grid), np.array([lo[0], lo[1], lo[2], 1.0 / voxel_mm])
 
 
 def palm_scale(model: np.ndarray, observed: np.ndarray) -> float:

@@ -35,7 +35,11 @@ FIELDS = ("image", "fine", "centre", "camera", "joints", "joints_mm", "located")
 
 @dataclass(frozen=True)
 class ChunkSpec:
-    """Frames [start, start + count) of ``synthetic:<preset>?seed=<seed>&mode=iid&hand=<hand>&emitter=<emitter>``."""
+    """Frames [start, start + count) of
+    ``synthetic:<preset>?seed=<seed>&mode=iid&hand=<hand>&emitter=<emitter>&domain=<domain>``.
+
+    ``hand_scale`` is the classic domain's range of global scales; another ``domain``
+    (``hhpe.replay.domain``: ``wide``) draws the whole hand, its scale included, and ignores it."""
 
     preset: str
     seed: int
@@ -44,10 +48,13 @@ class ChunkSpec:
     hand_scale: tuple[float, float] = (1.0, 1.0)
     hand: str = "right"
     emitter: str = "both"
+    domain: str = "classic"
 
     @property
     def name(self) -> str:
-        return f"{self.preset}-s{self.seed}-{self.start:07d}-{self.count}-{self.hand}-{self.emitter}"
+        # The classic domain's chunks keep the names they always had (work folders reuse them).
+        domain = "" if self.domain == "classic" else f"-{self.domain}"
+        return f"{self.preset}-s{self.seed}-{self.start:07d}-{self.count}-{self.hand}-{self.emitter}{domain}"
 
 
 def encode_image(x: np.ndarray) -> np.ndarray:
@@ -70,7 +77,7 @@ def render_chunk(spec: ChunkSpec, out_dir: Path) -> Path:
         return final
     config = replace(PRESETS[spec.preset], hand_scale=spec.hand_scale)
     src = SyntheticSource(config, seed=spec.seed, frames=spec.start + spec.count, mode="iid", hand=spec.hand,
-                          emitter=spec.emitter)
+                          emitter=spec.emitter, domain=spec.domain)
     loc = HandLocator(DEFAULT_LOCATE, size=CROP_SIZE)
     n = spec.count
     data = {

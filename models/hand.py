@@ -154,7 +154,10 @@ THUMB_ROOT_TWIST_RAD = np.deg2rad(-70.0)
 class HandShape:
     """Bone lengths and palm geometry of one hand, mm.
 
-    ``scale`` scales the whole hand; ``bone_scale`` (3, 5) scales each finger bone on top of it.
+    ``scale`` scales the whole hand; ``bone_scale`` (3, 5) scales each finger bone on top of it;
+    ``palm_scale`` (3,) scales the palm's layer-0 joints (and the renderer's palm volume) along the
+    hand frame's axes on top of it: x the palm's width, y its length, z its thickness (the
+    thumb's root stands further out of a thicker palm).
     ``side``: ``right`` (the arrays as given: a right hand, z palmar) or ``left`` (their mirror
     image through the palm plane, z negated in ``palm`` and ``root_frames``).
     """
@@ -165,12 +168,13 @@ class HandShape:
     scale: float = 1.0
     bone_scale: np.ndarray = field(default_factory=lambda: np.ones((3, 5)))
     side: str = "right"
+    palm_scale: np.ndarray = field(default_factory=lambda: np.ones(3))
 
     def __post_init__(self) -> None:
         if self.side not in HAND_SIDES:
             raise ValueError(f"HandShape.side must be 'right' or 'left', got {self.side!r}")
         for name, shape in (("palm_mm", (6, 3)), ("bone_mm", (3, 5)), ("radius_mm", (4, 5)),
-                            ("bone_scale", (3, 5))):
+                            ("bone_scale", (3, 5)), ("palm_scale", (3,))):
             value = np.asarray(getattr(self, name), dtype=np.float64)
             if value.shape != shape:
                 raise ValueError(f"HandShape.{name} must have shape {shape}, got {value.shape}")
@@ -181,7 +185,9 @@ class HandShape:
             raise ValueError(f"HandShape.scale must be in (0.2, 5), got {self.scale}")
         if np.any(self.bone_mm * self.bone_scale <= 0):
             raise ValueError("HandShape bone lengths must be positive")
-        frames = _root_frames(self.palm_mm)
+        if np.any(self.palm_scale <= 0):
+            raise ValueError(f"HandShape.palm_scale must be positive, got {self.palm_scale}")
+        frames = _root_frames(self.palm_mm * self.palm_scale)
         if self.side == "left":
             frames = frames * np.array([1.0, 1.0, -1.0])[:, None]   # mirror_z @ frame
         frames.flags.writeable = False
@@ -203,8 +209,8 @@ class HandShape:
 
     @property
     def palm(self) -> np.ndarray:
-        """(6, 3) layer-0 joints in the hand frame, mm, scale (and a left hand's mirror) applied."""
-        return self.palm_mm * (self.scale * np.array([1.0, 1.0, self.z_sign]))
+        """(6, 3) layer-0 joints in the hand frame, mm, scales (and a left hand's mirror) applied."""
+        return self.palm_mm * self.palm_scale * (self.scale * np.array([1.0, 1.0, self.z_sign]))
 
     @property
     def bones(self) -> np.ndarray:

@@ -46,6 +46,8 @@ from hhpe.replay.synthetic import EMITTERS
 
 WRIST, MIDDLE_MCP = 0, 3
 TRAIN_SEEDS = {"nyu": 100, "full": 200}
+#: The domains training data can be drawn from (``hhpe.replay.domain``; ``shift`` is the test set's).
+TRAIN_DOMAINS = ("classic", "wide")
 VAL_SEEDS = {"nyu": 900, "full": 901}
 
 
@@ -654,18 +656,21 @@ def train_holi_derot(t: Trainer, resume: bool, cascade: Cascade) -> None:
 # -- data ---------------------------------------------------------------------------------------
 
 def data_specs(frames: int, val_frames: int, chunk: int = 2000, hand: str = "right",
-               emitter: str = "both") -> tuple[list[ChunkSpec], list[ChunkSpec]]:
-    """Half NYU-like views, half the full range; hands scaled 0.9–1.1, all of side ``hand``, the
-    sensor's emitter on either side (``emitter``, see hhpe.replay.synthetic). Seeds disjoint from
-    the test sets (synthetic:nyu-test, synthetic:full-test)."""
+               emitter: str = "both", domain: str = "classic") -> tuple[list[ChunkSpec], list[ChunkSpec]]:
+    """Half NYU-like views, half the full range, all of side ``hand``, the sensor's emitter on
+    either side (``emitter``, see hhpe.replay.synthetic). ``domain`` ``classic``: the presets'
+    sensors, scenes and distances, hands scaled 0.9–1.1; ``wide``: hands, arms, sensors, scenes,
+    poses and distances of ``hhpe.replay.domain.WIDE`` (validation too). Seeds disjoint from the
+    test sets (synthetic:nyu-test, synthetic:full-test, synthetic:shift-test)."""
     train, val = [], []
     per = frames // 2
+    scale = (0.9, 1.1) if domain == "classic" else (1.0, 1.0)   # another domain draws its own
     for preset, seed in TRAIN_SEEDS.items():
         for start in range(0, per, chunk):
-            train.append(ChunkSpec(preset, seed, start, min(chunk, per - start), hand_scale=(0.9, 1.1), hand=hand,
-                                   emitter=emitter))
+            train.append(ChunkSpec(preset, seed, start, min(chunk, per - start), hand_scale=scale, hand=hand,
+                                   emitter=emitter, domain=domain))
     for preset, seed in VAL_SEEDS.items():
-        val.append(ChunkSpec(preset, seed, 0, val_frames // 2, hand=hand, emitter=emitter))
+        val.append(ChunkSpec(preset, seed, 0, val_frames // 2, hand=hand, emitter=emitter, domain=domain))
     return train, val
 
 
@@ -747,6 +752,11 @@ def main(argv: list[str] | None = None) -> int:
                         "on each preset's side (fixed), or on the other side (other: a left hand drawn so is "
                         "the exact mirror image of a right hand as the preset's sensor sees it, the data for "
                         "left-hand networks that run mirrored on right hands)")
+    p.add_argument("--domain", choices=TRAIN_DOMAINS, default="classic",
+                   help="what the training data is drawn from: classic (the default: the presets' sensors, "
+                        "scenes and distances, hands scaled 0.9-1.1) or wide (a new hand, arm, sensor and scene "
+                        "per frame, wider poses and distances; hhpe.replay.domain, docs/renderer.md); recorded "
+                        "with each chunk in cascade.json's data")
     p.add_argument("--from-models", type=Path, default=None, metavar="DIR",
                    help="start from the networks of a model folder (its manifest.json and ONNX files, "
                         "e.g. the shipped models/weights): each becomes a checkpoint in --workdir, "
@@ -798,7 +808,8 @@ def main(argv: list[str] | None = None) -> int:
         if pending:
             p.error(f"--frames 0: nothing to train on, and {', '.join(pending)} not trained to the epochs "
                     "asked in --workdir (--resume, --from-models)")
-    train_specs, val_specs = data_specs(args.frames, args.val_frames, hand=hand, emitter=args.emitter)
+    train_specs, val_specs = data_specs(args.frames, args.val_frames, hand=hand, emitter=args.emitter,
+                                        domain=args.domain)
     data_dir = args.workdir / "data"
     bar = Progress("render data", len(train_specs) + len(val_specs))
     paths = render_chunks(train_specs + val_specs, data_dir, workers=args.workers,
@@ -833,7 +844,7 @@ def main(argv: list[str] | None = None) -> int:
     if "holi_derot" in variants:
         train_holi_derot(t, args.resume, cascade)
     record = {"train_frames": len(train), "val_frames": len(val), "data": [s.__dict__ for s in train_specs + val_specs],
-              "hand": hand}
+              "hand": hand, "domain": args.domain}
     held = source_training or (earlier if "data" in earlier else None)
     if not train_specs and held:
         # Nothing trained here: the models' training record is that of the folder they came from

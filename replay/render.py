@@ -1,6 +1,8 @@
-"""Synthetic labelled depth frames: a hand of tapered capsules, a palm volume, a forearm, an
-optional scene (wall, table, the rest of the body, clutter), ray-cast in numba, then a sensor
-model (structured light as NYU's Kinect, or active stereo as an OAK-D).
+"""Synthetic labelled depth frames: a hand of tapered capsules, a palm volume, a forearm (with
+its sleeve, ``ArmShape``), an optional scene (wall, table, the rest of the body, clutter,
+distractors), ray-cast in numba, then a sensor model (structured light as NYU's Kinect, active
+stereo as an OAK-D, or any ``SensorModel``: coded light, time of flight, passive stereo, whose
+extra effects are described in docs/renderer.md).
 
 Labels are exact: the joints that placed the geometry, plus a per-pixel part image.
 """
@@ -22,10 +24,13 @@ from hhpe.replay import render_kernels as rk
 # child index); PALM_FILL: the extra palm volume; then arm, body and scene.
 PALM_FILL = 21
 FOREARM = 22
+SLEEVE = 23
 BODY = 30
 TABLE = 31
 WALL = 32
 CLUTTER = 33
+DISTRACTOR = 34  # something at the hand's depth, beside it
+OCCLUDER = 35    # something between the camera and the hand
 HAND_LABELS = (1, PALM_FILL)  # inclusive range of labels that are the hand itself
 
 #: The palm volume of a right hand in the hand frame (x radial, y distal, z palmar), mm at scale
@@ -49,14 +54,24 @@ PALM_PRIMS_HAND_MM = np.array([
 _PALM_PRIMS_LEFT_HAND_MM = PALM_PRIMS_HAND_MM * np.array([1.0, 1.0, -1.0, 1.0, 1.0, 1.0, -1.0, 1.0])
 
 
-def palm_primitives(side: str) -> np.ndarray:
-    """(9, 8) the palm volume of a ``right`` or ``left`` hand in its hand frame, mm at scale 1."""
-    return PALM_PRIMS_HAND_MM if side == "right" else _PALM_PRIMS_LEFT_HAND_MM
+def palm_primitives(side: str, palm_scale: np.ndarray | None = None) -> np.ndarray:
+    """(9, 8) the palm volume of a ``right`` or ``left`` hand in its hand frame, mm at scale 1.
+
+    ``palm_scale`` (``HandShape.palm_scale``: width, length, thickness) stretches the cones'
+    centres along the hand frame's x, y and z, as it does the layer-0 joints, and their radii by
+    the thickness (a round cone's radius is the palm's half thickness there)."""
+    prims = PALM_PRIMS_HAND_MM if side == "right" else _PALM_PRIMS_LEFT_HAND_MM
+    if palm_scale is None or np.all(palm_scale == 1.0):
+        return prims
+    w, l, t = (float(x) for x in palm_scale)
+    return prims * np.array([w, l, t, t, w, l, t, t])
 
 
 _PALM_PRIM_LABELS = np.array([2, 3, 4, 5, 1, 21, 21, 21, 21], dtype=np.uint8)
 FOREARM_RADIUS_MM = (21.0, 30.0)
 FOREARM_LENGTH_MM = 260.0
+#: Multipath: nearer surfaces up to this much in front of a pixel send it indirect light.
+MULTIPATH_GAP_MM = 80.0
 
 
 @dataclass(frozen=True)
@@ -76,6 +91,32 @@ class SensorModel:
     max_mm: float = 8000.0
     holes_per_frame: float = 1.5
     hole_radius_px: tuple[float, float] = (1.0, 3.5)
+    # Effects of other sensors (render_kernels: depth_noise, multipath, edge_blur, edge_effects,
+    # oblique_holes, texture_holes), applied in that order after the above; all off by default.
+    tof_sigma_mm: float = 0.0        # time of flight: depth noise tof_sigma_mm + tof_sigma_per_m · z/m
+    tof_sigma_per_m: float = 0.0
+    multipath_mm: float = 0.0        # time of flight: concave neighbourhoods pushed back by up to this
+    multipath_px: int = 4
+    blur_px: float = 0.0             # the device's edge-preserving smoothing, σ px
+    blur_mm: float = 20.0
+    grow_px: int = 0                 # nearer surfaces fatten (> 0) or thin (< 0) at depth edges, px
+    band_px: float = 0.0             # coded light: dropouts on the far side of a depth edge, px wide
+    p_band: float = 0.0
+    fly_px: int = 0                  # time of flight: flying pixels on the far side of an edge, px
+    p_fly: float = 0.0
+    halo_px: int = 0                 # depth pushed back by up to halo_mm within halo_px of an edge
+    halo_mm: float = 0.0
+    oblique_cos: float = 0.0         # holes where the surface's cosine to the view is below this ...
+    p_oblique: float = 0.0           # ... with this probability at grazing angles
+    texture_holes: float = 0.0       # passive stereo: the share of surface without texture to match
+    texture_cell_px: float = 12.0
+
+    @property
+    def has_effects(self) -> bool:
+        """Whether any effect beyond the triangulation model is on."""
+        return bool(self.tof_sigma_mm or self.tof_sigma_per_m or self.multipath_mm or self.blur_px
+                    or self.grow_px or self.band_px or self.fly_px or self.halo_px or self.p_oblique
+                    or self.texture_holes)
 
 
 #: Structured light (Kinect v1, NYU): projector 75 mm to the right, 1/8 px disparity steps.
@@ -126,6 +167,73 @@ _STRAIGHT_FOREARM = np.array([0.0, -1.0, 0.0])
 
 
 @dataclass(frozen=True)
+class ArmShape:
+    """The forearm and what covers it, mm at hand scale 1 (the renderer multiplies by the hand's
+    ``scale``), as round cones along the forearm's axis from the wrist.
+
+    ``radius_mm``: the forearm's radius at the wrist and at the elbow (its taper);
+    ``width_mm``: how far two more cones, beside the axis along the hand's radial (x) direction,
+    stand off it at the wrist and at the elbow: a forearm is wider than it is thick, the wrist
+    most (0: a round forearm, the default); ``sleeve_from_mm``: where a sleeve begins, measured
+    along the forearm from the wrist (None: a bare arm), ``sleeve_mm`` how much thicker than the
+    arm it is, ``cuff_mm`` how much more its first ``CUFF_LENGTH_MM`` stand out (a cuff).
+    The default is the classic renderer's round forearm."""
+
+    radius_mm: tuple[float, float] = FOREARM_RADIUS_MM
+    width_mm: tuple[float, float] = (0.0, 0.0)
+    sleeve_from_mm: float | None = None
+    sleeve_mm: float = 0.0
+    cuff_mm: float = 0.0
+
+
+CLASSIC_ARM = ArmShape()
+CUFF_LENGTH_MM = 30.0
+#: The forearm's cones begin this far (mm at scale 1) from the wrist, inside the carpus.
+_FOREARM_START_MM = 5.0
+
+
+def arm_cones(pose: np.ndarray, joints_mm: np.ndarray, forearm_dir_hand: np.ndarray, shape: HandShape,
+              arm: ArmShape, forearm_length: float) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 8) round cones (camera frame, mm) and (K,) labels that ``arm`` adds to the forearm the
+    renderer draws on the axis (``hand_cones``): the two cones beside it (``width_mm``) and the
+    sleeve with its cuff. K = 0 for the classic arm."""
+    from hhpe.models.rotation import quat_to_matrix
+
+    R = quat_to_matrix(np.asarray(pose[0:4], dtype=np.float64))
+    s = shape.scale
+    d = R @ np.asarray(forearm_dir_hand, dtype=np.float64)
+    side = R[:, 0] - (R[:, 0] @ d) * d        # the hand's radial axis, across the forearm
+    side /= max(float(np.linalg.norm(side)), 1e-9)
+    wrist = np.asarray(joints_mm[0], dtype=np.float64)
+    a0, a1 = _FOREARM_START_MM * s, FOREARM_LENGTH_MM * forearm_length * s
+    r0, r1 = arm.radius_mm[0] * s, arm.radius_mm[1] * s
+    e0, e1 = arm.width_mm[0] * s, arm.width_mm[1] * s
+    flanks = () if e0 == e1 == 0.0 else (-1.0, 1.0)
+    cones, labels = [], []
+    for k in flanks:
+        cones.append([*(wrist + a0 * d + k * e0 * side), r0, *(wrist + a1 * d + k * e1 * side), r1])
+        labels.append(FOREARM)
+    if arm.sleeve_from_mm is not None and arm.sleeve_from_mm * s < a1:
+        b0 = max(arm.sleeve_from_mm * s, a0)
+        t = (b0 - a0) / max(a1 - a0, 1e-9)
+        rb, eb = r0 + t * (r1 - r0), e0 + t * (e1 - e0)
+        extra = arm.sleeve_mm * s
+        cuff_end = min(b0 + CUFF_LENGTH_MM * s, a1)
+        tc = (cuff_end - a0) / max(a1 - a0, 1e-9)
+        rc, ec = r0 + tc * (r1 - r0), e0 + tc * (e1 - e0)
+        for k in (0.0, *flanks):
+            cones.append([*(wrist + b0 * d + k * eb * side), rb + extra, *(wrist + a1 * d + k * e1 * side),
+                          r1 + extra])
+            labels.append(SLEEVE)
+            if arm.cuff_mm > 0.0:
+                cuff = extra + arm.cuff_mm * s
+                cones.append([*(wrist + b0 * d + k * eb * side), rb + cuff, *(wrist + cuff_end * d + k * ec * side),
+                              rc + cuff])
+                labels.append(SLEEVE)
+    return np.array(cones, dtype=np.float64).reshape(-1, 8), np.array(labels, dtype=np.uint8)
+
+
+@dataclass(frozen=True)
 class Rendered:
     """One rendered frame: ``depth_mm`` (H, W) uint16, ``labels`` (H, W) uint8 part image,
     ``joints_mm`` (21, 3) float32 camera frame."""
@@ -166,34 +274,75 @@ class Renderer:
         self._bg_scene: Scene | None = None
         self._bg_zbuf = self._bg_labels = None
         self._bg_bank: list[np.ndarray] = []
+        self._bg_sensor: SensorModel | None = None
+        self._luts: dict[tuple, np.ndarray] = {}
         self._n_palm = len(PALM_PRIMS_HAND_MM)
         self._hand = np.empty((self._n_palm + 15 + 1, 8))
         self._hand_labels = np.concatenate([_PALM_PRIM_LABELS, np.arange(6, 21), [FOREARM]]).astype(np.uint8)
 
     def hand_primitives(self, pose: np.ndarray, joints_mm: np.ndarray, forearm_dir_hand: np.ndarray,
-                        shape: HandShape = DEFAULT_SHAPE, forearm_length: float = 1.0) -> np.ndarray:
+                        shape: HandShape = DEFAULT_SHAPE, forearm_length: float = 1.0,
+                        arm: ArmShape = CLASSIC_ARM) -> np.ndarray:
         """(P, 8) round cones of palm, fingers and forearm, camera frame, mm (the renderer's
         buffer, overwritten by the next call).
 
         ``pose``: (52,) the pose that produced ``joints_mm`` (21, 3) with ``shape``;
         ``forearm_dir_hand``: unit vector from the wrist along the forearm in the hand frame
-        of ``shape``'s side (``forearm_direction``); ``forearm_length``: fraction of ``FOREARM_LENGTH_MM``.
+        of ``shape``'s side (``forearm_direction``); ``forearm_length``: fraction of ``FOREARM_LENGTH_MM``;
+        ``arm``: the forearm's radii (the cones beside it and a sleeve are ``arm_cones``).
         """
         rk.hand_cones(np.asarray(pose, dtype=np.float64), np.asarray(joints_mm, dtype=np.float64),
-                      palm_primitives(shape.side), shape.radii, np.asarray(forearm_dir_hand, dtype=np.float64),
-                      shape.scale, FOREARM_RADIUS_MM[0], FOREARM_RADIUS_MM[1], FOREARM_LENGTH_MM * forearm_length,
-                      self._hand)
+                      palm_primitives(shape.side, shape.palm_scale), shape.radii,
+                      np.asarray(forearm_dir_hand, dtype=np.float64), shape.scale, arm.radius_mm[0],
+                      arm.radius_mm[1], FOREARM_LENGTH_MM * forearm_length, self._hand)
         return self._hand
 
-    def _sense(self, depth: np.ndarray, seed: np.uint64, box: np.ndarray, region: np.ndarray) -> None:
-        s, K = self.sensor, self.intrinsics
-        rk.sensor(self._zbuf, depth, _NORMAL_TABLE, self._lut, seed, K.fx, s.baseline_mm, s.subpixel,
+    def _sense(self, depth: np.ndarray, seed: np.uint64, box: np.ndarray, region: np.ndarray,
+               sensor: SensorModel | None = None) -> None:
+        s, K = sensor or self.sensor, self.intrinsics
+        rk.sensor(self._zbuf, depth, _NORMAL_TABLE, self._lut_of(s), seed, K.fx, s.baseline_mm, s.subpixel,
                   s.sigma_disp_px, s.shadow_side, s.edge_mm, s.p_edge_drop, s.p_edge_fly, s.p_dropout,
                   s.min_mm, s.max_mm, box, region)
 
-    def _cache_background(self, scene: Scene) -> None:
+    def _lut_of(self, s: SensorModel) -> np.ndarray:
+        if s is self.sensor:
+            return self._lut
+        key = (s.baseline_mm, s.subpixel, s.min_mm, s.max_mm)
+        if key not in self._luts:
+            if len(self._luts) > 64:
+                self._luts.clear()
+            self._luts[key] = rk.depth_lut_for(self.intrinsics.fx, *key)
+        return self._luts[key]
+
+    def _effects(self, depth: np.ndarray, s: SensorModel, seed: int) -> None:
+        """The sensor's effects beyond triangulation (``SensorModel``'s effect fields), in place."""
+        K = self.intrinsics
+        seeds = np.random.SeedSequence([seed, 7]).generate_state(5, dtype=np.uint64)
+        if s.tof_sigma_mm or s.tof_sigma_per_m:
+            rk.depth_noise(depth, seeds[0], _NORMAL_TABLE, s.tof_sigma_mm, s.tof_sigma_per_m)
+        if s.multipath_mm:
+            rk.multipath(self._zbuf, depth, int(s.multipath_px), MULTIPATH_GAP_MM, s.multipath_mm)
+        if s.blur_px:
+            src = depth.copy()
+            rk.edge_blur(src, depth, s.blur_px, s.blur_mm)
+        if s.grow_px or s.band_px or s.fly_px or s.halo_px:
+            mask = np.empty(K.shape, dtype=np.uint8)
+            if rk.edge_mask(self._zbuf, s.edge_mm, mask):
+                src = depth.copy()
+                rk.edge_effects(self._zbuf, src, depth, mask, seeds[1], s.edge_mm, int(s.grow_px), s.band_px,
+                                s.p_band, int(s.fly_px), s.p_fly, int(s.halo_px), s.halo_mm)
+        if s.p_oblique:
+            rk.oblique_holes(self._zbuf, depth, K.fx, K.fy, seeds[2], s.oblique_cos, s.p_oblique, s.edge_mm)
+        if s.texture_holes:
+            field = rk.smooth_field(seeds[3], s.texture_cell_px, K.height, K.width)
+            depth[field < np.quantile(field, s.texture_holes)] = 0
+        if s.max_mm < 65535:
+            depth[depth > s.max_mm] = 0
+
+    def _cache_background(self, scene: Scene, sensor: SensorModel) -> None:
         K = self.intrinsics
         self._bg_scene = scene
+        self._bg_sensor = sensor
         self._bg_zbuf = self._zbuf.copy()
         self._bg_labels = self._labels.copy()
         everything = np.array([0, K.width, 0, K.height], dtype=np.int64)
@@ -201,14 +350,14 @@ class Renderer:
         bank = []
         for _ in range(BACKGROUND_NOISE_BANK):
             d = np.empty(K.shape, dtype=np.uint16)
-            self._sense(d, np.uint64(rng.integers(1, 2**63)), everything, everything)
+            self._sense(d, np.uint64(rng.integers(1, 2**63)), everything, everything, sensor)
             bank.append(d)
         self._bg_bank = bank
 
-    def _hand_region(self, box: np.ndarray, prims: np.ndarray) -> np.ndarray:
+    def _hand_region(self, box: np.ndarray, prims: np.ndarray, s: SensorModel) -> np.ndarray:
         """Pixels the hand (drawn inside ``box``) can change: the box, widened on the shadow side
         by the largest disparity of its nearest point, plus a pixel for silhouette effects."""
-        K, s = self.intrinsics, self.sensor
+        K = self.intrinsics
         if box[0] >= box[1]:
             return np.array([0, 0, 0, 0], dtype=np.int64)
         z_near = max(float(np.min(prims[:, [2, 6]] - prims[:, [3, 7]])), 1.0)
@@ -221,25 +370,29 @@ class Renderer:
                forearm_dir_hand: np.ndarray = _STRAIGHT_FOREARM, forearm_length: float = 1.0,
                scene: Scene = EMPTY_SCENE,
                extra_prims: np.ndarray | None = None, extra_labels: np.ndarray | None = None,
-               cache_scene: bool = False, seed: int = 0, with_labels: bool = True) -> Rendered:
+               cache_scene: bool = False, seed: int = 0, with_labels: bool = True,
+               arm: ArmShape = CLASSIC_ARM, sensor: SensorModel | None = None) -> Rendered:
         """Render the hand of ``shape`` in ``pose`` (52,) in front of ``scene``.
 
         ``extra_prims`` (K, 8) with ``extra_labels`` are drawn with the hand (things that move
-        with it, such as the upper arm). ``cache_scene``: keep the z-buffer of ``scene`` and reuse
+        with it, such as the upper arm). ``arm``: the forearm's shape and sleeve (``ArmShape``).
+        ``sensor``: this frame's sensor model instead of the renderer's (same camera).
+        ``cache_scene``: keep the z-buffer of ``scene`` and reuse
         it while the same Scene object is passed (static backgrounds of a sequence); its sensor
         noise then comes from ``BACKGROUND_NOISE_BANK`` realisations seeded by ``scene.seed``,
         picked at random each frame, and only the region the hand and its shadow can reach gets
-        fresh noise.
+        fresh noise (the effects beyond triangulation, ``SensorModel.has_effects``, are applied
+        to the whole frame each time).
         Edge effects of the sensor apply around the hand. Deterministic for ``seed``.
         The returned arrays are new (safe to keep), except ``labels`` when ``with_labels`` is
         False (then it is the renderer's buffer, overwritten by the next call).
         """
         pose = np.asarray(pose, dtype=np.float64)
         joints = forward_kinematics_nb(pose, shape)
-        hand = self.hand_primitives(pose, joints, forearm_dir_hand, shape, forearm_length)
+        hand = self.hand_primitives(pose, joints, forearm_dir_hand, shape, forearm_length, arm)
         K = self.intrinsics
-        s = self.sensor
-        cached = scene is self._bg_scene
+        s = sensor or self.sensor
+        cached = scene is self._bg_scene and s is self._bg_sensor
         if cached:
             self._zbuf[...] = self._bg_zbuf
             self._labels[...] = self._bg_labels
@@ -249,8 +402,13 @@ class Renderer:
             rk.draw_cones(scene.prims, scene.prim_labels, K.fx, K.fy, K.cx, K.cy, self._rays,
                           self._zbuf, self._labels)
             if cache_scene:
-                self._cache_background(scene)
+                self._cache_background(scene, s)
                 cached = True
+        if arm is not CLASSIC_ARM:
+            more, more_labels = arm_cones(pose, joints, forearm_dir_hand, shape, arm, forearm_length)
+            if len(more):
+                extra_prims = more if extra_prims is None else np.concatenate([extra_prims, more])
+                extra_labels = more_labels if extra_labels is None else np.concatenate([extra_labels, more_labels])
         if extra_prims is not None and len(extra_prims):
             prims = np.concatenate([hand, extra_prims])
             prim_labels = np.concatenate([self._hand_labels, extra_labels])
@@ -264,11 +422,13 @@ class Renderer:
             # The static background's sensor noise comes from a bank of realisations made when it
             # was cached; only the part of the image the hand and its shadow can touch is new.
             depth = self._bg_bank[rng.integers(len(self._bg_bank))].copy()
-            region = self._hand_region(box, prims)
+            region = self._hand_region(box, prims, s)
         else:
             depth = np.empty(K.shape, dtype=np.uint16)
             region = np.array([0, K.width, 0, K.height], dtype=np.int64)
-        self._sense(depth, noise_seed, box, region)
+        self._sense(depth, noise_seed, box, region, s)
+        if s.has_effects:
+            self._effects(depth, s, seed)
         n_holes = rng.poisson(s.holes_per_frame) if s.holes_per_frame > 0 else 0
         if n_holes and box[0] < box[1]:
             centres = np.column_stack([rng.uniform(box[0], box[1], n_holes),

@@ -378,3 +378,243 @@ def stamp_holes(out, labels, centres, radii, label_lo, label_hi):
             for u in range(max(int(cu - r), 0), min(int(cu + r) + 1, W)):
                 if (u - cu) ** 2 + (v - cv) ** 2 <= r * r and label_lo <= labels[v, u] <= label_hi:
                     out[v, u] = 0
+
+
+# -- sensor effects beyond triangulation (render.SensorModel's effect fields; off by default) ----
+
+@kernel
+def _normal(state, normal_table):
+    mask = np.uint64(normal_table.shape[0] - 1)
+    return normal_table[_next_u64(state) & mask]
+
+
+@kernel
+def depth_noise(out, seed, normal_table, sigma0_mm, sigma_per_m):
+    """Add Gaussian depth noise of ``sigma0_mm + sigma_per_m · z / 1000`` mm to every measured
+    pixel of ``out`` (uint16 mm): a time-of-flight camera's phase noise grows with distance (not
+    with z² as a triangulating sensor's). 0 stays 0; results are kept in 1..65535."""
+    H, W = out.shape
+    state = np.empty(1, dtype=np.uint64)
+    state[0] = np.uint64(seed) ^ np.uint64(0x2545F4914F6CDD1D)
+    for v in range(H):
+        for u in range(W):
+            z = float(out[v, u])
+            if z <= 0.0:
+                continue
+            x = z + (sigma0_mm + sigma_per_m * z * 0.001) * _normal(state, normal_table)
+            out[v, u] = np.uint16(min(max(x + 0.5, 1.0), 65535.0))
+
+
+@kernel
+def multipath(zbuf, out, radius, gap_mm, bias_mm):
+    """Time-of-flight multipath: light that reaches a surface by way of a nearby nearer surface
+    travels further, so a pixel looks farther by ``bias_mm`` times the share of its
+    (2·radius+1)² neighbourhood (ideal depths ``zbuf``) that lies nearer than it by less than
+    ``gap_mm``: concave corners (between fingers, the palm under a raised finger, the hand over a
+    table) are pushed back, convex and flat surfaces are not. Writes ``out`` (uint16 mm)."""
+    H, W = zbuf.shape
+    n = float((2 * radius + 1) * (2 * radius + 1))
+    for v in range(H):
+        for u in range(W):
+            z = zbuf[v, u]
+            if not (z < np.inf) or out[v, u] == 0:
+                continue
+            near = 0
+            for dv in range(-radius, radius + 1):
+                vv = v + dv
+                if vv < 0 or vv >= H:
+                    continue
+                for du in range(-radius, radius + 1):
+                    uu = u + du
+                    if 0 <= uu < W:
+                        d = z - zbuf[vv, uu]
+                        if 0.0 < d < gap_mm:
+                            near += 1
+            if near:
+                out[v, u] = np.uint16(min(float(out[v, u]) + bias_mm * near / n + 0.5, 65535.0))
+
+
+@kernel
+def edge_blur(src, out, sigma_px, range_mm):
+    """Edge-preserving smoothing (a device's spatial filter): each measured pixel becomes the
+    Gaussian-weighted (``sigma_px``) mean of the measured pixels within 2σ whose depth is within
+    ``range_mm`` of its own. ``src`` and ``out`` (uint16 mm) must be different arrays."""
+    H, W = src.shape
+    r = max(int(math.ceil(2.0 * sigma_px)), 1)
+    inv = 1.0 / (2.0 * sigma_px * sigma_px)
+    for v in range(H):
+        for u in range(W):
+            z = float(src[v, u])
+            if z <= 0.0:
+                out[v, u] = 0
+                continue
+            acc = 0.0
+            wsum = 0.0
+            for dv in range(-r, r + 1):
+                vv = v + dv
+                if vv < 0 or vv >= H:
+                    continue
+                for du in range(-r, r + 1):
+                    uu = u + du
+                    if uu < 0 or uu >= W:
+                        continue
+                    x = float(src[vv, uu])
+                    if x > 0.0 and abs(x - z) <= range_mm:
+                        w = math.exp(-(du * du + dv * dv) * inv)
+                        acc += w * x
+                        wsum += w
+            out[v, u] = np.uint16(acc / wsum + 0.5)
+
+
+@kernel
+def edge_mask(zbuf, edge_mm, mask):
+    """``mask`` (H, W) uint8: 1 where a 4-neighbour's ideal depth differs by more than ``edge_mm``
+    (either side of a depth edge), else 0. Returns how many pixels are marked."""
+    H, W = zbuf.shape
+    count = 0
+    for v in range(H):
+        for u in range(W):
+            z = zbuf[v, u]
+            m = 0
+            for k in range(4):
+                vv, uu = v, u
+                if k == 0:
+                    vv = v - 1
+                elif k == 1:
+                    vv = v + 1
+                elif k == 2:
+                    uu = u - 1
+                else:
+                    uu = u + 1
+                if 0 <= vv < H and 0 <= uu < W:
+                    zn = zbuf[vv, uu]
+                    if z < np.inf or zn < np.inf:
+                        if not (abs(zn - z) <= edge_mm):   # inf − finite, or a jump
+                            m = 1
+            mask[v, u] = m
+            count += m
+    return count
+
+
+@kernel
+def edge_effects(zbuf, src, out, mask, seed, edge_mm, grow_px, band_px, p_band, fly_px, p_fly, halo_px,
+                 halo_mm):
+    """Silhouette effects of real depth sensors around every depth edge (``mask``, ``edge_mask``),
+    from the ideal depths ``zbuf`` and the sensed depths ``src`` into ``out`` (uint16 mm; a
+    different array). For a pixel whose nearest nearer surface (ideal depth more than ``edge_mm``
+    in front of its own) is ``dn`` px away (Chebyshev) and nearest farther surface ``df`` px away:
+
+    - ``grow_px`` > 0 (the nearer surface fattens, as block matching does): ``dn <= grow_px``
+      takes that surface's sensed depth; ``grow_px`` < 0 (it thins): ``df <= -grow_px`` gets no
+      depth;
+    - a band of dropouts on the far side of the edge (coded light): ``dn <=`` a width drawn per
+      pixel in [band_px / 2, band_px], with probability ``p_band``;
+    - flying pixels on the far side (time of flight: a pixel sees both surfaces): ``dn <= fly_px``
+      with probability ``p_fly``, a depth between the two;
+    - a halo: within ``halo_px`` of either side of the edge the depth is pushed back by up to
+      ``halo_mm`` (falling linearly with the distance).
+    Pixels no edge can reach are copied. Deterministic for ``seed``."""
+    H, W = zbuf.shape
+    state = np.empty(1, dtype=np.uint64)
+    state[0] = np.uint64(seed) ^ np.uint64(0x632BE59BD9B4E019)
+    R = max(max(abs(grow_px), int(math.ceil(band_px))), max(fly_px, halo_px))
+    # Integral image of the edge mask: a pixel with no edge within R is copied as it is.
+    S = np.zeros((H + 1, W + 1), dtype=np.int32)
+    for v in range(H):
+        row = 0
+        for u in range(W):
+            row += mask[v, u]
+            S[v + 1, u + 1] = S[v, u + 1] + row
+    for v in range(H):
+        for u in range(W):
+            out[v, u] = src[v, u]
+            v0, v1 = max(v - R, 0), min(v + R + 1, H)
+            u0, u1 = max(u - R, 0), min(u + R + 1, W)
+            if R == 0 or S[v1, u1] - S[v0, u1] - S[v1, u0] + S[v0, u0] == 0:
+                continue
+            z = zbuf[v, u]
+            dn = R + 1
+            df = R + 1
+            zn = 0.0
+            for vv in range(v0, v1):
+                for uu in range(u0, u1):
+                    d = max(abs(vv - v), abs(uu - u))
+                    q = zbuf[vv, uu]
+                    if q < z - edge_mm and d < dn:
+                        dn = d
+                        zn = float(src[vv, uu]) if src[vv, uu] > 0 else q
+                    elif q > z + edge_mm and d < df:
+                        df = d
+            if not (z < np.inf) and dn > R:
+                continue   # no surface here and none nearer close by
+            x = float(src[v, u])
+            if grow_px > 0 and dn <= grow_px:
+                out[v, u] = np.uint16(zn + 0.5)
+                continue
+            if grow_px < 0 and df <= -grow_px:
+                out[v, u] = 0
+                continue
+            if band_px > 0.0 and dn <= R and dn <= band_px * (0.5 + 0.5 * _uniform(state)):
+                if _uniform(state) < p_band:
+                    out[v, u] = 0
+                    continue
+            if fly_px > 0 and dn <= fly_px and x > 0.0 and _uniform(state) < p_fly:
+                w = _uniform(state)
+                out[v, u] = np.uint16(zn + w * (x - zn) + 0.5)
+                continue
+            if halo_px > 0 and x > 0.0:
+                d = min(dn, df)
+                if d <= halo_px:
+                    out[v, u] = np.uint16(min(x + halo_mm * (halo_px + 1 - d) / halo_px + 0.5, 65535.0))
+
+
+@kernel
+def oblique_holes(zbuf, out, fx, fy, seed, cos_min, p_max, edge_mm):
+    """Holes where the surface turns away from the camera: too little of the emitted light
+    comes back. The surface normal is taken from the ideal depths' gradient; where the cosine
+    between it and the viewing axis is below ``cos_min`` a pixel has no depth with probability
+    ``p_max · (cos_min − cos) / cos_min``. Pixels at a depth edge (a neighbour more than
+    ``edge_mm`` away) are left to the edge effects."""
+    H, W = zbuf.shape
+    state = np.empty(1, dtype=np.uint64)
+    state[0] = np.uint64(seed) ^ np.uint64(0x9E6C63D0676A9A99)
+    for v in range(1, H - 1):
+        for u in range(1, W - 1):
+            z = zbuf[v, u]
+            if not (z < np.inf) or out[v, u] == 0:
+                continue
+            l, r, t, b = zbuf[v, u - 1], zbuf[v, u + 1], zbuf[v - 1, u], zbuf[v + 1, u]
+            if not (abs(l - z) <= edge_mm and abs(r - z) <= edge_mm and abs(t - z) <= edge_mm
+                    and abs(b - z) <= edge_mm):
+                continue
+            # dz per mm across the surface: a pixel spans z / f mm there.
+            gx = (r - l) * 0.5 * fx / z
+            gy = (b - t) * 0.5 * fy / z
+            c = 1.0 / math.sqrt(1.0 + gx * gx + gy * gy)
+            if c < cos_min and _uniform(state) < p_max * (cos_min - c) / cos_min:
+                out[v, u] = 0
+
+
+@kernel
+def smooth_field(seed, cell_px, H, W):
+    """(H, W) a smooth random field in [0, 1]: uniform values on a grid of ``cell_px`` px,
+    interpolated bilinearly (blotches about a cell wide). Deterministic for ``seed``."""
+    gh, gw = int(H / cell_px) + 2, int(W / cell_px) + 2
+    state = np.empty(1, dtype=np.uint64)
+    state[0] = np.uint64(seed) ^ np.uint64(0xD1B54A32D192ED03)
+    g = np.empty((gh, gw))
+    for i in range(gh):
+        for j in range(gw):
+            g[i, j] = _uniform(state)
+    field = np.empty((H, W), dtype=np.float32)
+    for v in range(H):
+        fv = v / cell_px
+        i = int(fv)
+        a = fv - i
+        for u in range(W):
+            fu = u / cell_px
+            j = int(fu)
+            b = fu - j
+            field[v, u] = ((1 - a) * ((1 - b) * g[i, j] + b * g[i, j + 1])
+                           + a * ((1 - b) * g[i + 1, j] + b * g[i + 1, j + 1]))
+    return field

@@ -70,8 +70,10 @@ def palm_primitives(side: str, palm_scale: np.ndarray | None = None) -> np.ndarr
 _PALM_PRIM_LABELS = np.array([2, 3, 4, 5, 1, 21, 21, 21, 21], dtype=np.uint8)
 FOREARM_RADIUS_MM = (21.0, 30.0)
 FOREARM_LENGTH_MM = 260.0
-#: Multipath: nearer surfaces up to this much in front of a pixel send it indirect light.
+#: Multipath (render_kernels.multipath): surfaces within this depth of a pixel send it indirect
+#: light; a pixel this far behind its neighbourhood's mean gets the sensor's whole bias.
 MULTIPATH_GAP_MM = 80.0
+MULTIPATH_FULL_MM = 25.0
 
 
 @dataclass(frozen=True)
@@ -214,10 +216,12 @@ def arm_cones(pose: np.ndarray, joints_mm: np.ndarray, forearm_dir_hand: np.ndar
         cones.append([*(wrist + a0 * d + k * e0 * side), r0, *(wrist + a1 * d + k * e1 * side), r1])
         labels.append(FOREARM)
     if arm.sleeve_from_mm is not None and arm.sleeve_from_mm * s < a1:
-        b0 = max(arm.sleeve_from_mm * s, a0)
+        extra = arm.sleeve_mm * s
+        # A round cone's end is a sphere: its centre one radius past where the sleeve begins, so
+        # the sleeve's rounded edge starts there.
+        b0 = min(max(arm.sleeve_from_mm * s, a0) + r0 + extra + arm.cuff_mm * s, a1)
         t = (b0 - a0) / max(a1 - a0, 1e-9)
         rb, eb = r0 + t * (r1 - r0), e0 + t * (e1 - e0)
-        extra = arm.sleeve_mm * s
         cuff_end = min(b0 + CUFF_LENGTH_MM * s, a1)
         tc = (cuff_end - a0) / max(a1 - a0, 1e-9)
         rc, ec = r0 + tc * (r1 - r0), e0 + tc * (e1 - e0)
@@ -321,7 +325,7 @@ class Renderer:
         if s.tof_sigma_mm or s.tof_sigma_per_m:
             rk.depth_noise(depth, seeds[0], _NORMAL_TABLE, s.tof_sigma_mm, s.tof_sigma_per_m)
         if s.multipath_mm:
-            rk.multipath(self._zbuf, depth, int(s.multipath_px), MULTIPATH_GAP_MM, s.multipath_mm)
+            rk.multipath(self._zbuf, depth, int(s.multipath_px), MULTIPATH_GAP_MM, MULTIPATH_FULL_MM, s.multipath_mm)
         if s.blur_px:
             src = depth.copy()
             rk.edge_blur(src, depth, s.blur_px, s.blur_mm)

@@ -406,20 +406,21 @@ def depth_noise(out, seed, normal_table, sigma0_mm, sigma_per_m):
 
 
 @kernel
-def multipath(zbuf, out, radius, gap_mm, bias_mm):
-    """Time-of-flight multipath: light that reaches a surface by way of a nearby nearer surface
-    travels further, so a pixel looks farther by ``bias_mm`` times the share of its
-    (2·radius+1)² neighbourhood (ideal depths ``zbuf``) that lies nearer than it by less than
-    ``gap_mm``: concave corners (between fingers, the palm under a raised finger, the hand over a
-    table) are pushed back, convex and flat surfaces are not. Writes ``out`` (uint16 mm)."""
+def multipath(zbuf, out, radius, gap_mm, full_mm, bias_mm):
+    """Time-of-flight multipath: light that reaches a surface by way of a nearby surface travels
+    further, so a pixel in a concavity looks farther. A pixel whose ideal depth ``zbuf`` lies
+    ``h`` behind the mean ideal depth of its (2·radius+1)² neighbourhood (those within ``gap_mm``
+    of it) is pushed back by ``bias_mm · min(1, h / full_mm)``: the wall around a hand, the palm
+    under a raised finger, the crease between fingers. Flat surfaces at any slope (mean = own
+    depth) and convex ones (mean behind) read true. Writes ``out`` (uint16 mm)."""
     H, W = zbuf.shape
-    n = float((2 * radius + 1) * (2 * radius + 1))
     for v in range(H):
         for u in range(W):
             z = zbuf[v, u]
             if not (z < np.inf) or out[v, u] == 0:
                 continue
-            near = 0
+            acc = 0.0
+            n = 0
             for dv in range(-radius, radius + 1):
                 vv = v + dv
                 if vv < 0 or vv >= H:
@@ -427,11 +428,13 @@ def multipath(zbuf, out, radius, gap_mm, bias_mm):
                 for du in range(-radius, radius + 1):
                     uu = u + du
                     if 0 <= uu < W:
-                        d = z - zbuf[vv, uu]
-                        if 0.0 < d < gap_mm:
-                            near += 1
-            if near:
-                out[v, u] = np.uint16(min(float(out[v, u]) + bias_mm * near / n + 0.5, 65535.0))
+                        q = zbuf[vv, uu]
+                        if abs(q - z) < gap_mm:
+                            acc += q
+                            n += 1
+            h = z - acc / n
+            if h > 0.0:
+                out[v, u] = np.uint16(min(float(out[v, u]) + bias_mm * min(1.0, h / full_mm) + 0.5, 65535.0))
 
 
 @kernel

@@ -187,7 +187,7 @@ class SyntheticSource(IndexedSource):
         kinds: list[str] = []
         pose = S.sample_poses(rng, 1, self.intrinsics, regime=self.config.regime, z_range=self.domain.distance_mm,
                               shape=shape, articulation=self.domain.articulation, kinds=kinds)[0]
-        return pose, S.sample_wrist(rng, 1, self.domain.wrist)[0], kinds[0]
+        return pose, S.sample_wrist(rng, 1, self.domain.wrist)[0], kinds[0] if kinds else self.domain.articulation
 
     def _keyframe(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         if k not in self._keyframes:

@@ -8,7 +8,9 @@ Each chunk is a folder of ``.npy`` files (no pickle) with, per frame:
 - ``camera``  (N, 4) float32    fx, fy, cx, cy of the frame
 - ``joints``  (N, 21, 3) float32 ground truth in crop coordinates (see hhpe.pipeline.segment)
 - ``joints_mm`` (N, 21, 3) float32 ground truth, mm, camera frame
-- ``located`` (N,) bool          whether the runtime localiser found a hand
+- ``located`` (N,) bool          whether the runtime localiser found a hand (outside the classic
+                                 domain: the hand, its centre within ``LOCATED_MM`` of a true joint,
+                                 not a distractor or the body)
 
 Chunks are written atomically (a temporary folder renamed into place), so an interrupted run
 resumes where it stopped.
@@ -30,6 +32,10 @@ from hhpe.pipeline.segment import DEFAULT_LOCATE, HandLocator
 
 CROP_SIZE = 64
 FINE_SIZE = 2 * CROP_SIZE
+#: Outside the classic domain a frame counts as located only when the localiser's centre lies this
+#: near a true joint: scenes with distractors at the hand's depth make it take another blob, and a
+#: crop of that teaches the networks nothing.
+LOCATED_MM = 100.0
 FIELDS = ("image", "fine", "centre", "camera", "joints", "joints_mm", "located")
 
 
@@ -65,19 +71,24 @@ def decode_image(q: np.ndarray) -> np.ndarray:
     return q.astype(np.float32) * (2.0 / 255.0) - 1.0
 
 
-def render_chunk(spec: ChunkSpec, out_dir: Path) -> Path:
-    """Render, localise and crop one chunk into ``out_dir/spec.name`` (skipped if it exists with
-    every field; a chunk from before the ``fine`` crops is rendered again)."""
+def chunk_source(spec: ChunkSpec):
+    """The synthetic source whose frames [spec.start, spec.start + spec.count) the chunk holds."""
     from dataclasses import replace
 
     from hhpe.replay.synthetic import PRESETS, SyntheticSource
 
+    config = replace(PRESETS[spec.preset], hand_scale=spec.hand_scale)
+    return SyntheticSource(config, seed=spec.seed, frames=spec.start + spec.count, mode="iid", hand=spec.hand,
+                           emitter=spec.emitter, domain=spec.domain)
+
+
+def render_chunk(spec: ChunkSpec, out_dir: Path) -> Path:
+    """Render, localise and crop one chunk into ``out_dir/spec.name`` (skipped if it exists with
+    every field; a chunk from before the ``fine`` crops is rendered again)."""
     final = out_dir / spec.name
     if _complete(final):
         return final
-    config = replace(PRESETS[spec.preset], hand_scale=spec.hand_scale)
-    src = SyntheticSource(config, seed=spec.seed, frames=spec.start + spec.count, mode="iid", hand=spec.hand,
-                          emitter=spec.emitter, domain=spec.domain)
+    src = chunk_source(spec)
     loc = HandLocator(DEFAULT_LOCATE, size=CROP_SIZE)
     n = spec.count
     data = {
@@ -91,6 +102,7 @@ def render_chunk(spec: ChunkSpec, out_dir: Path) -> Path:
     }
     buf = np.empty((CROP_SIZE, CROP_SIZE), np.float32)
     fine = np.empty((FINE_SIZE, FINE_SIZE), np.float32)
+    other_blob = 0
     for k in range(n):
         f = src.read(spec.start + k)
         K = f.intrinsics
@@ -99,6 +111,9 @@ def render_chunk(spec: ChunkSpec, out_dir: Path) -> Path:
         loc.reset()  # independent frames: no tracking from one to the next
         centre = loc.locate(f.depth_mm, K)
         if centre is None:
+            continue
+        if spec.domain != "classic" and np.linalg.norm(f.joints_mm - centre, axis=1).min() > LOCATED_MM:
+            other_blob += 1
             continue
         crop = loc.crop(f.depth_mm, K, centre, out=buf, fine=fine)
         data["image"][k] = encode_image(crop.image)
@@ -110,7 +125,10 @@ def render_chunk(spec: ChunkSpec, out_dir: Path) -> Path:
     tmp = Path(tempfile.mkdtemp(prefix=f".{spec.name}-", dir=out_dir))
     for key, value in data.items():
         np.save(tmp / f"{key}.npy", value, allow_pickle=False)
-    (tmp / "done.json").write_text(json.dumps({**asdict(spec), "located": int(data["located"].sum())}) + "\n")
+    done = {**asdict(spec), "located": int(data["located"].sum())}
+    if spec.domain != "classic":
+        done["other_blob"] = other_blob   # frames whose located blob was not the hand
+    (tmp / "done.json").write_text(json.dumps(done) + "\n")
     if final.exists():
         shutil.rmtree(final)
     os.replace(tmp, final)
@@ -164,5 +182,5 @@ class Dataset:
         return len(self.image)
 
 
-__all__ = ["CROP_SIZE", "FINE_SIZE", "ChunkSpec", "Dataset", "decode_image", "encode_image", "render_chunk",
-           "render_chunks"]
+__all__ = ["CROP_SIZE", "FINE_SIZE", "ChunkSpec", "Dataset", "chunk_source", "decode_image", "encode_image",
+           "render_chunk", "render_chunks"]

@@ -12,7 +12,7 @@ scenes, poses and distances from (``synthetic:PRESET?domain=NAME``; docs/rendere
 - ``shift`` (``SHIFT``, the ``synthetic:shift-test`` set): wider still, to measure robustness to
   what training did not see: hand scales from the tails of the wide range and beyond, every
   shape and sensor range widened, distances 200–1200 mm, and a fifth sensor family that
-  training never sees (``PASSIVE_STEREO``).
+  training never sees (``PASSIVE_STEREO``); its backgrounds are the wide domain's.
 
 Everything a frame draws is in its ``extras`` (``frame_extras``), JSON-serialisable.
 """
@@ -181,7 +181,7 @@ SHIFT = Domain(
                       p_sleeve=0.45, sleeve_mm=(2.0, 35.0), p_cut=0.3, cut=(0.1, 0.9)),
     tuple((f.widened(SHIFT_WIDEN), 0.15) for f in (STRUCTURED_LIGHT, CODED_LIGHT, ACTIVE_STEREO, TIME_OF_FLIGHT))
     + ((PASSIVE_STEREO, 0.4),),
-    replace(WIDE_SCENE, p_distractor=0.45, p_occluder=0.18, max_clutter=6),
+    WIDE_SCENE,     # the same backgrounds: the set measures shapes, sensors and distances
     distance_mm=(200.0, 1200.0),
 )
 DOMAINS: dict[str, Domain] = {"wide": WIDE, "shift": SHIFT}
@@ -207,18 +207,18 @@ class HandDraw:
     forearm_cut: float
 
     def extras(self) -> dict:
+        """Every drawn parameter, JSON-serialisable, at full precision."""
         s, a = self.shape, self.arm
         return {
             "scale": float(s.scale),
-            "bone_scale": np.round(s.bone_scale, 5).tolist(),
-            "palm_scale": np.round(s.palm_scale, 5).tolist(),
-            "radius_scale": np.round(s.radius_mm[0] / DEFAULT_RADIUS_MM[0], 5).tolist(),
-            "forearm_radius_mm": [round(float(a.radius_mm[0]), 3), round(float(a.radius_mm[1]), 3)],
-            "forearm_width_mm": [round(float(a.width_mm[0]), 3), round(float(a.width_mm[1]), 3)],
+            "bone_scale": s.bone_scale.tolist(),
+            "palm_scale": s.palm_scale.tolist(),
+            "radius_scale": (s.radius_mm[0] / DEFAULT_RADIUS_MM[0]).tolist(),
+            "forearm_radius_mm": [float(x) for x in a.radius_mm],
+            "forearm_width_mm": [float(x) for x in a.width_mm],
             "sleeve": None if a.sleeve_from_mm is None else {
-                "from_mm": round(float(a.sleeve_from_mm), 3), "thickness_mm": round(float(a.sleeve_mm), 3),
-                "cuff_mm": round(float(a.cuff_mm), 3)},
-            "forearm_cut": round(float(self.forearm_cut), 5),
+                "from_mm": float(a.sleeve_from_mm), "thickness_mm": float(a.sleeve_mm), "cuff_mm": float(a.cuff_mm)},
+            "forearm_cut": float(self.forearm_cut),
         }
 
 
@@ -279,7 +279,7 @@ def sensor_extras(sensor: R.SensorModel) -> dict:
             v = getattr(sensor, f.name)
             if isinstance(v, tuple):
                 v = [float(x) for x in v]
-            out[f.name] = round(v, 6) if isinstance(v, float) else v
+            out[f.name] = v
     return out
 
 

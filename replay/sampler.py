@@ -161,6 +161,8 @@ THUMB_STATES: dict[str, tuple[tuple[float, float, float, float], float]] = {
 #: and spread as far as the limits allow; a composed hand lies between the two.
 _TOGETHER_DEG = np.array([2.0, 0.0, -2.0, -4.0])
 _SPREAD_DEG = np.array([26.0, 6.0, -24.0, -42.0])
+#: A composed hand holds its four fingers in one state this often (else each its own).
+P_FINGERS_ALIKE = 0.35
 #: The three kinds of hand ``sample_articulation_wide`` draws, and how often.
 WIDE_KINDS = (("gesture", 0.3), ("composed", 0.45), ("random", 0.25))
 
@@ -178,8 +180,9 @@ def sample_articulation_wide(rng: np.random.Generator, n: int, kinds: list[str] 
 
     - a *gesture* (30 %): a blend of two of ``GESTURES`` and ``WIDE_GESTURES`` (spread,
       hyperextended, pinches, tabletop, hook, ...) with 12° of flexion noise;
-    - *composed* (45 %): each finger in its own ``FINGER_STATES`` state and the thumb in one of
-      ``THUMB_STATES``, with 10° of noise, the fingers between held together and spread apart;
+    - *composed* (45 %): each finger in its own ``FINGER_STATES`` state (all four in the same
+      one for ``P_FINGERS_ALIKE`` of them) and the thumb in one of ``THUMB_STATES``, with 10° of
+      noise, the fingers between held together and spread apart;
     - *random* (25 %): every angle uniform within its limits (hyperextension included), the
       distal joints coupled to the middle ones as in real fingers.
 
@@ -198,7 +201,11 @@ def sample_articulation_wide(rng: np.random.Generator, n: int, kinds: list[str] 
     if np.any(c):
         k = int(c.sum())
         u = np.zeros((k, 3, 5, 3))
-        fingers = _FINGER_TABLE[rng.choice(len(_FINGER_TABLE), size=(k, 4), p=_FINGER_P)]   # (k, 4, 3)
+        state = rng.choice(len(_FINGER_TABLE), size=(k, 4), p=_FINGER_P)
+        # Hands often hold their fingers alike (a fist, a flat hand, a claw).
+        alike = rng.random(k) < P_FINGERS_ALIKE
+        state[alike] = state[alike, :1]
+        fingers = _FINGER_TABLE[state]                                                       # (k, 4, 3)
         u[:, :, 1:, 0] = np.transpose(fingers, (0, 2, 1))
         thumb = _THUMB_TABLE[rng.choice(len(_THUMB_TABLE), size=k, p=_THUMB_P)]             # (k, 4)
         u[:, 0, 0, 0:2] = thumb[:, 0:2]
@@ -448,10 +455,11 @@ def upper_arm(scene: R.Scene, elbow_mm: np.ndarray) -> np.ndarray:
 
 def sample_poses(rng: np.random.Generator, n: int, intrinsics: Intrinsics, *, regime: str,
                  z_range=(300.0, 900.0), shape: HandShape = DEFAULT_SHAPE, articulation: str = "classic",
-                 kinds: list[str] | None = None) -> np.ndarray:
+                 kinds: list[str] | None = None, in_view: bool = False) -> np.ndarray:
     """(n, 52) independent random poses of ``shape``'s hand: articulation (``ARTICULATIONS``:
     ``sample_articulation`` or ``sample_articulation_wide``, which tells ``kinds``), orientation
-    and position (``place_hand``; drawn for a left hand, mirrored for a right one: see the module
+    and position (``place_hand``; ``in_view``: placed again until every joint is in the image,
+    ``keep_in_view``; drawn for a left hand, mirrored for a right one: see the module
     docstring)."""
     if articulation not in ARTICULATIONS:
         raise ValueError(f"unknown articulation {articulation!r} ({', '.join(ARTICULATIONS)})")
@@ -460,7 +468,34 @@ def sample_poses(rng: np.random.Generator, n: int, intrinsics: Intrinsics, *, re
     pose[:, 4:7] = place_hand(rng, pose[:, 0:4], intrinsics, z_range=z_range, shape=shape.with_side("left"))
     pose[:, 7:] = (sample_articulation(rng, n) if articulation == "classic"
                    else sample_articulation_wide(rng, n, kinds))
+    if in_view:
+        keep_in_view(rng, pose, intrinsics, z_range, shape.with_side("left"))
     return pose if shape.side == "left" else mirror_pose(pose)
+
+
+#: ``keep_in_view``: how many placements a pose gets, and how far inside the image its joints must be.
+IN_VIEW_TRIES = 10
+IN_VIEW_MARGIN_PX = 4.0
+
+
+def keep_in_view(rng: np.random.Generator, pose: np.ndarray, intrinsics: Intrinsics, z_range,
+                 shape: HandShape) -> None:
+    """Place each pose (n, 52) of ``shape`` again (``place_hand``, the same orientation and
+    fingers) until its 21 joints and their mirror images in the camera's x all project at least
+    ``IN_VIEW_MARGIN_PX`` inside the image, at most ``IN_VIEW_TRIES`` times (then the last
+    placement stays). Mirror-symmetric, so a right hand's set stays the mirror image of the
+    left's. In place."""
+    from hhpe.models.hand import forward_kinematics
+
+    K, m = intrinsics, IN_VIEW_MARGIN_PX
+    half_w = min(K.cx, K.width - 1 - K.cx) - m
+    for i in range(len(pose)):
+        for _ in range(IN_VIEW_TRIES):
+            uv = K.project(forward_kinematics(pose[i], shape))
+            if np.all((np.abs(uv[:, 0] - K.cx) <= half_w) & (uv[:, 1] >= m) & (uv[:, 1] <= K.height - 1 - m)
+                      & (uv[:, 2] > 0)):
+                break
+            pose[i, 4:7] = place_hand(rng, pose[i:i + 1, 0:4], K, z_range=z_range, shape=shape)[0]
 
 
 def _smooth(t: np.ndarray) -> np.ndarray:

@@ -186,7 +186,7 @@ class SyntheticSource(IndexedSource):
             return pose, S.sample_wrist(rng, 1)[0], "classic"
         kinds: list[str] = []
         pose = S.sample_poses(rng, 1, self.intrinsics, regime=self.config.regime, z_range=self.domain.distance_mm,
-                              shape=shape, articulation=self.domain.articulation, kinds=kinds)[0]
+                              shape=shape, articulation=self.domain.articulation, kinds=kinds, in_view=True)[0]
         return pose, S.sample_wrist(rng, 1, self.domain.wrist)[0], kinds[0] if kinds else self.domain.articulation
 
     def _keyframe(self, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -268,9 +268,9 @@ class SyntheticSource(IndexedSource):
             centre = self.intrinsics.project(pose[4:7] + quat_to_matrix(pose[0:4]) @ S.palm_centre_hand(shape))
             extras.update({
                 "domain": self.domain.name, "shape": drawn.extras(), "sensor": D.sensor_extras(sensor),
-                "articulation": kind, "wrist_rad": [round(float(w), 6) for w in wrist],
-                "forearm_length": round(float(length * drawn.forearm_cut), 5),
-                "palm_depth_mm": round(float(centre[2]), 3), "scene": D.scene_extras(scene)})
+                "articulation": kind, "wrist_rad": [float(w) for w in wrist],
+                "forearm_length": float(length * drawn.forearm_cut), "palm_depth_mm": float(centre[2]),
+                "scene": D.scene_extras(scene)})
         extras["emitter_side"] = sensor.shadow_side
         frame = Frame(
             depth_mm=out.depth_mm, intrinsics=self.intrinsics,

@@ -128,3 +128,54 @@ def test_emitter_and_hand_options():
     for uri in ("synthetic:nyu?hand=both", "synthetic:nyu?emitter=left", "synthetic:nyu-test?hand=x"):
         with pytest.raises(SourceError):
             open_source(uri)
+
+
+def test_the_wide_articulation_covers_what_hands_do_within_the_limits():
+    """Fists, pinches, pointing, thumbs up, spread hands, hyperextension: each appears in the wide
+    distribution (measured on the joints of the model hand, not on the table that made them), all
+    within the hand model's limits, and the distribution spans more of each joint's range than
+    the classic one."""
+    rng = np.random.default_rng(0)
+    n = 6000
+    kinds: list[str] = []
+    wide = S.sample_articulation_wide(rng, n, kinds)
+    classic = S.sample_articulation(np.random.default_rng(0), n)
+    pose = np.zeros((n, H.POSE_DIM))
+    pose[:, 0] = 1.0
+    pose[:, 7:] = wide
+    assert H.within_limits(pose).all()
+    assert {k: kinds.count(k) / n for k in set(kinds)} == pytest.approx({"gesture": 0.3, "composed": 0.45,
+                                                                         "random": 0.25}, abs=0.03)
+    j = H.forward_kinematics(pose, H.DEFAULT_SHAPE)
+    a = wide.reshape(n, 3, 5, 3)
+    flex = np.degrees(a[..., 0])                               # (n, layer, finger)
+    curled = flex[:, 1, 1:] > 75                               # middle joints of index..pinky
+    fist = curled.all(axis=1)
+    pointing = ~curled[:, 0] & curled[:, 1:].all(axis=1)
+    pinch = np.linalg.norm(j[:, H.Joint.THUMB_TIP] - j[:, H.Joint.INDEX_TIP], axis=1) < 25.0
+    hyper = (flex[:, 0, 1:] < -10).any(axis=1)                 # a finger bent back at its root
+    thumbs_up = fist & (flex[:, 0, 0] < 0) & (flex[:, 1, 0] < 15)
+    # Spread: index and little finger directions in the palm more than 50° apart.
+    direction = S._LINE_DEG - np.degrees(a[:, 0, 1:, 1])
+    spread = direction[:, 0] - direction[:, 3] > 50
+    for name, share in (("fist", fist), ("pointing", pointing), ("pinch", pinch), ("hyperextension", hyper),
+                        ("thumbs up", thumbs_up), ("spread", spread)):
+        assert share.mean() > 0.01, name
+    # Wider than the classic distribution: hyperextension and spread that it rarely has.
+    c = classic.reshape(n, 3, 5, 3)
+    assert (flex[:, 0, 1:] < -20).any(axis=1).mean() > 2.5 * (np.degrees(c[:, 0, 1:, 0]) < -20).any(axis=1).mean()
+    c_dir = S._LINE_DEG - np.degrees(c[:, 0, 1:, 1])
+    assert spread.mean() > 3 * (c_dir[:, 0] - c_dir[:, 3] > 50).mean()
+    assert np.mean(np.std(wide, axis=0)) > np.mean(np.std(classic, axis=0))
+
+
+def test_the_wide_wrist_bends_further_and_keeps_the_forearm_off_the_camera():
+    rng = np.random.default_rng(1)
+    wrist = S.sample_wrist(rng, 4000, S.WRIST_WIDE)
+    assert np.degrees(wrist[:, 0]).min() < -65 and np.degrees(wrist[:, 0]).max() > 65
+    assert np.degrees(wrist[:, 1]).min() < -18 and np.degrees(wrist[:, 1]).max() > 28
+    q = S.sample_orientation(rng, 4000, "full")
+    for qi, wi in zip(q, wrist, strict=True):
+        d, length = S.arm_for_view(qi, wi, "left", -0.1)
+        if length == 1.0:
+            assert (quat_to_matrix(qi) @ d)[2] >= -0.1 - 1e-9

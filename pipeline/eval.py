@@ -1,10 +1,16 @@
-"""``hhpe-eval``: run estimator variants over a source with ground truth, as the paper's Sec. 5.1.
+"""``hhpe-eval``: run estimator variants over a source, as the paper's Sec. 5.1.
 
-Errors are 3-D distances (mm) between predicted and true joints, with the hand centre the
-pipeline itself detected (never the ground truth's). A frame where a variant finds no hand
-counts as a failure at every threshold and is left out of the mean errors (its count is
-reported). Joints a dataset has no counterpart for are left out (NaN rows of ``joints_mm``);
-on NYU the published 14-joint subset is scored (``nyu14_error``).
+On a source with ground truth, errors are 3-D distances (mm) between predicted and true joints,
+with the hand centre the pipeline itself detected (never the ground truth's). A frame where a
+variant finds no hand counts as a failure at every threshold and is left out of the mean errors
+(its count is reported). Joints a dataset has no counterpart for are left out (NaN rows of
+``joints_mm``); on NYU the published 14-joint subset is scored (``nyu14_error``).
+
+On every source, labelled or not, each variant's estimate is also rendered as the hand model and
+compared with the observed depth in the hand's cube (:mod:`hhpe.pipeline.fit`: silhouette IoU,
+depth residual, the share of the observed hand explained; docs/fit-measure.md): on a source
+without labels that is all there is, on a labelled one it stands beside the joint errors, with
+the fit of the ground truth itself (``truth_fit``: what the measure gives a perfect estimate there).
 """
 
 from __future__ import annotations
@@ -213,15 +219,24 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
              overlay_every: int = 1, hand: str | None = None) -> dict:
     """Each variant's :func:`metrics` on the first ``frames`` frames of ``source_uri``.
 
+    Each variant's result also holds ``fit`` (:func:`hhpe.pipeline.fit.summarise` of its fit to
+    every frame). A source whose first frame has no labels is evaluated by the fit alone
+    (``labelled`` False: each variant then has ``fit``, its times and its frames with no hand);
+    a labelled one also gets ``truth_fit``, the fit of its ground truth (the localiser's cube).
+
     ``overlay``: a folder for overlay pictures (:mod:`hhpe.pipeline.overlay`) of every
-    ``overlay_every``-th frame, ``overlay/<source slug>/<variant slug>/<frame:06d>.png``; the
-    result then also holds ``overlay_dir`` and ``overlays`` (pictures written). ``hand``: the hand
-    in view (default: the source's, else right; the result's ``hand``). Raises HhpeError
-    (an OverlayError when the folder cannot be written, before any frame is estimated).
+    ``overlay_every``-th frame, ``overlay/<source slug>/<variant slug>/<frame:06d>.png``, and of
+    its fit, ``<frame:06d>.fit.png`` (for frames with a fit); the result then also holds
+    ``overlay_dir``, ``overlays`` and ``fit_overlays`` (pictures written). ``hand``: the hand in
+    view (default: the source's, else right; the result's ``hand``). Raises HhpeError (an
+    OverlayError when the folder cannot be written, before any frame is estimated; an error when
+    a labelled source has a frame without labels).
     """
     from hhpe.pipeline.estimator import ModelSet, create_estimator
+    from hhpe.pipeline.fit import FitMeasure, summarise
     from hhpe.pipeline.mirror import hand_in_view
-    from hhpe.pipeline.overlay import frame_overlay, overlay_dir, slug, write_overlay
+    from hhpe.pipeline.overlay import frame_overlay, overlay_dir, render_fit_overlay, slug, write_overlay
+    from hhpe.pipeline.segment import DEFAULT_LOCATE, HandLocator, LocateConfig
     from hhpe.replay.sources import open_source
 
     if overlay_every < 1:
@@ -234,7 +249,15 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
     estimators = {v: create_estimator(v, models, hand=hand) for v in variants}
     overlay_dirs = ({v: overlay_dir(Path(overlay) / slug(source_uri) / slug(v)) for v in variants}
                     if overlay is not None else {})
-    overlays = 0
+    overlays = fit_overlays = 0
+    crop = models.manifest["crop"]
+    fit_measure = FitMeasure(cube_mm=float(crop["cube_mm"]))
+    fits: dict[str, list] = {v: [] for v in variants}
+    truth_fits: list = []
+    # The ground truth's cube: the localiser's, as the estimators find it.
+    truth_locator = HandLocator(LocateConfig(**{**DEFAULT_LOCATE.__dict__, "cube_mm": float(crop["cube_mm"])}),
+                                size=int(crop["size"]))
+    labelled = n > 0 and src[0].joints_mm is not None
     pred = {v: np.full((n, 21, 3), np.nan) for v in variants}
     ms = {v: np.zeros(n) for v in variants}
     scale: dict[str, float] = {}
@@ -243,10 +266,16 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
     t0 = time.time()
     for i in range(n):
         f = src[i]
-        if f.joints_mm is None:
-            raise HhpeError(f"{source_uri}: frame {i} has no ground truth; hhpe-eval needs a labelled source")
-        truth[i] = f.joints_mm
-        hidden[i] = hidden_joints(f.depth_mm, f.intrinsics, f.joints_mm)
+        if (f.joints_mm is not None) != labelled:
+            raise HhpeError(f"{source_uri}: frame {i} has {'no ' if labelled else ''}ground truth and frame 0 "
+                            f"{'has' if labelled else 'has none'}; hhpe-eval takes a source labelled throughout, "
+                            "or one without labels")
+        if labelled:
+            truth[i] = f.joints_mm
+            hidden[i] = hidden_joints(f.depth_mm, f.intrinsics, f.joints_mm)
+            centre = truth_locator.locate(f.depth_mm, f.intrinsics)
+            truth_fits.append(fit_measure.hand(f.depth_mm, f.intrinsics, joints_mm=f.joints_mm, centre_mm=centre,
+                                               hand=hand))
         for v, est in estimators.items():
             if getattr(est, "needs_truth", False):
                 est.truth = f.joints_mm      # an oracle variant (``hier_sa?oracle=0``)
@@ -257,31 +286,52 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
                 pred[v][i] = e.joints_mm
             if e.hand_scale is not None:
                 scale[v] = e.hand_scale
+            fits[v].append(fit_measure.estimate(f.depth_mm, f.intrinsics, e))
             if overlay_dirs and i % overlay_every == 0:
                 picture = frame_overlay(f, e, title=f"{source_uri} frame {i}  {v}")
                 write_overlay(overlay_dirs[v] / f"{i:06d}.png", picture)
                 overlays += 1
+                if fit_measure.maps is not None:
+                    picture = render_fit_overlay(fit_measure.maps, fits[v][-1], f.intrinsics,
+                                                 title=f"frame {i}  {v}")
+                    write_overlay(overlay_dirs[v] / f"{i:06d}.fit.png", picture)
+                    fit_overlays += 1
         if progress and (i % 50 == 0 or i == n - 1):
             print(f"\rhhpe-eval {source_uri}: {i + 1}/{n} frames, {time.time() - t0:.0f} s", end="",
                   file=sys.stderr, flush=True)
     if progress:
         print(file=sys.stderr)
-    out = {"source": source_uri, "frames": n, "models": str(models.directory), "hand": hand,
+    out = {"source": source_uri, "frames": n, "labelled": labelled, "models": str(models.directory), "hand": hand,
            "models_hand": models.hand, "variants": {}}
     if overlay is not None:
         out["overlay_dir"] = str(Path(overlay) / slug(source_uri))
         out["overlays"] = overlays
+        out["fit_overlays"] = fit_overlays
     for v in variants:
         found = ~np.all(np.isnan(pred[v]), axis=(1, 2))
-        out["variants"][v] = metrics(pred[v], truth, found, ms[v], hidden)
+        if labelled:
+            out["variants"][v] = metrics(pred[v], truth, found, ms[v], hidden)
+        else:
+            out["variants"][v] = {"ms_per_frame": float(np.mean(ms[v])) if n else None,
+                                  "ms_p50": float(np.median(ms[v])) if n else None,
+                                  "no_hand_frames": int((~found).sum())}
+        out["variants"][v]["fit"] = summarise(fits[v])
         if v in scale:  # the hand scale the PSO's model used at the end (estimated with hand_scale=auto)
             out["variants"][v]["hand_scale"] = scale[v]
+    if labelled:
+        out["truth_fit"] = summarise(truth_fits)
     return out
 
 
 def plot(results: list[dict], path: str | Path) -> None:
-    """Frames-within-D curves of every variant (the paper's Fig. 5), one panel per source."""
+    """Frames-within-D curves of every variant (the paper's Fig. 5), one panel per labelled source.
+
+    Raises HhpeError when none of ``results`` is labelled, or the file cannot be written."""
     import cv2
+
+    results = [r for r in results if r.get("labelled", True)]
+    if not results:
+        raise HhpeError(f"{path}: no labelled source to plot joint errors of (the fit has no curves)")
 
     colours = [(200, 80, 30), (40, 160, 40), (30, 30, 200), (160, 40, 160), (0, 150, 200), (90, 90, 90)]
     W, H, m = 560, 420, 60
@@ -317,12 +367,22 @@ def plot(results: list[dict], path: str | Path) -> None:
         raise HhpeError(f"{path}: cannot write the plot")
 
 
+def _rounded(x: float | None, digits: int) -> float | None:
+    return None if x is None else round(x, digits)
+
+
 def summary(m: dict) -> dict:
-    """What the manifest keeps of one variant's results."""
-    out = {"mean_error_mm": m["mean_error_mm"] if m["mean_error_mm"] is None else round(m["mean_error_mm"], 2),
-           "frames_within_mm": {d: round(m["frames_within_mm"][d], 4) for d in ("20", "30", "40")},
-           "bone_length_error_mm": None if m["bone_length_error_mm"] is None else round(m["bone_length_error_mm"], 5),
-           "no_hand_frames": m["no_hand_frames"]}
+    """What the manifest keeps of one variant's results (on a source without labels: the fit)."""
+    out: dict = {}
+    if "mean_error_mm" in m:
+        out = {"mean_error_mm": _rounded(m["mean_error_mm"], 2),
+               "frames_within_mm": {d: round(m["frames_within_mm"][d], 4) for d in ("20", "30", "40")},
+               "bone_length_error_mm": _rounded(m["bone_length_error_mm"], 5)}
+    out["no_hand_frames"] = m["no_hand_frames"]
+    if "fit" in m:
+        f = m["fit"]
+        out["fit"] = {"iou": _rounded(f["iou"], 4), "depth_residual_mm": _rounded(f["depth_residual_mm"], 2),
+                      "explained": _rounded(f["explained"], 4), "frames_fitted": f["frames_fitted"]}
     if "hand_scale" in m:
         out["hand_scale"] = m["hand_scale"]
     return out
@@ -363,10 +423,68 @@ def _occlusion_line(o: dict) -> str:
             f"failing, worst hidden {pc(o['failing_worst_hidden'])}")
 
 
+def _print_joint_tables(r: dict) -> None:
+    """The joint-error tables of one labelled source's results."""
+    print(f"  {'variant':<12} {'mean mm':>8} {'≤20mm':>6} {'≤30mm':>6} {'≤40mm':>6} {'bones mm':>8} "
+          f"{'ms':>6} {'no hand':>7}  layers 0/1/2/3 mm")
+    for v, m in r["variants"].items():
+        fw = m["frames_within_mm"]
+        mean = f"{m['mean_error_mm']:.2f}" if m["mean_error_mm"] is not None else "-"
+        bones = f"{m['bone_length_error_mm']:.2f}" if m["bone_length_error_mm"] is not None else "-"
+        print(f"  {v:<12} {mean:>8} {fw['20'] * 100:5.1f}% {fw['30'] * 100:5.1f}% {fw['40'] * 100:5.1f}% "
+              f"{bones:>8} {m['ms_per_frame']:6.2f} {m['no_hand_frames']:7d}  "
+              + "/".join("-" if x is None else f"{x:.1f}" for x in m["per_layer_error_mm"]))
+    print(f"  frames with a joint beyond {FAIL_MM:.0f} mm: their worst joints, and the reach error of the "
+          f"finger that holds it (predicted - true root-to-tip distance, mm; - = estimated more curled):")
+    for v, m in r["variants"].items():
+        fl = m["failures"]
+        top = sorted(fl["worst_joint"].items(), key=lambda kv: -kv[1])[:4]
+        reach = " ".join(f"{n} {x['failing']:+.1f}" if x and x["failing"] is not None else f"{n} -"
+                         for n, x in fl["reach_error_mm"].items())
+        chain = "/".join("-" if x is None else f"{x:.1f}" for x in fl["finger_error_mm"] or [None])
+        away = fl["away_from_camera"]
+        aw = "-" if away["failing"] is None else f"{100 * away['failing']:.0f}%"
+        aa = "-" if away["all"] is None else f"{100 * away['all']:.0f}%"
+        print(f"  {v:<12} {fl['frames']:5d} frames: " + ", ".join(f"{j} {100 * x:.0f}%" for j, x in top)
+              + f"; reach {reach}; that finger's error root/l1/l2/tip {chain} mm; "
+              f"pointing away from the camera {aw} (of all fingers {aa})")
+    print(f"  hidden joints (the depth at the true joint's pixel more than {HIDDEN_MM:.0f} mm in front of it): "
+          "their share, error visible / hidden; frames with every joint visible, of them within "
+          f"{FAIL_MM:.0f} mm; failing frames whose worst joint is hidden:")
+    for v, m in r["variants"].items():
+        print(f"  {v:<12} {_occlusion_line(m['occlusion'])}")
+
+
+def _print_fit_table(r: dict) -> None:
+    """The fit table of one source's results (with the ground truth's row on a labelled source)."""
+    from hhpe.pipeline.fit import EXPLAINED_MM, RESIDUAL_CAP_MM
+
+    def num(x, fmt, k=1.0):
+        return "-" if x is None else format(k * x, fmt)
+
+    print(f"  fit to the observed depth in the hand's cube, means over the frames fitted (residual: median over "
+          f"the union, a pixel one side leaves empty counting {RESIDUAL_CAP_MM:.0f} mm; both: over the "
+          f"intersection; explained: observed pixels within {EXPLAINED_MM:.0f} mm of the model):")
+    print(f"  {'variant':<12} {'IoU':>6} {'resid mm':>8} {'both mm':>7} {'explained':>9} {'fitted':>6}  no fit")
+    rows = [(v, m["fit"]) for v, m in r["variants"].items()]
+    if "truth_fit" in r:
+        rows.append(("(truth)", r["truth_fit"]))
+    for v, f in rows:
+        no_fit = ", ".join(f"{k} {c}" for k, c in f["no_fit"].items() if c) or "-"
+        print(f"  {v:<12} {num(f['iou'], '.3f'):>6} {num(f['depth_residual_mm'], '.2f'):>8} "
+              f"{num(f['depth_residual_both_mm'], '.2f'):>7} {num(f['explained'], '.1f', 100):>8}% "
+              f"{f['frames_fitted']:6d}  {no_fit}")
+
+
 def eval_main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="hhpe-eval", description="Evaluate estimator variants on sources with labels.")
+    p = argparse.ArgumentParser(
+        prog="hhpe-eval",
+        description="Evaluate estimator variants: joint errors on sources with labels, and on every source the fit "
+                    "of the estimated hand to the observed depth (IoU, depth residual, share explained; "
+                    "docs/fit-measure.md), all there is on a source without labels (e.g. replay:png:DIR).")
     p.add_argument("--source", action="append", required=True,
-                   help="source URI with ground truth (repeat for several, e.g. synthetic:nyu-test)")
+                   help="source URI, with ground truth (e.g. synthetic:nyu-test: joint errors and fit) or without "
+                        "(e.g. replay:png:DIR: the fit); repeat for several")
     p.add_argument("--variants", default=None,
                    help="comma-separated (default: every variant the model folder has, e.g. holi,holi_sa,hier_sa)")
     p.add_argument("--frames", type=int, default=None, help="evaluate the first N frames only")
@@ -376,10 +494,12 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--record", metavar="KEY", default=None,
                    help="also write a summary into the model folder's manifest.json, as evaluation.KEY: "
                         "this command, and per source and variant the mean error, the frames within "
-                        "20/30/40 mm, the bone-length error and the frames with no hand")
+                        "20/30/40 mm, the bone-length error, the frames with no hand and the fit (IoU, depth "
+                        "residual, share explained, frames fitted)")
     p.add_argument("--overlay", metavar="DIR", default=None,
                    help="also write overlay pictures (depth, estimated and true skeletons, a zoom on the hand) "
-                        "as DIR/<source>/<variant>/<frame:06d>.png; see docs/overlays.md")
+                        "as DIR/<source>/<variant>/<frame:06d>.png, and of the fit (observed depth, rendered model, "
+                        "the two compared) as <frame:06d>.fit.png; see docs/overlays.md and docs/fit-measure.md")
     p.add_argument("--hand", choices=HAND_SIDES, default=None,
                    help="the hand in view (default: each source's, else right; mirrored to the networks' hand)")
     p.add_argument("--overlay-every", metavar="K", type=int, default=1,
@@ -394,37 +514,12 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
         results = [evaluate(s, variants, frames=args.frames, models_dir=args.models, overlay=args.overlay,
                             overlay_every=args.overlay_every, hand=args.hand) for s in args.source]
         for r in results:
-            print(f"{r['source']} ({r['frames']} frames)")
+            print(f"{r['source']} ({r['frames']} frames{'' if r['labelled'] else ', no labels'})")
             if "overlays" in r:
-                print(f"  {r['overlays']} overlay pictures in {r['overlay_dir']}")
-            print(f"  {'variant':<12} {'mean mm':>8} {'≤20mm':>6} {'≤30mm':>6} {'≤40mm':>6} {'bones mm':>8} "
-                  f"{'ms':>6} {'no hand':>7}  layers 0/1/2/3 mm")
-            for v, m in r["variants"].items():
-                fw = m["frames_within_mm"]
-                mean = f"{m['mean_error_mm']:.2f}" if m["mean_error_mm"] is not None else "-"
-                bones = f"{m['bone_length_error_mm']:.2f}" if m["bone_length_error_mm"] is not None else "-"
-                print(f"  {v:<12} {mean:>8} {fw['20'] * 100:5.1f}% {fw['30'] * 100:5.1f}% {fw['40'] * 100:5.1f}% "
-                      f"{bones:>8} {m['ms_per_frame']:6.2f} {m['no_hand_frames']:7d}  "
-                      + "/".join("-" if x is None else f"{x:.1f}" for x in m["per_layer_error_mm"]))
-            print(f"  frames with a joint beyond {FAIL_MM:.0f} mm: their worst joints, and the reach error of the "
-                  f"finger that holds it (predicted - true root-to-tip distance, mm; - = estimated more curled):")
-            for v, m in r["variants"].items():
-                fl = m["failures"]
-                top = sorted(fl["worst_joint"].items(), key=lambda kv: -kv[1])[:4]
-                reach = " ".join(f"{n} {x['failing']:+.1f}" if x and x["failing"] is not None else f"{n} -"
-                                 for n, x in fl["reach_error_mm"].items())
-                chain = "/".join("-" if x is None else f"{x:.1f}" for x in fl["finger_error_mm"] or [None])
-                away = fl["away_from_camera"]
-                aw = "-" if away["failing"] is None else f"{100 * away['failing']:.0f}%"
-                aa = "-" if away["all"] is None else f"{100 * away['all']:.0f}%"
-                print(f"  {v:<12} {fl['frames']:5d} frames: " + ", ".join(f"{j} {100 * x:.0f}%" for j, x in top)
-                      + f"; reach {reach}; that finger's error root/l1/l2/tip {chain} mm; "
-                      f"pointing away from the camera {aw} (of all fingers {aa})")
-            print(f"  hidden joints (the depth at the true joint's pixel more than {HIDDEN_MM:.0f} mm in front of it): "
-                  "their share, error visible / hidden; frames with every joint visible, of them within "
-                  f"{FAIL_MM:.0f} mm; failing frames whose worst joint is hidden:")
-            for v, m in r["variants"].items():
-                print(f"  {v:<12} {_occlusion_line(m['occlusion'])}")
+                print(f"  {r['overlays']} overlay and {r['fit_overlays']} fit pictures in {r['overlay_dir']}")
+            if r["labelled"]:
+                _print_joint_tables(r)
+            _print_fit_table(r)
         if args.json:
             Path(args.json).write_text(json.dumps(results[0] if len(results) == 1 else results, indent=2) + "\n")
         if args.plot:

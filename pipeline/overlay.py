@@ -289,6 +289,70 @@ def frame_overlay(frame, estimate=None, *, title: str | None = None) -> np.ndarr
                           title=title, status=None if estimate is None else estimate.status)
 
 
+#: BGR of the fit picture's classes (:func:`render_fit_overlay`).
+FIT_BGR = {
+    "explained": (60, 200, 60),     # observed hand, the model within EXPLAINED_MM of it: green
+    "off": (0, 200, 255),           # observed hand and model, further apart: amber
+    "unexplained": (60, 60, 240),   # observed hand, no model there: red
+    "model_only": (240, 150, 40),   # model, no observed hand there: blue
+}
+
+
+def render_fit_overlay(maps, fit, intrinsics: Intrinsics, *, title: str = "", panel_px: int = 360) -> np.ndarray:
+    """The picture of one frame's fit (:mod:`hhpe.pipeline.fit`): (panel_px + BAND_PX, 3 panel_px, 3)
+    uint8 BGR, three views of the hand's cube window upscaled to ``panel_px`` square (nearest
+    neighbour: one depth pixel is a block): the observed depth, the model's depth (the same grey
+    ramp around the cube's centre), and the two compared: the observed hand green where the model
+    explains it, amber where the model is there but further off, red where the model is not; blue
+    where only the model is; the model's silhouette outlined in white. Under them ``title``, the
+    fit's IoU, residuals and explained share, and the legend.
+
+    ``maps``: the :class:`~hhpe.pipeline.fit.FitMaps` of that fit, ``fit`` its
+    :class:`~hhpe.pipeline.fit.Fit`.
+    """
+    from hhpe.pipeline.fit import EXPLAINED_MM
+
+    observed = maps.observed_mm
+    model = np.where(np.isfinite(maps.model_mm), maps.model_mm, 0.0)
+    obs_bgr = colourise_depth(observed, intrinsics, maps.centre_z_mm)
+    model_bgr = colourise_depth(model, intrinsics, maps.centre_z_mm)
+    o, m, res = maps.observed, maps.model, maps.residual_mm
+    explained = o & (res <= EXPLAINED_MM)
+    classes = (obs_bgr * 0.35).astype(np.uint8)
+    classes[o & m & ~explained] = FIT_BGR["off"]
+    classes[o & ~m & ~explained] = FIT_BGR["unexplained"]
+    classes[explained] = FIT_BGR["explained"]
+    classes[m & ~o] = FIT_BGR["model_only"]
+    h, w = o.shape
+    k = panel_px / max(h, w)
+    size = (max(1, round(w * k)), max(1, round(h * k)))
+    out = np.zeros((panel_px + BAND_PX, 3 * panel_px, 3), np.uint8)
+    outline = cv2.resize(m.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST)
+    contours, _ = cv2.findContours(outline, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+    for i, (img, caption) in enumerate(((obs_bgr, "observed depth"), (model_bgr, "model (rendered estimate)"),
+                                        (classes, "model against observation"))):
+        panel = out[:size[1], i * panel_px: i * panel_px + size[0]]
+        panel[...] = cv2.resize(img, size, interpolation=cv2.INTER_NEAREST)
+        if i > 0:
+            cv2.drawContours(panel, contours, -1, (255, 255, 255), 1, cv2.LINE_AA)
+        _text(panel, caption, (8, 18), (220, 220, 220), 0.45, backing=True)
+    base = panel_px + BAND_PX - 10
+
+    def num(x, fmt):
+        return "-" if x is None else format(x, fmt)
+
+    x = _text(out, title, (8, base), (235, 235, 235)) + 14 if title else 8
+    x = _text(out, f"IoU {num(fit.iou, '.2f')}  residual {num(fit.depth_residual_mm, '.1f')} mm "
+                   f"(both {num(fit.depth_residual_both_mm, '.1f')})  explained "
+                   f"{num(None if fit.explained is None else 100 * fit.explained, '.0f')}%",
+              (x, base), (235, 235, 235), 0.45) + 14
+    for name, label in (("explained", f"within {EXPLAINED_MM:.0f} mm"), ("off", "further"),
+                        ("unexplained", "no model"), ("model_only", "model only")):
+        cv2.rectangle(out, (x, base - 9), (x + 12, base + 1), FIT_BGR[name], -1)
+        x = _text(out, label, (x + 16, base), (235, 235, 235), 0.45) + 10
+    return out
+
+
 def slug(text: str) -> str:
     """A folder name for a source URI or a variant spec: runs of anything but letters, digits,
     ``.``, ``_`` and ``-`` become ``_`` (``synthetic:nyu-test?frames=3`` → ``synthetic_nyu-test_frames_3``)."""

@@ -169,6 +169,7 @@ class Renderer:
         self._n_palm = len(PALM_PRIMS_HAND_MM)
         self._hand = np.empty((self._n_palm + 15 + 1, 8))
         self._hand_labels = np.concatenate([_PALM_PRIM_LABELS, np.arange(6, 21), [FOREARM]]).astype(np.uint8)
+        self._no_labels = np.zeros(0, dtype=np.uint8)
 
     def hand_primitives(self, pose: np.ndarray, joints_mm: np.ndarray, forearm_dir_hand: np.ndarray,
                         shape: HandShape = DEFAULT_SHAPE, forearm_length: float = 1.0) -> np.ndarray:
@@ -184,6 +185,18 @@ class Renderer:
                       shape.scale, FOREARM_RADIUS_MM[0], FOREARM_RADIUS_MM[1], FOREARM_LENGTH_MM * forearm_length,
                       self._hand)
         return self._hand
+
+    def model_depth(self, prims: np.ndarray) -> np.ndarray:
+        """The ideal z-buffer of ``prims`` (P, 8) round cones alone, camera frame, mm: (H, W)
+        float32 depth along z, inf where no cone is; no scene, no sensor (what a perfect camera
+        sees of the model). The renderer's buffer, overwritten by the next call."""
+        K = self.intrinsics
+        if len(self._no_labels) != len(prims):
+            self._no_labels = np.zeros(len(prims), dtype=np.uint8)
+        self._zbuf.fill(np.inf)
+        rk.draw_cones(np.ascontiguousarray(prims, dtype=np.float64), self._no_labels, K.fx, K.fy, K.cx, K.cy,
+                      self._rays, self._zbuf, self._labels)
+        return self._zbuf
 
     def _sense(self, depth: np.ndarray, seed: np.uint64, box: np.ndarray, region: np.ndarray) -> None:
         s, K = self.sensor, self.intrinsics

@@ -120,10 +120,11 @@ def test_eval_overlay_writes_one_picture_per_frame(tmp_path, capsys):
     assert eval_main(["--source", "synthetic:nyu-test?frames=3", "--variants", "hier_sa", "--overlay", str(out)]) == 0
     pictures = sorted(out.rglob("*.png"))
     folder = out / "synthetic_nyu-test_frames_3" / "hier_sa"
-    assert pictures == [folder / f"{i:06d}.png" for i in range(3)]
-    img = cv2.imread(str(pictures[0]), cv2.IMREAD_COLOR)
+    # Each frame's overlay and the picture of its fit (hhpe.pipeline.fit).
+    assert pictures == [folder / f"{i:06d}{kind}.png" for i in range(3) for kind in (".fit", "")]
+    img = cv2.imread(str(folder / "000000.png"), cv2.IMREAD_COLOR)
     assert img is not None and img.shape == (480 + BAND_PX, 640 + 480, 3)
-    assert "3 overlay pictures in" in capsys.readouterr().out
+    assert "3 overlay and 3 fit pictures in" in capsys.readouterr().out
 
 
 def test_replay_overlay_writes_pictures(tmp_path, capsys):

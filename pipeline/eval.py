@@ -216,13 +216,15 @@ def metrics(pred: np.ndarray, truth: np.ndarray, found: np.ndarray, ms: np.ndarr
 
 def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = None,
              models_dir: str | None = None, progress: bool = True, overlay: str | Path | None = None,
-             overlay_every: int = 1, hand: str | None = None) -> dict:
+             overlay_every: int = 1, hand: str | None = None, fit_scale: str = "model") -> dict:
     """Each variant's :func:`metrics` on the first ``frames`` frames of ``source_uri``.
 
     Each variant's result also holds ``fit`` (:func:`hhpe.pipeline.fit.summarise` of its fit to
     every frame). A source whose first frame has no labels is evaluated by the fit alone
     (``labelled`` False: each variant then has ``fit``, its times and its frames with no hand);
-    a labelled one also gets ``truth_fit``, the fit of its ground truth (the localiser's cube).
+    a labelled one also gets ``truth_fit``, the fit of its ground truth (the localiser's cube; the
+    hand scale its frames' ``extras`` give, else its palm's). ``fit_scale``: the scale of the model
+    of an estimate without a hand scale (``FitMeasure``'s ``scale``; the result's ``fit_scale``).
 
     ``overlay``: a folder for overlay pictures (:mod:`hhpe.pipeline.overlay`) of every
     ``overlay_every``-th frame, ``overlay/<source slug>/<variant slug>/<frame:06d>.png``, and of
@@ -251,7 +253,7 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
                     if overlay is not None else {})
     overlays = fit_overlays = 0
     crop = models.manifest["crop"]
-    fit_measure = FitMeasure(cube_mm=float(crop["cube_mm"]))
+    fit_measure = FitMeasure(cube_mm=float(crop["cube_mm"]), scale=fit_scale)
     fits: dict[str, list] = {v: [] for v in variants}
     truth_fits: list = []
     # The ground truth's cube: the localiser's, as the estimators find it.
@@ -275,7 +277,7 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
             hidden[i] = hidden_joints(f.depth_mm, f.intrinsics, f.joints_mm)
             centre = truth_locator.locate(f.depth_mm, f.intrinsics)
             truth_fits.append(fit_measure.hand(f.depth_mm, f.intrinsics, joints_mm=f.joints_mm, centre_mm=centre,
-                                               hand=hand))
+                                               hand=hand, hand_scale=f.extras.get("hand_scale")))
         for v, est in estimators.items():
             if getattr(est, "needs_truth", False):
                 est.truth = f.joints_mm      # an oracle variant (``hier_sa?oracle=0``)
@@ -302,7 +304,7 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
     if progress:
         print(file=sys.stderr)
     out = {"source": source_uri, "frames": n, "labelled": labelled, "models": str(models.directory), "hand": hand,
-           "models_hand": models.hand, "variants": {}}
+           "models_hand": models.hand, "fit_scale": fit_scale, "variants": {}}
     if overlay is not None:
         out["overlay_dir"] = str(Path(overlay) / slug(source_uri))
         out["overlays"] = overlays
@@ -316,6 +318,10 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
                                   "ms_p50": float(np.median(ms[v])) if n else None,
                                   "no_hand_frames": int((~found).sum())}
         out["variants"][v]["fit"] = summarise(fits[v])
+        if labelled:
+            with np.errstate(invalid="ignore"):
+                frame_error = np.nanmean(np.linalg.norm(pred[v] - truth, axis=-1), axis=1)
+            out["variants"][v]["fit"]["error_correlation"] = error_correlation(out["variants"][v]["fit"], frame_error)
         if v in scale:  # the hand scale the PSO's model used at the end (estimated with hand_scale=auto)
             out["variants"][v]["hand_scale"] = scale[v]
     if labelled:
@@ -455,8 +461,52 @@ def _print_joint_tables(r: dict) -> None:
         print(f"  {v:<12} {_occlusion_line(m['occlusion'])}")
 
 
-def _print_fit_table(r: dict) -> None:
-    """The fit table of one source's results (with the ground truth's row on a labelled source)."""
+def _ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 0..n-1 of ``x`` (ties broken by order: the values are continuous)."""
+    r = np.empty(len(x))
+    r[np.argsort(x, kind="stable")] = np.arange(len(x))
+    return r
+
+
+def error_correlation(fit: dict, frame_error_mm: np.ndarray) -> dict:
+    """Spearman's rank correlation, over the frames with a fit and a joint error, between each
+    fit measure (``fit``: :func:`hhpe.pipeline.fit.summarise`) and the frame's mean joint error
+    (``frame_error_mm`` (N,), NaN for no pose): how well the measure ranks frames as the labels do
+    (a good fit is a high IoU and explained share, a low residual: negative, positive, negative
+    correlations). ``frames``: how many; None for a measure with fewer than 3."""
+    pf = fit["per_frame"]
+    out: dict = {}
+    for k in ("iou", "depth_residual_mm", "explained"):
+        x = np.array([np.nan if v is None else v for v in pf[k]], dtype=np.float64)
+        ok = np.isfinite(x) & np.isfinite(frame_error_mm)
+        out["frames"] = int(ok.sum())
+        out[k] = float(np.corrcoef(_ranks(x[ok]), _ranks(frame_error_mm[ok]))[0, 1]) if ok.sum() >= 3 else None
+    return out
+
+
+def pooled_fit(results: list[dict]) -> dict[str, dict]:
+    """Each variant's fit over every frame of several sources' results (:func:`evaluate`), as
+    :func:`hhpe.pipeline.fit.summarise` gives it for one (without ``per_frame``); the ground truth's
+    as ``(truth)`` when every source has one."""
+    from hhpe.pipeline.fit import Fit, summarise
+
+    def fits(summaries: list[dict]) -> list[Fit]:
+        keys = ("iou", "depth_residual_mm", "depth_residual_both_mm", "explained", "hand_scale")
+        return [Fit(status, **{k: s["per_frame"][k][i] for k in keys})
+                for s in summaries for i, status in enumerate(s["per_frame"]["status"])]
+
+    out = {}
+    for v in results[0]["variants"]:
+        out[v] = summarise(fits([r["variants"][v]["fit"] for r in results if v in r["variants"]]))
+    if all("truth_fit" in r for r in results):
+        out["(truth)"] = summarise(fits([r["truth_fit"] for r in results]))
+    for s in out.values():
+        del s["per_frame"]
+    return out
+
+
+def _print_fit_table(rows: list[tuple[str, dict]]) -> None:
+    """A fit table: one (name, :func:`hhpe.pipeline.fit.summarise`) row each."""
     from hhpe.pipeline.fit import EXPLAINED_MM, RESIDUAL_CAP_MM
 
     def num(x, fmt, k=1.0):
@@ -464,16 +514,22 @@ def _print_fit_table(r: dict) -> None:
 
     print(f"  fit to the observed depth in the hand's cube, means over the frames fitted (residual: median over "
           f"the union, a pixel one side leaves empty counting {RESIDUAL_CAP_MM:.0f} mm; both: over the "
-          f"intersection; explained: observed pixels within {EXPLAINED_MM:.0f} mm of the model):")
-    print(f"  {'variant':<12} {'IoU':>6} {'resid mm':>8} {'both mm':>7} {'explained':>9} {'fitted':>6}  no fit")
-    rows = [(v, m["fit"]) for v, m in r["variants"].items()]
-    if "truth_fit" in r:
-        rows.append(("(truth)", r["truth_fit"]))
+          f"intersection; explained: observed pixels within {EXPLAINED_MM:.0f} mm of the model; scale: the "
+          "model hand's):")
+    corr = any("error_correlation" in f for _, f in rows)
+    if corr:
+        print("  rank correlation with the frame's mean joint error (Spearman, per frame): of the IoU, the residual, "
+              "the share explained")
+    print(f"  {'variant':<12} {'IoU':>6} {'resid mm':>8} {'both mm':>7} {'explained':>9} {'scale':>5} {'fitted':>6}  "
+          + ("correlation        " if corr else "") + "no fit")
     for v, f in rows:
         no_fit = ", ".join(f"{k} {c}" for k, c in f["no_fit"].items() if c) or "-"
+        c = f.get("error_correlation")
+        rho = (" ".join(num(c[k], "+.2f") for k in ("iou", "depth_residual_mm", "explained")) if c
+               else "-" if corr else "")
         print(f"  {v:<12} {num(f['iou'], '.3f'):>6} {num(f['depth_residual_mm'], '.2f'):>8} "
               f"{num(f['depth_residual_both_mm'], '.2f'):>7} {num(f['explained'], '.1f', 100):>8}% "
-              f"{f['frames_fitted']:6d}  {no_fit}")
+              f"{num(f['hand_scale'], '.2f'):>5} {f['frames_fitted']:6d}  " + (f"{rho:<19}" if corr else "") + no_fit)
 
 
 def eval_main(argv: Sequence[str] | None = None) -> int:
@@ -504,6 +560,9 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
                    help="the hand in view (default: each source's, else right; mirrored to the networks' hand)")
     p.add_argument("--overlay-every", metavar="K", type=int, default=1,
                    help="with --overlay, a picture of every K-th frame (default 1: every frame)")
+    p.add_argument("--fit-scale", choices=("model", "palm"), default="model",  # hhpe.pipeline.fit.SCALES
+                   help="the fit's hand model for variants that estimate no hand scale: the model hand's "
+                        "(default, the PSO's too) or the scale their palm joints imply")
     args = p.parse_args(argv)
     if args.record is not None and not args.record.replace("_", "").isalnum():
         p.error(f"--record {args.record!r}: a key of letters, digits and _")
@@ -512,14 +571,19 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
 
         variants = args.variants.split(",") if args.variants else available_variants(ModelSet(args.models))
         results = [evaluate(s, variants, frames=args.frames, models_dir=args.models, overlay=args.overlay,
-                            overlay_every=args.overlay_every, hand=args.hand) for s in args.source]
+                            overlay_every=args.overlay_every, hand=args.hand, fit_scale=args.fit_scale)
+                   for s in args.source]
         for r in results:
             print(f"{r['source']} ({r['frames']} frames{'' if r['labelled'] else ', no labels'})")
             if "overlays" in r:
                 print(f"  {r['overlays']} overlay and {r['fit_overlays']} fit pictures in {r['overlay_dir']}")
             if r["labelled"]:
                 _print_joint_tables(r)
-            _print_fit_table(r)
+            _print_fit_table([(v, m["fit"]) for v, m in r["variants"].items()]
+                             + ([("(truth)", r["truth_fit"])] if "truth_fit" in r else []))
+        if len(results) > 1:
+            print(f"all {len(results)} sources ({sum(r['frames'] for r in results)} frames)")
+            _print_fit_table(list(pooled_fit(results).items()))
         if args.json:
             Path(args.json).write_text(json.dumps(results[0] if len(results) == 1 else results, indent=2) + "\n")
         if args.plot:

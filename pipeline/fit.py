@@ -10,9 +10,11 @@ cube).
 The model of an estimate (:meth:`FitMeasure.estimate`):
 
 - the hand: ``Estimate.hand`` (a left hand's palm volume is the right one's mirror image);
-- its scale: the estimate's ``hand_scale`` (the scale of the PSO's hand model) where it has one,
-  else the Umeyama scale of its six layer-0 joints against the model palm (``pso.palm_scale``),
-  either clipped to :data:`SCALE_RANGE`;
+- its scale: the estimate's ``hand_scale`` (the scale of the PSO's hand model) where it has one;
+  else, with ``scale="model"`` (the default), the model hand's (1: what the networks were trained
+  on, and what the PSO's model is unless told otherwise, so variants compare at one scale), with
+  ``scale="palm"`` the Umeyama scale of its six layer-0 joints against the model palm
+  (``pso.palm_scale``, as for labelled joints in :meth:`FitMeasure.hand`); clipped to :data:`SCALE_RANGE`;
 - the palm volume where the rigid palm sits: the PSO's φ0 (``Estimate.pose``) for the Hybr
   variants, else the palm model Kabsch-fitted to the six layer-0 joints (``hand.fit_palm``);
 - the finger bones between the estimate's own joints (for the PSO variants these are the forward
@@ -85,6 +87,8 @@ FOREARM_END_MM = 15.0
 BORDER_PX, BORDER_MM = 3, 5.0
 #: Every this-th observed pixel in each direction feeds the forearm fit.
 FOREARM_STRIDE = 2
+#: How :meth:`FitMeasure.estimate` scales the model of an estimate that has no ``hand_scale``.
+SCALES = ("model", "palm")
 #: Statuses of a :class:`Fit`.
 FIT_STATUSES = ("ok", "no_hand", "no_pose", "empty")
 
@@ -189,13 +193,17 @@ def _stub_length(end_mm: float) -> float:
 class FitMeasure:
     """Fits of estimates to frames (module docstring); owns a renderer for the frame's camera (made
     again when the intrinsics change). Not thread-safe. ``cube_mm``: the side of the hand's crop
-    cube (the models' ``crop.cube_mm``). After each fit that got to compare pixels, :attr:`maps`
+    cube (the models' ``crop.cube_mm``); ``scale``: one of :data:`SCALES`, the scale of the model of
+    an estimate without a ``hand_scale`` (module docstring). After each fit that got to compare pixels, :attr:`maps`
     holds what it compared (else None)."""
 
-    def __init__(self, *, cube_mm: float = DEFAULT_LOCATE.cube_mm) -> None:
+    def __init__(self, *, cube_mm: float = DEFAULT_LOCATE.cube_mm, scale: str = "model") -> None:
         if not (math.isfinite(cube_mm) and cube_mm > 0):
             raise FitError(f"cube_mm must be a positive number of mm, got {cube_mm!r}")
+        if scale not in SCALES:
+            raise FitError(f"scale must be one of {', '.join(SCALES)}, got {scale!r}")
         self.cube_mm = float(cube_mm)
+        self.scale = scale
         self._renderer: Renderer | None = None
         self._pose = np.zeros(POSE_DIM)
         self.maps: FitMaps | None = None
@@ -218,15 +226,17 @@ class FitMeasure:
         if est.status == "no_pose":
             check_depth(depth_mm, intrinsics)
             return Fit("no_pose", reason=est.reason or "the estimator found no pose")
+        scale = est.hand_scale if est.hand_scale is not None or self.scale == "palm" else DEFAULT_SHAPE.scale
         return self.hand(depth_mm, intrinsics, joints_mm=est.joints_mm, centre_mm=est.centre_mm, hand=est.hand,
-                         pose=est.pose, hand_scale=est.hand_scale)
+                         pose=est.pose, hand_scale=scale)
 
     def hand(self, depth_mm: np.ndarray, intrinsics: Intrinsics, *, joints_mm: np.ndarray, centre_mm: np.ndarray,
              hand: str = "right", pose: np.ndarray | None = None, hand_scale: float | None = None,
              forearm_dir_hand: np.ndarray | None = None, forearm_length: float = 1.0) -> Fit:
         """The fit of a hand given by its joints ``joints_mm`` (21, 3), camera frame mm, of side
         ``hand``, in the cube around ``centre_mm`` (3,); ``pose`` (52,) and ``hand_scale`` as an
-        Estimate's (optional: the palm is then Kabsch-fitted, the scale read off the palm joints);
+        Estimate's (optional: the palm is then Kabsch-fitted, the scale read off the palm joints, as
+        is right for labels, whose palm is the hand's);
         ``forearm_dir_hand`` (3,) a unit vector in the hand frame and ``forearm_length`` (a
         fraction of the renderer's, 0: none) give the forearm where it is known (a synthetic
         frame's); with no direction both are fitted (:func:`fit_forearm`).
@@ -310,10 +320,10 @@ class FitMeasure:
 def summarise(fits: list[Fit]) -> dict:
     """A variant's fit over a source's frames (JSON-ready): ``frames_fitted``, the frames of each
     other status (``no_fit``), the mean and median over the fitted frames of ``iou``,
-    ``depth_residual_mm``, ``depth_residual_both_mm`` and ``explained`` (None when no frame was
-    fitted), the constants of the definition, and ``per_frame`` (each frame's status and measures,
-    None where it has none)."""
-    keys = ("iou", "depth_residual_mm", "depth_residual_both_mm", "explained")
+    ``depth_residual_mm``, ``depth_residual_both_mm``, ``explained`` and the model's ``hand_scale``
+    (None when no frame was fitted), the constants of the definition, and ``per_frame`` (each
+    frame's status and measures, None where it has none)."""
+    keys = ("iou", "depth_residual_mm", "depth_residual_both_mm", "explained", "hand_scale")
     ok = [f for f in fits if f.status == "ok"]
     out: dict = {"frames_fitted": len(ok),
                  "no_fit": {s: sum(f.status == s for f in fits) for s in FIT_STATUSES[1:]},

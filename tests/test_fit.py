@@ -9,9 +9,10 @@ import json
 import cv2
 import numpy as np
 import pytest
+from test_realdata import SR305, SR305_INTRINSICS, needs_sr305
 
 from hhpe.models import hand as H
-from hhpe.models.camera import NYU_KINECT, Intrinsics
+from hhpe.models.camera import NYU_KINECT
 from hhpe.pipeline.estimator import NO_JOINTS, Estimate
 from hhpe.pipeline.eval import eval_main
 from hhpe.pipeline.fit import EXPLAINED_MM, RESIDUAL_CAP_MM, FitError, FitMeasure, summarise
@@ -105,6 +106,12 @@ def test_the_wrong_hand_fits_worse_and_the_right_scale_better(frames):
         assert f.iou > 0.999 and f.hand_scale == pytest.approx(1.25), f
         thin = fm.hand(depth, K, joints_mm=joints, centre_mm=centre, forearm_dir_hand=forearm, hand_scale=1.0)
         assert thin.iou < f.iou - 0.05
+        # An estimate without a hand scale is drawn at the model hand's, unless told to read its palm.
+        est = Estimate("ok", joints.astype(np.float32), "hier_sa", centre_mm=centre)
+        assert fm.estimate(depth, K, est).hand_scale == 1.0
+        assert FitMeasure(scale="palm").estimate(depth, K, est).hand_scale == pytest.approx(1.25, abs=1e-4)
+    with pytest.raises(FitError, match="scale must be"):
+        FitMeasure(scale="auto")
 
 
 def test_frames_it_cannot_judge_are_a_status_not_an_exception(frames):
@@ -147,20 +154,17 @@ def test_frames_it_cannot_judge_are_a_status_not_an_exception(frames):
     json.dumps(s, allow_nan=False)
 
 
-#: The SR305's depth unit and intrinsics (a PNG folder's sidecar, as replay:png reads it).
-SR305_CAMERA = {"unit_mm": 0.125, "fx": 476.007, "fy": 476.007, "cx": 313.683, "cy": 242.755}
-
-
 def _png_folder(folder, n: int = 3) -> None:
     """A replay:png folder of ``n`` frames of a right hand, as an SR305 writes them (16-bit counts of
     1/8 mm, a camera.json sidecar), rendered with the structured-light sensor model."""
-    k = Intrinsics(width=640, height=480, **{key: SR305_CAMERA[key] for key in ("fx", "fy", "cx", "cy")})
+    k = SR305_INTRINSICS
     renderer = R.Renderer(k, R.KINECT)
     folder.mkdir()
     for i, pose in enumerate(sample_poses(np.random.default_rng(7), n, k, regime="nyu", z_range=(450, 650))):
         depth = renderer.render(pose, forearm_dir_hand=R.forearm_direction(*WRIST), seed=i).depth_mm
         assert cv2.imwrite(str(folder / f"{20 * i}.png"), (depth.astype(np.uint32) * 8).astype(np.uint16))
-    (folder / "camera.json").write_text(json.dumps({**SR305_CAMERA, "hand": "right"}))
+    camera = {"unit_mm": 0.125, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "hand": "right"}
+    (folder / "camera.json").write_text(json.dumps(camera))
 
 
 def test_hhpe_eval_reports_the_fit_on_a_folder_without_labels(tmp_path, capsys):
@@ -204,3 +208,21 @@ def test_hhpe_eval_reports_the_fit_beside_the_joint_errors_and_the_truths_fit(tm
     t = r["truth_fit"]
     assert t["frames_fitted"] == 4 and t["iou"] > 0.8 and t["iou"] > m["fit"]["iou"]
     assert t["explained"] > m["fit"]["explained"]
+
+
+@needs_sr305
+def test_the_real_sr305_right_hand_is_explained_better_as_a_right_hand_than_as_a_left_one(tmp_path):
+    """The real frames of a right hand (the data's annotations say so): every frame gets a fit, and
+    the estimate made for a right hand explains more of the observed hand, and its depth better,
+    than the one made for a left hand (the frame mirrored to the networks' hand and back)."""
+    k = SR305_INTRINSICS
+    uri = f"replay:png:{SR305 / '20210326-231615'}?unit_mm=0.125&fx={k.fx}&fy={k.fy}&cx={k.cx}&cy={k.cy}"
+    fit = {}
+    for hand in ("right", "left"):
+        out = tmp_path / f"{hand}.json"
+        assert eval_main(["--source", uri, "--variants", "hybr_hier_sa", "--hand", hand, "--json", str(out)]) == 0
+        fit[hand] = json.loads(out.read_text())["variants"]["hybr_hier_sa"]["fit"]
+        assert fit[hand]["frames_fitted"] == 11
+    right, left = fit["right"], fit["left"]
+    assert right["iou"] > 0.5, right
+    assert right["explained"] > left["explained"] + 0.05 and right["depth_residual_mm"] < left["depth_residual_mm"]

@@ -40,7 +40,7 @@ Pixels of the cube's window (:class:`Fit`):
 A frame the measure cannot judge is a :class:`Fit` with a status, not an exception: ``no_hand``
 (no hand found, no cube), ``no_pose`` (no joints, or joints that are not finite), ``empty`` (no
 observed depth in the cube, or the cube outside the image). Vectorised numpy and the renderer's
-numba kernels; an evaluation-side measure (a few milliseconds a frame), not in the stream's path.
+numba kernels; an evaluation-side measure, not in the stream's path.
 """
 
 from __future__ import annotations

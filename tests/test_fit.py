@@ -226,3 +226,11 @@ def test_the_real_sr305_right_hand_is_explained_better_as_a_right_hand_than_as_a
     right, left = fit["right"], fit["left"]
     assert right["iou"] > 0.5, right
     assert right["explained"] > left["explained"] + 0.05 and right["depth_residual_mm"] < left["depth_residual_mm"]
+
+
+def test_the_manifest_summary_of_a_source_without_labels_keeps_the_fit():
+    from hhpe.pipeline.eval import summary
+
+    fit = {"iou": 0.681234, "depth_residual_mm": 10.7531, "explained": 0.54987, "frames_fitted": 19}
+    rounded = {"iou": 0.6812, "depth_residual_mm": 10.75, "explained": 0.5499, "frames_fitted": 19}
+    assert summary({"no_hand_frames": 0, "fit": fit}) == {"no_hand_frames": 0, "fit": rounded}

@@ -153,7 +153,7 @@ def _draw_skeleton(img: np.ndarray, uv: np.ndarray, *, bone_px: int, joint_px: i
             cv2.circle(img, c, joint_px * _ONE, FINGER_BGR[JOINT_FINGER[j]], -1, cv2.LINE_AA, _SHIFT)
 
 
-def _pixels(intrinsics: Intrinsics, points_mm: np.ndarray | None) -> np.ndarray | None:
+def joint_pixels(intrinsics: Intrinsics, points_mm: np.ndarray | None) -> np.ndarray | None:
     """(21, 2) u, v of ``points_mm``; NaN for points with a NaN coordinate or not in front of the camera."""
     if points_mm is None:
         return None
@@ -211,7 +211,7 @@ def render_overlay(depth_mm: np.ndarray, intrinsics: Intrinsics, *, joints_mm: n
         raise ValueError(f"depth_mm has shape {depth_mm.shape}, its intrinsics say {intrinsics.shape}")
     h, w = depth_mm.shape
     zoom_px = h if zoom_px is None else int(zoom_px)
-    est_uv, truth_uv = _pixels(intrinsics, joints_mm), _pixels(intrinsics, truth_mm)
+    est_uv, truth_uv = joint_pixels(intrinsics, joints_mm), joint_pixels(intrinsics, truth_mm)
     if error_mm is None:
         error_mm = mean_error_mm(joints_mm, truth_mm)
 

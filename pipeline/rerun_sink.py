@@ -15,30 +15,57 @@
 
 :func:`default_rerun_spec` picks ``spawn`` when a display exists and a file otherwise.
 
+What a person inspecting hand tracking sees (:func:`default_blueprint`, checked by opening a
+recording in the viewer; docs/rerun.md has a screenshot and how to take one):
+
+- **hand (3D)**: the hand's cube and nothing else: the estimated skeleton (bones as thick lines,
+  one colour per finger, the colours of :mod:`hhpe.pipeline.overlay`), the hand's own points
+  inside the cube, the ground truth as a thin white skeleton when the frames have labels. The
+  view holds only these, so the viewer frames the cube (and keeps framing it as the hand moves,
+  until you move the eye). The whole depth cloud is there but hidden (tick it in the blueprint
+  panel). Joint names are never drawn: they show when the pointer hovers over a joint
+  (keypoint names of the annotation context).
+- **depth (2D)**: the depth image, in grey around the hand's depth, with the 2D skeleton over it.
+- **latency**: ``total`` against its budget; a second plot splits ``total`` into its stages.
+- **PSO energy** and **error (mm)** against ground truth; the **status** log.
+
 Entity tree (world units are metres: the depth image has ``meter=1000``; the hand entities
 sit under a static ``Transform3D(scale=0.001)`` so their values stay in mm):
 
-    world                       ViewCoordinates.RDF (static); AnnotationContext: the hand
-                                skeleton (class 0, keypoints = hhpe.models.hand.JOINT_NAMES,
-                                connections = BONES) (static)
+    world                       ViewCoordinates.RDF (static); AnnotationContext: class 0 "hand",
+                                keypoints = hhpe.models.hand.JOINT_NAMES (static)
     world/camera                Pinhole of the depth image, camera_xyz RDF (static while the
                                 intrinsics stay the same)
-    world/camera/depth          DepthImage, uint16 mm, meter=1000
-    world/camera/joints         Points2D (u, v) px of the joints, keypoint ids: the 2D skeleton
+    world/camera/depth          DepthImage, uint16 mm, meter=1000, grey over the hand's depth
+    world/camera/bones          LineStrips2D, px: the estimated bones, one colour per finger
+    world/camera/joints         Points2D (u, v) px of the joints, keypoint ids
+    world/camera/truth          LineStrips2D, px: the true bones (frames with labels)
     world/hand                  Transform3D(scale=0.001) (static)
-    world/hand/joints           Points3D, mm, camera frame, keypoint ids: the 3D skeleton
-    world/hand/points           Points3D, mm: the hand's point cloud
-    latency/<stage>             Scalars, ms (one series per stage, "total" included)
-    pso/<name>                  Scalars: PSO energy
+    world/hand/bones            LineStrips3D, mm, camera frame: the estimated bones (BONES order,
+                                those with both joints), one colour per finger
+    world/hand/joints           Points3D, mm, camera frame, keypoint ids
+    world/hand/truth            LineStrips3D, mm: the true bones (frames with labels)
+    world/hand/points           Points3D, mm: the hand's point cloud (inside its cube)
+    world/hand/cube             Boxes3D, mm: the cube the estimator crops around the hand
+    latency/total               Scalars, ms: frame hand-over to ZeroMQ
+    latency/budget              Scalars, ms: the end-to-end budget
+    latency/stages              Scalars, ms, one series per group of ``STAGE_GROUPS`` and
+                                ``other`` (the rest of ``total``): they add up to ``total``
+    pso/energy                  Scalars: the PSO energy of each layer (``PSO_SERIES``; a gap
+                                where a frame has none)
     accuracy/error_mm           Scalars: mean joint error against ground truth, mm
     status                      TextLog when the frame status changes (and device messages)
 
 Timelines: ``frame`` (the source's frame index) and ``capture_time`` (the capture timestamp).
-Joints or points that a frame does not have are cleared, so a stale skeleton never lingers.
+What a frame does not have (no hand, no labels) is cleared, so a stale skeleton never lingers.
+Style (colours, widths, series names, the depth colormap) is logged once, statically, or with
+the data where it varies (the colour of each bone), so a recording reads the same in a viewer
+without the blueprint; per frame there are no strings.
 """
 
 from __future__ import annotations
 
+import fnmatch
 import math
 import os
 import socket
@@ -55,7 +82,8 @@ from urllib.parse import urlparse
 import numpy as np
 
 from hhpe.models.camera import Intrinsics
-from hhpe.models.hand import BONES, JOINT_NAMES
+from hhpe.models.hand import BONES, JOINT_FINGER, JOINT_NAMES, N_LAYERS
+from hhpe.pipeline.overlay import DEPTH_RANGE_MM, FINGER_BGR, TRUTH_BGR, joint_pixels
 from hhpe.replay.errors import HhpeError
 
 DEFAULT_GRPC_PORT = 9876
@@ -73,14 +101,73 @@ HAND_CLASS_ID = 0
 WORLD = "world"
 CAMERA = "world/camera"
 DEPTH = "world/camera/depth"
+BONES_2D = "world/camera/bones"
 JOINTS_2D = "world/camera/joints"
+TRUTH_2D = "world/camera/truth"
 HAND = "world/hand"
+BONES_3D = "world/hand/bones"
 JOINTS_3D = "world/hand/joints"
+TRUTH_3D = "world/hand/truth"
 POINTS = "world/hand/points"
+CUBE = "world/hand/cube"
 LATENCY = "latency"
+TOTAL = "latency/total"
+BUDGET = "latency/budget"
+STAGES = "latency/stages"
 PSO = "pso"
+PSO_ENERGY = "pso/energy"
 ERROR = "accuracy/error_mm"
 STATUS = "status"
+
+#: The per-stage latency plot: each series is the sum of the ``latency_ms`` stages that match its
+#: fnmatch patterns (0 for a stage a frame did not run); ``other`` is what ``total`` holds besides
+#: (the estimator's own overhead, hand-offs), so the series add up to ``total``.
+STAGE_GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("wait", ("wait",)),
+    ("mirror", ("mirror",)),
+    ("segment", ("segment",)),
+    ("crops", ("crops", "layer*.crops")),
+    ("networks", ("layer*.onnx",)),
+    ("pso", ("pso",)),
+    ("smooth", ("smooth",)),
+)
+STAGE_SERIES: tuple[str, ...] = (*(name for name, _ in STAGE_GROUPS), "other")
+#: The PSO energy series: the names the stream gives each layer's energy.
+PSO_SERIES: tuple[str, ...] = tuple(f"layer{layer}" for layer in range(N_LAYERS))
+#: Series colours, RGB: distinct on the viewer's dark plot background (Tableau 10).
+STAGE_RGB: tuple[tuple[int, int, int], ...] = (
+    (186, 176, 172), (176, 122, 161), (78, 121, 167), (118, 183, 178),
+    (242, 142, 43), (225, 87, 89), (237, 201, 72), (156, 117, 95),
+)
+TOTAL_RGB = (78, 160, 255)
+BUDGET_RGB = (225, 60, 60)
+PSO_RGB = STAGE_RGB[2:6]          # layer 0..3
+ERROR_RGB = (242, 142, 43)
+
+
+
+def rgba32(rgb: np.ndarray) -> np.ndarray:
+    """(..., 3) uint8 RGB → (...,) uint32 0xRRGGBBAA, opaque: what Rerun stores (converting uint8
+    triplets on every log costs more than the rest of a skeleton's conversion)."""
+    c = np.asarray(rgb, dtype=np.uint32)
+    return (c[..., 0] << 24) | (c[..., 1] << 16) | (c[..., 2] << 8) | np.uint32(0xFF)
+
+
+#: Colour of each finger (0 the wrist, 1..5 thumb..pinky), RGB: the overlay pictures' colours.
+FINGER_RGB = np.array(FINGER_BGR, dtype=np.uint8)[:, ::-1]
+TRUTH_RGB = tuple(TRUTH_BGR[::-1])
+_BONE_INDEX = np.array(BONES, dtype=np.int64)              # (20, 2) parent, child
+#: Colour of each joint and of each bone (its finger's; the wrist's for the wrist), as :func:`rgba32`.
+JOINT_RGBA = rgba32(FINGER_RGB[JOINT_FINGER])
+BONE_RGBA = rgba32(FINGER_RGB[JOINT_FINGER[_BONE_INDEX[:, 1]]])
+#: Widths on screen (UI points, independent of zoom): thick enough to see over the points.
+BONE_RADIUS_UI = 2.5
+JOINT_RADIUS_UI = 4.0
+TRUTH_RADIUS_UI = 1.0
+POINT_RADIUS_UI = 1.2
+POINT_RGB = (150, 150, 150)
+DEPTH_COLORMAP = "Grayscale"
+CUBE_RGB = (120, 120, 120)
 
 
 class RerunSinkError(HhpeError):
@@ -163,31 +250,48 @@ def _reachable(url: str, timeout_s: float) -> bool:
 
 
 def annotation_context() -> Any:
-    """The hand skeleton as a Rerun ``AnnotationContext`` (class 0; keypoints = our joints)."""
+    """The hand as a Rerun ``AnnotationContext``: class 0 with our joints as keypoints, so hovering
+    over a joint names it. No keypoint connections: the bones are logged themselves
+    (``BONES_3D``), thick and coloured per finger, and connections would draw them again, thin."""
     import rerun as rr
 
     return rr.AnnotationContext([rr.ClassDescription(
         info=rr.AnnotationInfo(id=HAND_CLASS_ID, label="hand"),
         keypoint_annotations=[rr.AnnotationInfo(id=k, label=name) for k, name in enumerate(JOINT_NAMES)],
-        keypoint_connections=list(BONES),
     )])
 
 
 def default_blueprint() -> Any:
-    """3D view of the world, the depth view with the 2D joints, and the latency plots."""
+    """The layout of the module docstring: the hand in 3D and over the depth image on top; the two
+    latency plots, the error and PSO energy, and the status log below."""
     import rerun.blueprint as rrb
 
     return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial3DView(origin=WORLD, name="3D"),
-            rrb.Vertical(
+        rrb.Vertical(
+            rrb.Horizontal(
+                rrb.Spatial3DView(
+                    origin=WORLD, name="hand (3D)",
+                    # The 2D entities would be drawn on the camera's image plane, far from the hand.
+                    contents=["+ /world/**", f"- /{CAMERA}/**", f"+ /{DEPTH}"],
+                    # The whole cloud, off: ticked on, it buries the hand in its own points.
+                    overrides={DEPTH: rrb.EntityBehavior(visible=False)},
+                    line_grid=rrb.LineGrid3D(visible=False)),
                 rrb.Spatial2DView(origin=CAMERA, name="depth"),
-                rrb.TimeSeriesView(origin=LATENCY, name="latency (ms)"),
-                rrb.TimeSeriesView(origin="accuracy", name="error (mm)"),
-                rrb.TimeSeriesView(origin=PSO, name="PSO energy"),
-                row_shares=[3, 2, 1, 1],
             ),
-            column_shares=[3, 2],
+            rrb.Horizontal(
+                rrb.TimeSeriesView(origin=LATENCY, contents=[f"+ /{TOTAL}", f"+ /{BUDGET}"],
+                                   name="latency: total vs budget (ms)", plot_legend=rrb.Corner2D.LeftTop),
+                rrb.TimeSeriesView(origin=STAGES, name="latency per stage (ms)", plot_legend=rrb.Corner2D.LeftTop),
+                rrb.Vertical(
+                    rrb.TimeSeriesView(origin="accuracy", name="error (mm)", plot_legend=rrb.PlotLegend(visible=False)),
+                    rrb.TimeSeriesView(origin=PSO, name="PSO energy", plot_legend=rrb.Corner2D.LeftBottom),
+                ),
+                rrb.TextLogView(origin=STATUS, name="status", columns=rrb.TextLogColumns(
+                    text_log_columns=[rrb.encodings.TextLogColumn(kind, visible=kind != "EntityPath")
+                                      for kind in ("LogLevel", "Body", "EntityPath")])),
+                column_shares=[3, 3, 2, 2],
+            ),
+            row_shares=[3, 2],
         ),
         collapse_panels=True,
     )
@@ -216,13 +320,37 @@ class RerunSink:
         self.frames_logged = 0
         self._intrinsics: Intrinsics | None = None
         self._last_status: str | None = None
-        self._series: set[str] = set()
-        self._had_joints = False
-        self._had_points = False
+        self._shown: set[str] = set()          # entities holding data now (cleared when a frame has none)
+        self._stage_group: dict[str, int | None] = {}
+        self._stages = np.zeros(len(STAGE_SERIES))
         self._closed = False
-        self.rec.log(WORLD, rr.ViewCoordinates.RDF, static=True)
-        self.rec.log(WORLD, annotation_context(), static=True)
-        self.rec.log(HAND, rr.Transform3D(scale=0.001), static=True)
+        self._pso = np.full(len(PSO_SERIES), np.nan)
+        rec = self.rec
+        rec.log(WORLD, rr.ViewCoordinates.RDF, static=True)
+        rec.log(WORLD, annotation_context(), static=True)
+        rec.log(HAND, rr.Transform3D(scale=0.001), static=True)
+        # What does not change from frame to frame, once. (Static components win over temporal ones
+        # of the same name, so none of these is ever logged per frame.)
+        bone, joint, truth = (rr.Radius.ui_points(r) for r in (BONE_RADIUS_UI, JOINT_RADIUS_UI, TRUTH_RADIUS_UI))
+        for entity, style in (
+                (DEPTH, rr.DepthImage.from_fields(meter=1000.0, colormap=DEPTH_COLORMAP)),
+                (BONES_3D, rr.LineStrips3D.from_fields(radii=bone)),
+                (JOINTS_3D, rr.Points3D.from_fields(radii=joint, class_ids=HAND_CLASS_ID, show_labels=False)),
+                (TRUTH_3D, rr.LineStrips3D.from_fields(radii=truth, colors=TRUTH_RGB)),
+                (BONES_2D, rr.LineStrips2D.from_fields(radii=bone, draw_order=20.0)),
+                (JOINTS_2D, rr.Points2D.from_fields(radii=joint, class_ids=HAND_CLASS_ID, show_labels=False,
+                                                    draw_order=30.0)),
+                (TRUTH_2D, rr.LineStrips2D.from_fields(radii=truth, colors=TRUTH_RGB, draw_order=10.0)),
+                (POINTS, rr.Points3D.from_fields(radii=rr.Radius.ui_points(POINT_RADIUS_UI), colors=POINT_RGB)),
+                (CUBE, rr.Boxes3D.from_fields(colors=CUBE_RGB, radii=rr.Radius.ui_points(0.5))),
+                (TOTAL, rr.SeriesLines(names="total", colors=TOTAL_RGB, widths=2.0)),
+                (BUDGET, rr.SeriesLines(names="budget", colors=BUDGET_RGB, widths=1.5)),
+                (STAGES, rr.SeriesLines(names=list(STAGE_SERIES), colors=list(STAGE_RGB),
+                                        widths=[1.5] * len(STAGE_SERIES))),
+                (PSO_ENERGY, rr.SeriesLines(names=list(PSO_SERIES), colors=list(PSO_RGB),
+                                            widths=[1.5] * len(PSO_SERIES))),
+                (ERROR, rr.SeriesLines(names="error (mm)", colors=ERROR_RGB, widths=1.5))):
+            rec.log(entity, style, static=True)
 
     def describe(self) -> str:
         return self.target.describe()
@@ -234,15 +362,20 @@ class RerunSink:
                                               camera_xyz=self._rr.ViewCoordinates.RDF), static=True)
         self._intrinsics = k
 
-    def _log_series(self, entity: str, name: str, value: float) -> None:
-        if entity not in self._series:
-            self.rec.log(entity, self._rr.SeriesLines(names=name), static=True)
-            self._series.add(entity)
-        self.rec.log(entity, self._rr.Scalars(value))
+    def _show(self, entity: str, archetype: Any | None) -> None:
+        """Log ``archetype`` to ``entity``, or clear what it shows (once) when None."""
+        if archetype is not None:
+            self.rec.log(entity, archetype)
+            self._shown.add(entity)
+        elif entity in self._shown:
+            self.rec.log(entity, self._rr.Clear(recursive=False))
+            self._shown.discard(entity)
 
     def log_frame(self, *, frame_index: int, capture_ns: int, depth_mm: np.ndarray | None, intrinsics: Intrinsics,
                   joints_mm: np.ndarray | None, status: str, latency_ms: Mapping[str, float],
-                  points_mm: np.ndarray | None = None, pso_energy: Mapping[str, float] | None = None,
+                  budget_ms: float | None = None, points_mm: np.ndarray | None = None,
+                  centre_mm: np.ndarray | None = None, cube_mm: float | None = None,
+                  truth_mm: np.ndarray | None = None, pso_energy: Mapping[str, float] | None = None,
                   error_mm: float | None = None) -> None:
         """Log one frame.
 
@@ -252,10 +385,16 @@ class RerunSink:
                 of the source's clock).
             depth_mm: (H, W) uint16 depth, mm; None to skip the image this frame.
             intrinsics: pinhole intrinsics of ``depth_mm``.
-            joints_mm: (21, 3) joints, mm, camera frame (NaN rows are not drawn); None: no hand.
+            joints_mm: (21, 3) joints, mm, camera frame (NaN rows and the bones touching them are not
+                drawn); None: no hand.
             status: ``ok``, ``degraded`` or ``no_hand`` (logged to ``status`` when it changes).
-            latency_ms: stage → ms (``total`` included).
+            latency_ms: stage → ms (``total`` included), as in the stream's messages.
+            budget_ms: the end-to-end budget, ms.
             points_mm: (N, 3) the hand's point cloud, mm, camera frame.
+            centre_mm: (3,) the hand's centre, mm, camera frame: with ``cube_mm`` (the side of the
+                estimator's crop cube, mm) the cube drawn (and followed by the 3D view), and the grey
+                range of the depth image (``DEPTH_RANGE_MM`` either side).
+            truth_mm: (21, 3) the frame's labelled joints, mm, camera frame (NaN rows skipped).
             pso_energy: name → PSO energy (e.g. per layer).
             error_mm: mean joint error against ground truth, mm.
         """
@@ -265,41 +404,86 @@ class RerunSink:
         rec.set_time("capture_time", timestamp=np.datetime64(int(capture_ns), "ns"))
         if intrinsics != self._intrinsics:
             self._log_pinhole(intrinsics)
+        has_centre = centre_mm is not None and bool(np.isfinite(centre_mm).all())
         if depth_mm is not None and self.frames_logged % self.depth_every == 0:
-            rec.log(DEPTH, rr.DepthImage(depth_mm, meter=1000.0))
-        self._log_joints(joints_mm, intrinsics)
-        if points_mm is not None and len(points_mm):
-            rec.log(POINTS, rr.Points3D(np.asarray(points_mm, dtype=np.float32).reshape(-1, 3), radii=1.0))
-            self._had_points = True
-        elif self._had_points:
-            rec.log(POINTS, rr.Clear(recursive=False))
-            self._had_points = False
-        for stage, ms in latency_ms.items():
-            self._log_series(f"{LATENCY}/{stage}", stage, float(ms))
-        for name, energy in (pso_energy or {}).items():
-            self._log_series(f"{PSO}/{name}", name, float(energy))
+            z = float(centre_mm[2]) if has_centre else None
+            rec.log(DEPTH, rr.DepthImage(depth_mm, depth_range=None if z is None else
+                                         (z - DEPTH_RANGE_MM, z + DEPTH_RANGE_MM)))
+        self._log_skeleton(joints_mm, intrinsics)
+        self._log_truth(truth_mm, intrinsics)
+        self._show(POINTS, rr.Points3D(np.asarray(points_mm, dtype=np.float32).reshape(-1, 3))
+                   if points_mm is not None and len(points_mm) else None)
+        self._show(CUBE, rr.Boxes3D(centers=np.asarray(centre_mm, np.float32), half_sizes=[cube_mm / 2.0] * 3)
+                   if has_centre and cube_mm is not None else None)
+        self._log_latency(latency_ms, budget_ms)
+        if pso_energy:
+            self._pso[:] = np.nan
+            for i, name in enumerate(PSO_SERIES):
+                self._pso[i] = pso_energy.get(name, np.nan)
+            rec.log(PSO_ENERGY, rr.Scalars(self._pso))
         if error_mm is not None and math.isfinite(error_mm):
-            self._log_series(ERROR, "error (mm)", float(error_mm))
+            rec.log(ERROR, rr.Scalars(float(error_mm)))
         if status != self._last_status:
             rec.log(STATUS, rr.TextLog(f"status: {status}", level="INFO" if status == "ok" else "WARN"))
             self._last_status = status
         self.frames_logged += 1
 
-    def _log_joints(self, joints_mm: np.ndarray | None, intrinsics: Intrinsics) -> None:
+    def _log_latency(self, latency_ms: Mapping[str, float], budget_ms: float | None) -> None:
+        rr = self._rr
+        if budget_ms is not None:
+            self.rec.log(BUDGET, rr.Scalars(float(budget_ms)))
+        total = latency_ms.get("total")
+        if total is None:
+            return
+        self.rec.log(TOTAL, rr.Scalars(float(total)))
+        stages = self._stages
+        stages[:] = 0.0
+        for stage, ms in latency_ms.items():
+            group = self._stage_group.get(stage, -1)
+            if group == -1:                 # first sight of this stage name: find its group once
+                group = self._stage_group[stage] = next(
+                    (i for i, (_, patterns) in enumerate(STAGE_GROUPS)
+                     if any(fnmatch.fnmatchcase(stage, p) for p in patterns)), None)
+            if group is not None:
+                stages[group] += ms
+        stages[-1] = max(float(total) - stages[:-1].sum(), 0.0)
+        self.rec.log(STAGES, rr.Scalars(stages))
+
+    def _bones(self, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(B, 2, D) the bones of ``joints`` (21, D) whose two joints are finite, and their (B, 3) colours."""
+        segments = joints[_BONE_INDEX]
+        ok = np.isfinite(segments).all(axis=(1, 2))
+        return segments[ok], BONE_RGBA[ok]
+
+    def _log_skeleton(self, joints_mm: np.ndarray | None, intrinsics: Intrinsics) -> None:
         rr = self._rr
         if joints_mm is None:
-            if self._had_joints:
-                self.rec.log(JOINTS_3D, rr.Clear(recursive=False))
-                self.rec.log(JOINTS_2D, rr.Clear(recursive=False))
-                self._had_joints = False
+            for entity in (BONES_3D, JOINTS_3D, BONES_2D, JOINTS_2D):
+                self._show(entity, None)
             return
         joints = np.asarray(joints_mm, dtype=np.float32)
         valid = np.isfinite(joints).all(axis=1)
         ids = np.flatnonzero(valid)
-        self.rec.log(JOINTS_3D, rr.Points3D(joints[valid], class_ids=HAND_CLASS_ID, keypoint_ids=ids, radii=4.0))
-        uv = intrinsics.project(joints[valid])[:, :2]
-        self.rec.log(JOINTS_2D, rr.Points2D(uv, class_ids=HAND_CLASS_ID, keypoint_ids=ids, radii=3.0))
-        self._had_joints = True
+        segments, colours = self._bones(joints)
+        self._show(BONES_3D, rr.LineStrips3D(segments, colors=colours))
+        self._show(JOINTS_3D, rr.Points3D(joints[valid], keypoint_ids=ids, colors=JOINT_RGBA[valid]))
+        uv = joint_pixels(intrinsics, joints).astype(np.float32)
+        shown = np.isfinite(uv).all(axis=1)
+        segments, colours = self._bones(uv)
+        self._show(BONES_2D, rr.LineStrips2D(segments, colors=colours))
+        self._show(JOINTS_2D, rr.Points2D(uv[shown], keypoint_ids=np.flatnonzero(shown), colors=JOINT_RGBA[shown]))
+
+    def _log_truth(self, truth_mm: np.ndarray | None, intrinsics: Intrinsics) -> None:
+        rr = self._rr
+        if truth_mm is None:
+            self._show(TRUTH_3D, None)
+            self._show(TRUTH_2D, None)
+            return
+        truth = np.asarray(truth_mm, dtype=np.float32)
+        segments, _ = self._bones(truth)
+        self._show(TRUTH_3D, rr.LineStrips3D(segments))
+        segments, _ = self._bones(joint_pixels(intrinsics, truth).astype(np.float32))
+        self._show(TRUTH_2D, rr.LineStrips2D(segments))
 
     def log_message(self, text: str, *, level: str = "INFO") -> None:
         """A line on the ``status`` log (device reconnects and the like), at the current time."""

@@ -401,9 +401,10 @@ class RerunWorker:
     waits for it instead, so every frame is logged. Device messages are logged in order.
     """
 
-    def __init__(self, sink: Any, *, lossless: bool, cube_mm: float, stats: StreamStats) -> None:
+    def __init__(self, sink: Any, *, lossless: bool, cube_mm: float, budget_ms: float, stats: StreamStats) -> None:
         self.sink = sink
         self.cube_mm = cube_mm
+        self.budget_ms = budget_ms
         self.stats = stats
         self.frames_skipped = 0
         self._slot = LatestFrameSlot(lossless=lossless)
@@ -436,8 +437,9 @@ class RerunWorker:
                   if item.centre_mm is not None else None)
         self.sink.log_frame(frame_index=f.index, capture_ns=f.capture_ns, depth_mm=f.depth_mm,
                             intrinsics=f.intrinsics, joints_mm=item.joints_mm, status=item.status,
-                            latency_ms=item.latency_ms, points_mm=points, pso_energy=item.pso_energy,
-                            error_mm=item.error_mm)
+                            latency_ms=item.latency_ms, budget_ms=self.budget_ms, points_mm=points,
+                            centre_mm=item.centre_mm, cube_mm=self.cube_mm, truth_mm=f.joints_mm,
+                            pso_energy=item.pso_energy, error_mm=item.error_mm)
         self.stats.add_latency({"rerun": (time.perf_counter() - t) * 1e3})
 
     def close(self, timeout_s: float) -> bool:
@@ -612,7 +614,7 @@ class Stream:
         self.smoother = OneEuroFilter(config.smooth) if config.smooth is not None else None
         locator = getattr(self.estimator, "locator", None)
         self.rerun_worker = None if self.rerun is None else RerunWorker(
-            self.rerun, lossless=not self.realtime, stats=self.stats,
+            self.rerun, lossless=not self.realtime, stats=self.stats, budget_ms=self.budgets.total_ms,
             cube_mm=locator.config.cube_mm if locator is not None else 300.0)
         self._producer = threading.Thread(target=self._guard, args=(self._produce,), name="hhpe-producer",
                                           daemon=True)

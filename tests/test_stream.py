@@ -166,8 +166,13 @@ def test_rrd_holds_what_the_stream_logged(e2e):
     with_hand = [h["frame_index"] for h in headers if h["status"] in ("ok", "degraded")]
     with_error = [h["frame_index"] for h in headers if h.get("error_mm") is not None]
     assert frames("/latency/total") == list(range(E2E_FRAMES))
-    assert frames("/latency/estimate") == list(range(E2E_FRAMES))
+    assert frames("/latency/stages") == list(range(E2E_FRAMES))
+    assert frames("/latency/budget") == list(range(E2E_FRAMES))
+    budgets = [v for b in by_entity["/latency/budget"] for (v,) in b.column("Scalars:scalars").to_pylist()]
+    assert budgets == [pytest.approx(e2e["summary"]["budget_total_ms"], abs=1e-3)] * E2E_FRAMES
     assert frames("/accuracy/error_mm") == with_error
+    # The clip is labelled: the truth is drawn beside the estimate on every frame.
+    assert frames("/world/hand/truth") == list(range(E2E_FRAMES))
     # Every frame logs the depth image, unless a newer frame was already waiting (never with --fast,
     # where the producer waits for the estimator).
     assert frames("/world/camera/depth") == list(range(E2E_FRAMES))

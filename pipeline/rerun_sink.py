@@ -21,10 +21,10 @@ recording in the viewer; docs/rerun.md has a screenshot and how to take one):
 - **hand (3D)**: the hand's cube and nothing else: the estimated skeleton (bones as thick lines,
   one colour per finger, the colours of :mod:`hhpe.pipeline.overlay`), the hand's own points
   inside the cube, the ground truth as a thin white skeleton when the frames have labels. The
-  view holds only these, so the viewer frames the cube (and keeps framing it as the hand moves,
-  until you move the eye). The whole depth cloud is there but hidden (tick it in the blueprint
-  panel). Joint names are never drawn: they show when the pointer hovers over a joint
-  (keypoint names of the annotation context).
+  view shows only these and the cube's dim edges, so the viewer frames the cube (and keeps
+  framing it as the hand moves, until you move the eye). The whole depth cloud is there but
+  hidden (tick it in the blueprint panel). Joint names are not drawn; each joint's keypoint id
+  is named by the annotation context, for the viewer's hover and selection.
 - **depth (2D)**: the depth image, in grey around the hand's depth, with the 2D skeleton over it.
 - **latency**: ``total`` against its budget; a second plot splits ``total`` into its stages.
 - **PSO energy** and **error (mm)** against ground truth; the **status** log.
@@ -145,10 +145,9 @@ PSO_RGB = STAGE_RGB[2:6]          # layer 0..3
 ERROR_RGB = (242, 142, 43)
 
 
-
 def rgba32(rgb: np.ndarray) -> np.ndarray:
-    """(..., 3) uint8 RGB → (...,) uint32 0xRRGGBBAA, opaque: what Rerun stores (converting uint8
-    triplets on every log costs more than the rest of a skeleton's conversion)."""
+    """(..., 3) uint8 RGB → (...,) uint32 0xRRGGBBAA, opaque: what Rerun stores. Given triplets,
+    Rerun packs them on every log, a large part of what logging a skeleton costs."""
     c = np.asarray(rgb, dtype=np.uint32)
     return (c[..., 0] << 24) | (c[..., 1] << 16) | (c[..., 2] << 8) | np.uint32(0xFF)
 
@@ -160,14 +159,16 @@ _BONE_INDEX = np.array(BONES, dtype=np.int64)              # (20, 2) parent, chi
 #: Colour of each joint and of each bone (its finger's; the wrist's for the wrist), as :func:`rgba32`.
 JOINT_RGBA = rgba32(FINGER_RGB[JOINT_FINGER])
 BONE_RGBA = rgba32(FINGER_RGB[JOINT_FINGER[_BONE_INDEX[:, 1]]])
-#: Widths on screen (UI points, independent of zoom): thick enough to see over the points.
+#: Radii on screen (UI points, whatever the zoom): bones thick enough to see over the points.
 BONE_RADIUS_UI = 2.5
 JOINT_RADIUS_UI = 4.0
 TRUTH_RADIUS_UI = 1.0
 POINT_RADIUS_UI = 1.2
+CUBE_RADIUS_UI = 0.5
 POINT_RGB = (150, 150, 150)
+CUBE_RGB = (75, 75, 75)          # dim: its near edges cross the 3D view
+#: Grey, so the fingers' colours stand out; its range is the hand's depth ± DEPTH_RANGE_MM.
 DEPTH_COLORMAP = "Grayscale"
-CUBE_RGB = (120, 120, 120)
 
 
 class RerunSinkError(HhpeError):
@@ -273,7 +274,8 @@ def default_blueprint() -> Any:
                     origin=WORLD, name="hand (3D)",
                     # The 2D entities would be drawn on the camera's image plane, far from the hand.
                     contents=["+ /world/**", f"- /{CAMERA}/**", f"+ /{DEPTH}"],
-                    # The whole cloud, off: ticked on, it buries the hand in its own points.
+                    # Off until ticked: the whole cloud buries the hand in its own points. The cube
+                    # stays: the viewer frames what is visible, and the cube keeps the fingertips in.
                     overrides={DEPTH: rrb.EntityBehavior(visible=False)},
                     line_grid=rrb.LineGrid3D(visible=False)),
                 rrb.Spatial2DView(origin=CAMERA, name="depth"),
@@ -322,9 +324,7 @@ class RerunSink:
         self._last_status: str | None = None
         self._shown: set[str] = set()          # entities holding data now (cleared when a frame has none)
         self._stage_group: dict[str, int | None] = {}
-        self._stages = np.zeros(len(STAGE_SERIES))
         self._closed = False
-        self._pso = np.full(len(PSO_SERIES), np.nan)
         rec = self.rec
         rec.log(WORLD, rr.ViewCoordinates.RDF, static=True)
         rec.log(WORLD, annotation_context(), static=True)
@@ -342,7 +342,7 @@ class RerunSink:
                                                     draw_order=30.0)),
                 (TRUTH_2D, rr.LineStrips2D.from_fields(radii=truth, colors=TRUTH_RGB, draw_order=10.0)),
                 (POINTS, rr.Points3D.from_fields(radii=rr.Radius.ui_points(POINT_RADIUS_UI), colors=POINT_RGB)),
-                (CUBE, rr.Boxes3D.from_fields(colors=CUBE_RGB, radii=rr.Radius.ui_points(0.5))),
+                (CUBE, rr.Boxes3D.from_fields(colors=CUBE_RGB, radii=rr.Radius.ui_points(CUBE_RADIUS_UI))),
                 (TOTAL, rr.SeriesLines(names="total", colors=TOTAL_RGB, widths=2.0)),
                 (BUDGET, rr.SeriesLines(names="budget", colors=BUDGET_RGB, widths=1.5)),
                 (STAGES, rr.SeriesLines(names=list(STAGE_SERIES), colors=list(STAGE_RGB),
@@ -392,10 +392,11 @@ class RerunSink:
             budget_ms: the end-to-end budget, ms.
             points_mm: (N, 3) the hand's point cloud, mm, camera frame.
             centre_mm: (3,) the hand's centre, mm, camera frame: with ``cube_mm`` (the side of the
-                estimator's crop cube, mm) the cube drawn (and followed by the 3D view), and the grey
-                range of the depth image (``DEPTH_RANGE_MM`` either side).
+                estimator's crop cube, mm) the cube drawn (which the 3D view frames), and the grey
+                range of the depth image (``DEPTH_RANGE_MM`` either side; a frame without a centre
+                keeps the last one).
             truth_mm: (21, 3) the frame's labelled joints, mm, camera frame (NaN rows skipped).
-            pso_energy: name → PSO energy (e.g. per layer).
+            pso_energy: layer name (``PSO_SERIES``) → that layer's PSO energy; other names are not shown.
             error_mm: mean joint error against ground truth, mm.
         """
         rr = self._rr
@@ -416,11 +417,8 @@ class RerunSink:
         self._show(CUBE, rr.Boxes3D(centers=np.asarray(centre_mm, np.float32), half_sizes=[cube_mm / 2.0] * 3)
                    if has_centre and cube_mm is not None else None)
         self._log_latency(latency_ms, budget_ms)
-        if pso_energy:
-            self._pso[:] = np.nan
-            for i, name in enumerate(PSO_SERIES):
-                self._pso[i] = pso_energy.get(name, np.nan)
-            rec.log(PSO_ENERGY, rr.Scalars(self._pso))
+        if pso_energy:     # a fresh array each frame: Rerun may hold on to the buffer it is given
+            rec.log(PSO_ENERGY, rr.Scalars(np.array([pso_energy.get(name, np.nan) for name in PSO_SERIES])))
         if error_mm is not None and math.isfinite(error_mm):
             rec.log(ERROR, rr.Scalars(float(error_mm)))
         if status != self._last_status:
@@ -436,8 +434,7 @@ class RerunSink:
         if total is None:
             return
         self.rec.log(TOTAL, rr.Scalars(float(total)))
-        stages = self._stages
-        stages[:] = 0.0
+        stages = np.zeros(len(STAGE_SERIES))
         for stage, ms in latency_ms.items():
             group = self._stage_group.get(stage, -1)
             if group == -1:                 # first sight of this stage name: find its group once
@@ -450,7 +447,7 @@ class RerunSink:
         self.rec.log(STAGES, rr.Scalars(stages))
 
     def _bones(self, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(B, 2, D) the bones of ``joints`` (21, D) whose two joints are finite, and their (B, 3) colours."""
+        """(B, 2, D) the bones of ``joints`` (21, D) whose two joints are finite, and their (B,) colours."""
         segments = joints[_BONE_INDEX]
         ok = np.isfinite(segments).all(axis=(1, 2))
         return segments[ok], BONE_RGBA[ok]

@@ -4,6 +4,7 @@
     hhpe-stream --source oak --smooth                  # a camera, One-Euro smoothing
     hhpe-stream --source replay:nyu --fast --frames 240 --rerun off --summary-json s.json
     hhpe-bench-stream                                  # the benchmark: the line above, printed as a table
+    hhpe-bench-stream --rerun save:/tmp/b.rrd          # the same, logging to Rerun: what a frame's logging costs
 
 Exit codes: 0 at the end of the source (or ``--frames``), 130 after Ctrl-C or SIGTERM (the
 summary is still printed and written), 2 for an error (one line; the summary too when the
@@ -287,14 +288,16 @@ def stream_main(argv: Sequence[str] | None = None) -> int:
 def bench_stream_main(argv: Sequence[str] | None = None) -> int:
     """``hhpe-bench-stream``: end-to-end latency and sustained fps of the stream on a replay with --fast."""
     p = argparse.ArgumentParser(prog="hhpe-bench-stream", description=(
-        "The stream benchmark: runs hhpe-stream --fast --rerun off on a replay (publishing on ZeroMQ, "
-        "loopback, any free port) and reports end-to-end latency percentiles and the sustained fps."))
+        "The stream benchmark: runs hhpe-stream --fast on a replay (publishing on ZeroMQ, loopback, any free "
+        "port; no Rerun unless --rerun) and reports end-to-end latency percentiles and the sustained fps."))
     _add_stream_options(p, bench=True)
+    p.add_argument("--rerun", default="off", metavar="SPEC",
+                   help="also log to Rerun (e.g. save:PATH) and report what logging a frame costs (default off)")
 
     def main(args: argparse.Namespace) -> int:
         args.fast = True
         args.rerun_depth_every = 1
-        code, s = run_and_report(args, prog=p.prog, rerun="off", status_every_s=0.0, print_summary=False)
+        code, s = run_and_report(args, prog=p.prog, rerun=args.rerun, status_every_s=0.0, print_summary=False)
         if s is None or not s["published"]:
             print(f"{p.prog}: nothing was published", file=sys.stderr)
             return code or 1
@@ -306,6 +309,10 @@ def bench_stream_main(argv: Sequence[str] | None = None) -> int:
         print(f"  end-to-end ms  p50 {t['p50']:.2f}  p90 {t['p90']:.2f}  p99 {t['p99']:.2f}  max {t['max']:.2f}")
         if e:
             print(f"  estimator ms   p50 {e['p50']:.2f}  p90 {e['p90']:.2f}  p99 {e['p99']:.2f}  max {e['max']:.2f}")
+        r = s["latency_ms"].get("rerun")
+        if r and s.get("rerun"):
+            print(f"  Rerun ms       p50 {r['p50']:.2f}  p90 {r['p90']:.2f}  p99 {r['p99']:.2f}  max {r['max']:.2f}  "
+                  f"(logging a frame, in its own thread; {s['rerun']['frames_logged']} frames logged)")
         if "mean_error_mm" in s:
             print(f"  mean joint error {s['mean_error_mm']:.2f} mm")
         print(f"  machine: {platform.machine()}, {platform.system()}, Python {platform.python_version()}")

@@ -588,6 +588,17 @@ def test_bench_stream_reports_latency_and_fps(capsys):
     out = capsys.readouterr().out
     assert "replay:nyu, hier_sa, --fast: 6 of 6 frames published" in out
     assert "sustained" in out and "end-to-end ms  p50" in out and "p99" in out
+    assert "Rerun" not in out                                  # off unless asked for
+
+
+def test_bench_stream_with_rerun_reports_its_cost(capsys, tmp_path):
+    from hhpe.pipeline.stream_cli import bench_stream_main
+
+    rrd = tmp_path / "b.rrd"
+    assert bench_stream_main(["--variant", "hier_sa", "--frames", "6", "--rerun", f"save:{rrd}"]) == 0
+    out = capsys.readouterr().out
+    assert "Rerun ms       p50" in out and "6 frames logged" in out
+    assert rrd.stat().st_size > 0
 
 
 def test_a_viewer_nobody_runs_is_one_notice(endpoint):

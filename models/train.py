@@ -42,6 +42,7 @@ from hhpe.models import nets
 from hhpe.models import torch_attention as TA
 from hhpe.models.data import ChunkSpec, Dataset, decode_image, render_chunks
 from hhpe.models.hand import HAND_SIDES, LAYER_JOINTS
+from hhpe.pipeline.recipe import add_config_option, parse_command_line
 from hhpe.replay.synthetic import EMITTERS
 
 WRIST, MIDDLE_MCP = 0, 3
@@ -705,7 +706,8 @@ def resumed_widths(given: dict[int, int], earlier: dict) -> dict[int, int]:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """hhpe-train's options (``--config FILE.toml`` reads them from a recipe: hhpe.pipeline.recipe)."""
     p = argparse.ArgumentParser(prog="hhpe-train", description=__doc__.split("\n\n")[0])
     p.add_argument("--workdir", type=Path, required=True, help="data, checkpoints and exports go here")
     p.add_argument("--frames", type=int, default=60000,
@@ -757,7 +759,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="the INT8 models' weights: auto (uint8 for the networks on the whole crop, int8 on "
                         "7 bits for the crop networks), or one format for all; both are free of int16 "
                         "saturation on x86 CPUs without VNNI")
-    args = p.parse_args(argv)
+    add_config_option(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
+    args = parse_command_line(p, argv)
     torch.manual_seed(0)
     torch.set_num_threads(args.threads)
     epochs = {k: int(v) for k, v in (item.split("=") for item in args.epochs.split(","))}

@@ -31,6 +31,7 @@ from hhpe.models.hand import (
     joint_index,
     reference_bone_lengths,
 )
+from hhpe.pipeline.recipe import add_config_option, parse_command_line
 from hhpe.replay.errors import HhpeError
 
 THRESHOLDS_MM = tuple(range(10, 81, 10))
@@ -363,7 +364,8 @@ def _occlusion_line(o: dict) -> str:
             f"failing, worst hidden {pc(o['failing_worst_hidden'])}")
 
 
-def eval_main(argv: Sequence[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """hhpe-eval's options (``--config FILE.toml`` reads them from a recipe: hhpe.pipeline.recipe)."""
     p = argparse.ArgumentParser(prog="hhpe-eval", description="Evaluate estimator variants on sources with labels.")
     p.add_argument("--source", action="append", required=True,
                    help="source URI with ground truth (repeat for several, e.g. synthetic:nyu-test)")
@@ -384,7 +386,13 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
                    help="the hand in view (default: each source's, else right; mirrored to the networks' hand)")
     p.add_argument("--overlay-every", metavar="K", type=int, default=1,
                    help="with --overlay, a picture of every K-th frame (default 1: every frame)")
-    args = p.parse_args(argv)
+    add_config_option(p)
+    return p
+
+
+def eval_main(argv: Sequence[str] | None = None) -> int:
+    p = build_parser()
+    args = parse_command_line(p, argv)
     if args.record is not None and not args.record.replace("_", "").isalnum():
         p.error(f"--record {args.record!r}: a key of letters, digits and _")
     try:

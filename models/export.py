@@ -114,7 +114,7 @@ class _Reader(CalibrationDataReader):
 #: whole crop (one frame a call: as fast as int8 there, and 7-bit weights cost the initialiser the
 #: most accuracy); ``int7`` (int8 on 7 bits, -64…64: 64 × 255 × 2 fits) for the crop networks,
 #: whose batched calls U8S8 runs markedly faster than U8U8. Measured with hhpe-eval and
-#: hhpe-bench; README, "Quantisation".
+#: hhpe-bench; docs/training.md, "INT8 weights and the CPU".
 WEIGHTS = {"whole_crop": "uint8", "crops": "int7"}
 
 

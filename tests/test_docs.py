@@ -112,8 +112,9 @@ def test_the_readme_client_reads_a_real_stream(tmp_path):
     reader = subprocess.Popen([sys.executable, str(tmp_path / "client.py")], stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True, env=env)
     try:
+        # --fast: nothing is dropped however busy the machine (paced, a late frame is superseded).
         stream = subprocess.Popen([sys.executable, "-c", STREAM, "--source", "replay:nyu", "--frames", str(frames),
-                                   "--rerun", "off", "--zmq-bind", endpoint, "--wait-subscriber", "60"],
+                                   "--fast", "--rerun", "off", "--zmq-bind", endpoint, "--wait-subscriber", "60"],
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         rc, out, err = finish(stream, timeout_s=300)
         assert rc == 0, err

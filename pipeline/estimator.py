@@ -647,12 +647,14 @@ VARIANT_OPTIONS: dict[str, Callable[[str], object]] = {
     "hand_scale": lambda v: v if v == "auto" else float(v),
     "particles": int, "generations": int, "seed": int,
     **{k: _flag for k in ("data", "surface", "collision", "temporal")},
-    **{k: float for k in ("data_weight", "data_finger_weight", "data_sigma_mm", "data_tau_mm", "collision_sigma_mm", "temporal_sigma")},
+    **{k: float for k in ("data_weight", "data_finger_weight", "data_sigma_mm", "data_tau_mm",
+                          "collision_sigma_mm", "temporal_sigma")},
     "data_points": int,
     "oracle": _layers_list, "skip": lambda v: tuple(filter(None, v.split("+"))),
 }
 _PSO_OPTIONS = ("particles", "generations", "seed", "data", "surface", "collision", "temporal", "data_weight",
-                "data_finger_weight", "data_sigma_mm", "data_tau_mm", "collision_sigma_mm", "temporal_sigma", "data_points")
+                "data_finger_weight", "data_sigma_mm", "data_tau_mm", "collision_sigma_mm", "temporal_sigma",
+                "data_points")
 #: The variants that take each option.
 _OPTION_VARIANTS = {**{k: ("hybr_hier_sa",) for k in ("hand_scale", *_PSO_OPTIONS)},
                     "oracle": ("hier_sa", "hybr_hier_sa"), "skip": ("hier_sa", "hybr_hier_sa")}

@@ -37,6 +37,7 @@ from hhpe.models.hand import (
     joint_index,
     reference_bone_lengths,
 )
+from hhpe.pipeline.recipe import add_config_option, parse_command_line
 from hhpe.replay.errors import HhpeError
 
 THRESHOLDS_MM = tuple(range(10, 81, 10))
@@ -536,7 +537,8 @@ def _print_fit_table(rows: list[tuple[str, dict]]) -> None:
               f"{num(f['hand_scale'], '.2f'):>5} {f['frames_fitted']:6d}  " + (f"{rho:<19}" if corr else "") + no_fit)
 
 
-def eval_main(argv: Sequence[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """hhpe-eval's options (``--config FILE.toml`` reads them from a recipe: hhpe.pipeline.recipe)."""
     p = argparse.ArgumentParser(
         prog="hhpe-eval",
         description="Evaluate estimator variants: joint errors on sources with labels, and on every source the fit "
@@ -567,7 +569,13 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--fit-scale", choices=("model", "palm"), default="model",  # hhpe.pipeline.fit.SCALES
                    help="the fit's hand model for variants that estimate no hand scale: the model hand's "
                         "(default, the PSO's too) or the scale their palm joints imply")
-    args = p.parse_args(argv)
+    add_config_option(p)
+    return p
+
+
+def eval_main(argv: Sequence[str] | None = None) -> int:
+    p = build_parser()
+    args = parse_command_line(p, argv)
     if args.record is not None and not args.record.replace("_", "").isalnum():
         p.error(f"--record {args.record!r}: a key of letters, digits and _")
     try:

@@ -99,7 +99,8 @@ class PSOConfig:
         if not 8 <= self.data_points <= 512:
             raise ValueError(f"PSOConfig.data_points must be in 8..512, got {self.data_points}")
         for name in ("sigma_rot_rad", "sigma_xyz_mm", "sigma_range_fraction", "silhouette_tau_mm",
-                     "depth_sigma_mm", "front_sigma_mm", "data_tau_mm", "data_sigma_mm", "data_weight", "data_finger_weight",
+                     "depth_sigma_mm", "front_sigma_mm", "data_tau_mm", "data_sigma_mm", "data_weight",
+                     "data_finger_weight",
                      "collision_sigma_mm", "collision_radius", "temporal_sigma"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PSOConfig.{name} must be positive, got {getattr(self, name)}")
@@ -932,7 +933,7 @@ def _energy_kernel(layer, X, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, fro
 
 def palm_distance_grid(shape: HandShape, tau_mm: float, voxel_mm: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
     """Cached per (side, scale, τ, voxel): see :func:`_palm_distance_grid`."""
-    key = (shape.side, float(shape.scale), float(tau_mm), float(voxel_mm))
+    key = (shape.side, float(shape.scale), tuple(np.ravel(shape.palm_scale)), float(tau_mm), float(voxel_mm))
     if key not in _GRIDS:
         _GRIDS[key] = _palm_distance_grid(shape, tau_mm, voxel_mm)
     return _GRIDS[key]
@@ -946,7 +947,7 @@ def _palm_distance_grid(shape: HandShape, tau_mm: float, voxel_mm: float) -> tup
     grid of |distance to its surface| in the hand frame, mm, clipped to ``tau_mm``: (grid
     (nx, ny, nz) float64, meta (origin xyz, 1/voxel)). Built once per hand shape."""
     from hhpe.replay.render import palm_primitives  # the renderer's hand, not its machinery
-    prims = palm_primitives(shape.side) * shape.scale
+    prims = palm_primitives(shape.side, shape.palm_scale) * shape.scale
     a, ra, b, rb = prims[:, 0:3], prims[:, 3], prims[:, 4:7], prims[:, 7]
     lo = np.minimum(a - ra[:, None], b - rb[:, None]).min(0) - tau_mm
     hi = np.maximum(a + ra[:, None], b + rb[:, None]).max(0) + tau_mm

@@ -85,8 +85,8 @@ class PSOConfig:
     data_sigma_mm: float = 5.0
     data_weight: float = 8.0
     data_finger_weight: float = 8.0
-    surface: bool = True
-    collision: bool = True
+    surface: bool = False
+    collision: bool = False
     collision_sigma_mm: float = 3.0
     collision_radius: float = 0.5
     temporal: bool = True

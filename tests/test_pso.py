@@ -73,8 +73,12 @@ def test_kabsch_and_palm_model_recover_a_rendered_palm_pose(clean_samples):
     assert np.mean(angles) < 5.0
 
 
+#: The paper's energy alone (P · Q): our terms off.
+PAPER = PSOConfig(data=False, surface=False, collision=False, temporal=False)
+
+
 def test_pso_started_at_the_true_pose_stays_there(clean_samples):
-    pso = PartialPSO()
+    pso = PartialPSO(PAPER)
     moved = []
     for s, crop, truth in clean_samples:
         pso.set_shape(s.shape)
@@ -306,3 +310,67 @@ def test_auto_hand_scale_follows_the_hand():
 def test_bad_variant_specs_are_typed_errors(spec):
     with pytest.raises(HhpeError):
         create_estimator(spec)
+
+
+def _palm_error(pso: PartialPSO, truth: np.ndarray) -> float:
+    return float(np.linalg.norm(pso.joints[:6] - truth[:6], axis=1).mean())
+
+
+def test_the_data_term_pulls_a_displaced_palm_onto_the_observed_depth(clean_samples):
+    """A clean rendering pins the palm where its surface is: started 12 mm off (the CNN's
+    palm joints all shifted), the data term brings it back nearer than the paper's energy,
+    which sees joints only."""
+    rng = np.random.default_rng(11)
+    with_data, without = [], []
+    for s, crop, truth in clean_samples:
+        shift = rng.normal(size=3)
+        shift *= 12.0 / np.linalg.norm(shift)
+        for config, out in ((PSOConfig(), with_data), (PAPER, without)):
+            pso = PartialPSO(config)
+            pso.set_shape(s.shape)
+            pso.observe(crop)
+            pso.layer(0, truth[:6] + shift)
+            out.append(_palm_error(pso, truth))
+    with_data, without = np.array(with_data), np.array(without)
+    assert with_data.mean() < 0.8 * without.mean(), (with_data.mean(), without.mean())
+    assert np.mean(with_data < without) >= 0.7
+
+
+def test_the_temporal_prior_draws_towards_the_previous_pose(clean_samples):
+    """Given the previous frame's pose (here the true one) the swarm lands nearer to it than
+    from noisy CNN joints alone; forgotten (None), the result is the prior-free one again."""
+    rng = np.random.default_rng(12)
+    errs = {"prev": [], "none": [], "forgot": []}
+    for s, crop, truth in clean_samples[:15]:
+        noisy = truth + rng.normal(0, 8.0, truth.shape)
+        for key, prev in (("prev", s.pose), ("none", None)):
+            pso = PartialPSO()
+            pso.set_shape(s.shape)
+            pso.set_previous(prev)
+            pso.observe(crop)
+            run_all(pso, noisy)
+            errs[key].append(np.linalg.norm(pso.joints - truth, axis=1).mean())
+        pso.set_previous(None)
+        pso.observe(crop)
+        run_all(pso, noisy)
+        errs["forgot"].append(np.linalg.norm(pso.joints - truth, axis=1).mean())
+    assert np.mean(errs["prev"]) < 0.8 * np.mean(errs["none"]), {k: np.mean(v) for k, v in errs.items()}
+    np.testing.assert_allclose(errs["forgot"], errs["none"])
+
+
+def test_collision_term_penalises_fingers_through_each_other(clean_samples):
+    """Index and middle abducted towards each other by their full range cross (their roots are
+    ~20 mm apart, their proximal bones ~45 mm long): with the collision term that costs energy;
+    the same fingers spread apart cost nothing."""
+    s, crop, truth = clean_samples[0]
+    on, off = PartialPSO(PSOConfig(collision=True)), PartialPSO(PSOConfig(collision=False))
+    lo, hi = on._bounds[1, 0], on._bounds[1, 1]
+    crossed, spread = np.zeros(10), np.zeros(10)
+    # abduction: positive turns towards the little finger (index 1 → middle 2 → ...)
+    crossed[2 * 1 + 1], crossed[2 * 2 + 1] = hi[2 * 1 + 1], lo[2 * 2 + 1]
+    spread[2 * 1 + 1], spread[2 * 2 + 1] = lo[2 * 1 + 1], hi[2 * 2 + 1]
+    for pso in (on, off):
+        pso.observe(crop)
+        pso.layer(0, truth[:6], generations=0)
+    assert on.energy_of(1, crossed) < 0.5 * off.energy_of(1, crossed)
+    assert on.energy_of(1, spread) == pytest.approx(off.energy_of(1, spread))

@@ -84,23 +84,24 @@ class PSOConfig:
     data_tau_mm: float = 10.0
     data_sigma_mm: float = 5.0
     data_weight: float = 8.0
-    data_finger_weight: float = 8.0
+    data_finger_weight: float = 0.0
     surface: bool = False
     collision: bool = False
     collision_sigma_mm: float = 3.0
     collision_radius: float = 0.5
     temporal: bool = True
-    temporal_sigma: float = 0.5
+    temporal_sigma: float = 4.0
 
     def __post_init__(self) -> None:
         if self.particles < 1 or self.generations < 1:
             raise ValueError(f"PSO needs at least 1 particle and 1 generation, got N = {self.particles}, "
                              f"G = {self.generations}")
+        if not self.data_finger_weight >= 0:
+            raise ValueError(f"PSOConfig.data_finger_weight must be 0 or more, got {self.data_finger_weight}")
         if not 8 <= self.data_points <= 512:
             raise ValueError(f"PSOConfig.data_points must be in 8..512, got {self.data_points}")
         for name in ("sigma_rot_rad", "sigma_xyz_mm", "sigma_range_fraction", "silhouette_tau_mm",
                      "depth_sigma_mm", "front_sigma_mm", "data_tau_mm", "data_sigma_mm", "data_weight",
-                     "data_finger_weight",
                      "collision_sigma_mm", "collision_radius", "temporal_sigma"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PSOConfig.{name} must be positive, got {getattr(self, name)}")
@@ -321,7 +322,7 @@ def _evaluate(layer, X, n, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front
                         dk = min(_cone_distance(fit.pts[i, 0], fit.pts[i, 1], fit.pts[i, 2], p0, p1, p2,
                                                 vx, vy, vz, inv_l2, ra, rb), fit.dfix[i])
                         a += min(dk * dk, tau2)
-                    acc[s] += a
+                    acc[s] += a * (n_pts / cnt)   # a bone's points count as its mean (× the weight)
         w_coll = terms[_T_WCOLL]
         if w_coll > 0.0:
             # Neighbouring fingers of this layer must not pass through each other: their bones,
@@ -607,7 +608,8 @@ def _run_layer(layer, cnn, mode, generations, cfg, bounds, Z, R0, t0, F, P, palm
             _palm_previous(R0, t0, fit.prev)
     elif mode != 1:
         _finger_prior(layer, cnn, F, P, lo, hi, mu[:D])
-    data = fit.terms[_T_WDATA] > 0.0
+    # dfix and the points' fingers serve the fingers' data term only.
+    data = fit.terms[_T_WDATA_F] > 0.0
     for f in range(5):
         fit.fcnt[f] = 0
     if layer > 0 and mode != 1 and data:

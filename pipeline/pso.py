@@ -213,13 +213,13 @@ def _cos(x):
 @kernel(inline="always")
 def _palm_distance(x, y, z, grid, gmeta, tau):
     """Distance (mm, at most ``tau``) from a hand-frame point to the palm volume's surface: the
-    nearest voxel of the precomputed grid (``gmeta``: origin xyz, 1/voxel), ``tau`` outside it."""
-    ix = int((x - gmeta[0]) * gmeta[3] + 0.5)
-    iy = int((y - gmeta[1]) * gmeta[3] + 0.5)
-    iz = int((z - gmeta[2]) * gmeta[3] + 0.5)
-    if 0 <= ix < grid.shape[0] and 0 <= iy < grid.shape[1] and 0 <= iz < grid.shape[2]:
-        return grid[ix, iy, iz]
-    return tau
+    nearest voxel of the precomputed grid (``gmeta``: origin xyz, 1/voxel). The grid reaches
+    ``tau`` beyond the volume on every side, so its border holds ``tau`` and a point outside it
+    reads the nearest border voxel (branch free)."""
+    ix = min(max(int((x - gmeta[0]) * gmeta[3] + 0.5), 0), grid.shape[0] - 1)
+    iy = min(max(int((y - gmeta[1]) * gmeta[3] + 0.5), 0), grid.shape[1] - 1)
+    iz = min(max(int((z - gmeta[2]) * gmeta[3] + 0.5), 0), grid.shape[2] - 1)
+    return grid[ix, iy, iz]
 
 
 @kernel(inline="always")
@@ -947,7 +947,7 @@ _GRIDS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 def _palm_distance_grid(shape: HandShape, tau_mm: float, voxel_mm: float) -> tuple[np.ndarray, np.ndarray]:
     """The palm volume of ``shape`` (the renderer's round cones, at its side and scale) as a
     grid of |distance to its surface| in the hand frame, mm, clipped to ``tau_mm``: (grid
-    (nx, ny, nz) float64, meta (origin xyz, 1/voxel)). Built once per hand shape."""
+    (nx, ny, nz) float32, meta (origin xyz, 1/voxel)). Built once per hand shape."""
     from hhpe.replay.render import palm_primitives  # the renderer's hand, not its machinery
     prims = palm_primitives(shape.side, shape.palm_scale) * shape.scale
     a, ra, b, rb = prims[:, 0:3], prims[:, 3], prims[:, 4:7], prims[:, 7]
@@ -962,7 +962,7 @@ def _palm_distance_grid(shape: HandShape, tau_mm: float, voxel_mm: float) -> tup
     inside = d.min(1) < 0
     dist = np.where(inside, -np.where(d < 0, d, 0.0).min(1), d.min(1))
     grid = np.minimum(dist, tau_mm).reshape(len(axes[0]), len(axes[1]), len(axes[2]))
-    return np.ascontiguousarray(grid), np.array([lo[0], lo[1], lo[2], 1.0 / voxel_mm])
+    return np.ascontiguousarray(grid, dtype=np.float32), np.array([lo[0], lo[1], lo[2], 1.0 / voxel_mm])
 
 
 def palm_scale(model: np.ndarray, observed: np.ndarray) -> float:

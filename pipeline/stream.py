@@ -68,10 +68,12 @@ from hhpe.pipeline.smooth import OneEuroFilter, OneEuroParams
 from hhpe.replay.errors import DatasetFormatError, DatasetNotFoundError, HhpeError
 from hhpe.replay.frame import Frame
 
-#: The default variant: Hier_SA with partial PSO (the paper's Hybr_Hier_SA).
-DEFAULT_VARIANT = "hybr_hier_sa"
+#: The default variant: the better one on measured data (README, "Results"): Hier_SA, the
+#: hierarchy of spatial-attention networks without the partial PSO (``hybr_hier_sa``, the paper's
+#: full method, is a --variant away; docs/architecture.md has why it is not the default).
+DEFAULT_VARIANT = "hier_sa"
 #: What the CLI uses while ``DEFAULT_VARIANT`` has no models.
-FALLBACK_VARIANT = "hier_sa"
+FALLBACK_VARIANT = "holi"
 #: Frame rate assumed for a source that does not say (for the default budget and pacing).
 FALLBACK_FPS = 30.0
 HANDS = HAND_SIDES

@@ -22,8 +22,8 @@ MANIFEST = json.loads((REPO / "models" / "weights" / "manifest.json").read_text(
 #: The shipped networks' last training round, as it was run (docs/training.md).
 SHIPPED_ROUND = (
     "hhpe-train --workdir WORK --frames 60000 --variants hier_sa --from-models models/weights --hand left "
-    "--emitter both --epochs hier_sa.init=28,hier_sa.ref0=16,hier_sa.l1=45,hier_sa.l1.ref1=30,hier_sa.l2=44,"
-    "hier_sa.l2.ref1=30,hier_sa.l3=44,hier_sa.l3.ref1=30 --restart-lr 2e-4 --loss worst --export WORK/export")
+    "--emitter other --epochs hier_sa.init=30,hier_sa.ref0=18,hier_sa.l1=47,hier_sa.l1.ref1=32,hier_sa.l2=46,"
+    "hier_sa.l2.ref1=32,hier_sa.l3=46,hier_sa.l3.ref1=32 --restart-lr 2e-4 --loss worst --export WORK/export")
 
 
 def _train(argv: list[str]):

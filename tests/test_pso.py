@@ -362,7 +362,7 @@ def test_collision_term_penalises_fingers_through_each_other(clean_samples):
     """Index and middle abducted towards each other by their full range cross (their roots are
     ~20 mm apart, their proximal bones ~45 mm long): with the collision term that costs energy;
     the same fingers spread apart cost nothing."""
-    s, crop, truth = clean_samples[0]
+    _, crop, truth = clean_samples[0]
     on, off = PartialPSO(PSOConfig(collision=True)), PartialPSO(PSOConfig(collision=False))
     lo, hi = on._bounds[1, 0], on._bounds[1, 1]
     crossed, spread = np.zeros(10), np.zeros(10)

@@ -344,7 +344,7 @@ def test_the_temporal_prior_draws_towards_the_previous_pose(clean_samples):
     for s, crop, truth in clean_samples[:15]:
         noisy = truth + rng.normal(0, 8.0, truth.shape)
         for key, prev in (("prev", s.pose), ("none", None)):
-            pso = PartialPSO()
+            pso = PartialPSO(PSOConfig(temporal_sigma=0.5))   # a strong prior, to see it work
             pso.set_shape(s.shape)
             pso.set_previous(prev)
             pso.observe(crop)

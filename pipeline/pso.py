@@ -211,7 +211,7 @@ def _cos(x):
 
 
 @kernel(inline="always")
-def _palm_distance(x, y, z, grid, gmeta, tau):
+def _palm_distance(x, y, z, grid, gmeta):
     """Distance (mm, at most ``tau``) from a hand-frame point to the palm volume's surface: the
     nearest voxel of the precomputed grid (``gmeta``: origin xyz, 1/voxel). The grid reaches
     ``tau`` beyond the volume on every side, so its border holds ``tau`` and a point outside it
@@ -284,7 +284,7 @@ def _evaluate(layer, X, n, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front
                 for k in range(n_pts):
                     qx, qy, qz = fit.pts[k, 0] - ox, fit.pts[k, 1] - oy, fit.pts[k, 2] - oz
                     dk = _palm_distance(t00 * qx + t10 * qy + t20 * qz, t01 * qx + t11 * qy + t21 * qz,
-                                        t02 * qx + t12 * qy + t22 * qz, fit.grid, fit.gmeta, tau)
+                                        t02 * qx + t12 * qy + t22 * qz, fit.grid, fit.gmeta)
                     a += dk * dk
                 acc[s] = a
     else:
@@ -308,9 +308,11 @@ def _evaluate(layer, X, n, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front
                 # The paper's: the joint (on the bone's axis). With the surface term: the joint
                 # and the bone's middle, each on the surface facing the camera.
                 qj = _joint_score(ex, ey, ez - surf * rb, bmap, front, obs, S)
-                qm = _joint_score(0.5 * (p0 + ex), 0.5 * (p1 + ey), 0.5 * (p2 + ez) - 0.5 * (ra + rb),
-                                  bmap, front, obs, S)
-                Q[s] += 0.1 * qj if surf == 0.0 else 0.05 * (qj + qm)
+                if surf == 0.0:
+                    Q[s] += 0.1 * qj
+                else:
+                    Q[s] += 0.05 * (qj + _joint_score(0.5 * (p0 + ex), 0.5 * (p1 + ey),
+                                                      0.5 * (p2 + ez) - 0.5 * (ra + rb), bmap, front, obs, S))
             cnt = fit.fcnt[f]
             if w_data > 0.0 and cnt > 0:
                 inv_l2 = 1.0 / (b * b)
@@ -687,13 +689,12 @@ def _fix(layer, R0, t0, P, bones, fit):
     """After ``layer`` is committed: each data point's distance to the model fixed so far
     (layer 0: the palm; then the minimum with the layer's five bones, ``oldP`` → ``P``)."""
     n = int(fit.terms[_T_NPTS])
-    tau = fit.terms[_T_TAU]
     if layer == 0:
         for k in range(n):
             qx, qy, qz = fit.pts[k, 0] - t0[0], fit.pts[k, 1] - t0[1], fit.pts[k, 2] - t0[2]
             fit.dfix[k] = _palm_distance(R0[0, 0] * qx + R0[1, 0] * qy + R0[2, 0] * qz,
                                          R0[0, 1] * qx + R0[1, 1] * qy + R0[2, 1] * qz,
-                                         R0[0, 2] * qx + R0[1, 2] * qy + R0[2, 2] * qz, fit.grid, fit.gmeta, tau)
+                                         R0[0, 2] * qx + R0[1, 2] * qy + R0[2, 2] * qz, fit.grid, fit.gmeta)
         return
     for f in range(5):
         ax, ay, az = fit.oldP[f, 0], fit.oldP[f, 1], fit.oldP[f, 2]

@@ -341,19 +341,16 @@ def test_the_temporal_prior_draws_towards_the_previous_pose(clean_samples):
     from noisy CNN joints alone; forgotten (None), the result is the prior-free one again."""
     rng = np.random.default_rng(12)
     errs = {"prev": [], "none": [], "forgot": []}
+    config = PSOConfig(temporal_sigma=0.5)   # a strong prior, to see it work
     for s, crop, truth in clean_samples[:15]:
         noisy = truth + rng.normal(0, 8.0, truth.shape)
-        for key, prev in (("prev", s.pose), ("none", None)):
-            pso = PartialPSO(PSOConfig(temporal_sigma=0.5))   # a strong prior, to see it work
+        fresh, used = PartialPSO(config), PartialPSO(config)
+        for key, pso, prev in (("none", fresh, None), ("prev", used, s.pose), ("forgot", used, None)):
             pso.set_shape(s.shape)
-            pso.set_previous(prev)
+            pso.set_previous(prev)      # "forgot": the same swarm, its previous pose dropped
             pso.observe(crop)
             run_all(pso, noisy)
             errs[key].append(np.linalg.norm(pso.joints - truth, axis=1).mean())
-        pso.set_previous(None)
-        pso.observe(crop)
-        run_all(pso, noisy)
-        errs["forgot"].append(np.linalg.norm(pso.joints - truth, axis=1).mean())
     assert np.mean(errs["prev"]) < 0.8 * np.mean(errs["none"]), {k: np.mean(v) for k, v in errs.items()}
     np.testing.assert_allclose(errs["forgot"], errs["none"])
 

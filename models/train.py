@@ -661,18 +661,40 @@ def data_specs(frames: int, val_frames: int, chunk: int = 2000, hand: str = "rig
     """Half NYU-like views, half the full range, all of side ``hand``, the sensor's emitter on
     either side (``emitter``, see hhpe.replay.synthetic). ``domain`` ``classic``: the presets'
     sensors, scenes and distances, hands scaled 0.9–1.1; ``wide``: hands, arms, sensors, scenes,
-    poses and distances of ``hhpe.replay.domain.WIDE`` (validation too). Seeds disjoint from the
-    test sets (synthetic:nyu-test, synthetic:full-test, synthetic:shift-test)."""
+    poses and distances of ``hhpe.replay.domain.WIDE`` (validation too); a comma list
+    (``classic,wide``): the frames, training and validation, shared equally among those domains.
+    Seeds disjoint from the test sets (synthetic:nyu-test, synthetic:full-test,
+    synthetic:shift-test)."""
+    domains = parse_domains(domain)
     train, val = [], []
-    per = frames // 2
-    scale = (0.9, 1.1) if domain == "classic" else (1.0, 1.0)   # another domain draws its own
-    for preset, seed in TRAIN_SEEDS.items():
-        for start in range(0, per, chunk):
-            train.append(ChunkSpec(preset, seed, start, min(chunk, per - start), hand_scale=scale, hand=hand,
-                                   emitter=emitter, domain=domain))
-    for preset, seed in VAL_SEEDS.items():
-        val.append(ChunkSpec(preset, seed, 0, val_frames // 2, hand=hand, emitter=emitter, domain=domain))
+    for d in domains:
+        per = frames // (2 * len(domains))
+        scale = (0.9, 1.1) if d == "classic" else (1.0, 1.0)   # another domain draws its own
+        for preset, seed in TRAIN_SEEDS.items():
+            for start in range(0, per, chunk):
+                train.append(ChunkSpec(preset, seed, start, min(chunk, per - start), hand_scale=scale, hand=hand,
+                                       emitter=emitter, domain=d))
+        for preset, seed in VAL_SEEDS.items():
+            val.append(ChunkSpec(preset, seed, 0, val_frames // (2 * len(domains)), hand=hand, emitter=emitter,
+                                 domain=d))
     return train, val
+
+
+def parse_domains(spec: str) -> tuple[str, ...]:
+    """``"classic,wide"`` → ("classic", "wide"); a ValueError names an unknown or repeated domain."""
+    domains = tuple(d.strip() for d in spec.split(","))
+    bad = [d for d in domains if d not in TRAIN_DOMAINS]
+    if bad or not domains or len(set(domains)) != len(domains):
+        raise ValueError(f"domain {spec!r}: give one of {', '.join(TRAIN_DOMAINS)} or a comma list of them, "
+                         "each once")
+    return domains
+
+
+def _domain_arg(spec: str) -> str:
+    try:
+        return ",".join(parse_domains(spec))
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def parse_refine(spec: str, parser: argparse.ArgumentParser) -> tuple[dict[int, int], dict[int, int]]:
@@ -754,11 +776,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "on each preset's side (fixed), or on the other side (other: a left hand drawn so is "
                         "the exact mirror image of a right hand as the preset's sensor sees it, the data for "
                         "left-hand networks that run mirrored on right hands)")
-    p.add_argument("--domain", choices=TRAIN_DOMAINS, default="classic",
+    p.add_argument("--domain", type=_domain_arg, default="classic", metavar="DOMAIN[,DOMAIN]",
                    help="what the training data is drawn from: classic (the default: the presets' sensors, "
                         "scenes and distances, hands scaled 0.9-1.1) or wide (a new hand, arm, sensor and scene "
-                        "per frame, wider poses and distances; hhpe.replay.domain, docs/renderer.md); recorded "
-                        "with each chunk in cascade.json's data")
+                        "per frame, wider poses and distances; hhpe.replay.domain, docs/renderer.md), or a comma "
+                        "list (classic,wide: the frames shared equally among them); recorded with each chunk in "
+                        "cascade.json's data")
     p.add_argument("--from-models", type=Path, default=None, metavar="DIR",
                    help="start from the networks of a model folder (its manifest.json and ONNX files, "
                         "e.g. the shipped models/weights): each becomes a checkpoint in --workdir, "

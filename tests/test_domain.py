@@ -194,6 +194,19 @@ def test_training_data_asks_for_a_domain_by_name(tmp_path):
     np.testing.assert_array_equal(joints[2], src[2].joints_mm)
 
 
+def test_training_data_shares_frames_among_domains():
+    classic, _ = data_specs(8000, 400)
+    mixed, mval = data_specs(8000, 400, domain="classic,wide")
+    # Half the frames of each domain, the classic half the classic chunks a classic run renders first.
+    assert sum(s.count for s in mixed) == 8000 and sum(s.count for s in mval) == 400
+    assert {s.domain for s in mixed} == {s.domain for s in mval} == {"classic", "wide"}
+    assert sum(s.count for s in mixed if s.domain == "wide") == 4000
+    assert {s.name for s in mixed if s.domain == "classic"} <= {s.name for s in classic}
+    for bad in ("classic,classic", "wide,narrow", ""):
+        with pytest.raises(ValueError, match="domain"):
+            data_specs(8000, 400, domain=bad)
+
+
 def test_domain_options_are_checked():
     for uri, what in (("synthetic:nyu?domain=narrow", "domain"), ("synthetic:nyu?sensor=coded-light", "needs a domain"),
                       ("synthetic:nyu?domain=wide&sensor=passive-stereo", "no sensor family"),

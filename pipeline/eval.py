@@ -215,6 +215,17 @@ def metrics(pred: np.ndarray, truth: np.ndarray, found: np.ndarray, ms: np.ndarr
     return out
 
 
+def wrong_hand_frames(centres: np.ndarray, truth: np.ndarray) -> int:
+    """Frames whose hand centre (N, 3) mm lies farther than ``LOCATED_MM`` from every true joint
+    (N, 21, 3): the localiser took another blob (a frame without a centre is a ``no_hand`` frame,
+    not counted here)."""
+    from hhpe.models.data import LOCATED_MM
+
+    d = np.linalg.norm(truth - centres[:, None], axis=-1)       # (N, 21), NaN: no centre or no label
+    near = np.where(np.isnan(d), np.inf, d).min(axis=1)
+    return int(np.sum(np.isfinite(centres[:, 0]) & (near > LOCATED_MM)))
+
+
 def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = None,
              models_dir: str | None = None, progress: bool = True, overlay: str | Path | None = None,
              overlay_every: int = 1, hand: str | None = None, fit_scale: str = "model") -> dict:
@@ -262,6 +273,7 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
                                 size=int(crop["size"]))
     labelled = n > 0 and src[0].joints_mm is not None
     pred = {v: np.full((n, 21, 3), np.nan) for v in variants}
+    centres = {v: np.full((n, 3), np.nan) for v in variants}
     ms = {v: np.zeros(n) for v in variants}
     scale: dict[str, float] = {}
     truth = np.full((n, 21, 3), np.nan)
@@ -291,6 +303,8 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
             ms[v][i] = (time.perf_counter() - t) * 1e3
             if e.status != "no_hand":
                 pred[v][i] = e.joints_mm
+            if e.centre_mm is not None:
+                centres[v][i] = e.centre_mm
             if e.hand_scale is not None:
                 scale[v] = e.hand_scale
             fits[v].append(fit_measure.estimate(f.depth_mm, f.intrinsics, e))
@@ -318,6 +332,7 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
         found = ~np.all(np.isnan(pred[v]), axis=(1, 2))
         if labelled:
             out["variants"][v] = metrics(pred[v], truth, found, ms[v], hidden)
+            out["variants"][v]["wrong_hand_frames"] = wrong_hand_frames(centres[v], truth)
         else:
             out["variants"][v] = {"ms_per_frame": float(np.mean(ms[v])) if n else None,
                                   "ms_p50": float(np.median(ms[v])) if n else None,
@@ -390,6 +405,8 @@ def summary(m: dict) -> dict:
                "frames_within_mm": {d: round(m["frames_within_mm"][d], 4) for d in ("20", "30", "40")},
                "bone_length_error_mm": _rounded(m["bone_length_error_mm"], 5)}
     out["no_hand_frames"] = m["no_hand_frames"]
+    if "wrong_hand_frames" in m:
+        out["wrong_hand_frames"] = m["wrong_hand_frames"]
     if "fit" in m:
         f = m["fit"]
         out["fit"] = {"iou": _rounded(f["iou"], 4), "depth_residual_mm": _rounded(f["depth_residual_mm"], 2),
@@ -437,13 +454,13 @@ def _occlusion_line(o: dict) -> str:
 def _print_joint_tables(r: dict) -> None:
     """The joint-error tables of one labelled source's results."""
     print(f"  {'variant':<12} {'mean mm':>8} {'≤20mm':>6} {'≤30mm':>6} {'≤40mm':>6} {'bones mm':>8} "
-          f"{'ms':>6} {'no hand':>7}  layers 0/1/2/3 mm")
+          f"{'ms':>6} {'no hand':>7} {'other':>5}  layers 0/1/2/3 mm")
     for v, m in r["variants"].items():
         fw = m["frames_within_mm"]
         mean = f"{m['mean_error_mm']:.2f}" if m["mean_error_mm"] is not None else "-"
         bones = f"{m['bone_length_error_mm']:.2f}" if m["bone_length_error_mm"] is not None else "-"
         print(f"  {v:<12} {mean:>8} {fw['20'] * 100:5.1f}% {fw['30'] * 100:5.1f}% {fw['40'] * 100:5.1f}% "
-              f"{bones:>8} {m['ms_per_frame']:6.2f} {m['no_hand_frames']:7d}  "
+              f"{bones:>8} {m['ms_per_frame']:6.2f} {m['no_hand_frames']:7d} {m.get('wrong_hand_frames', 0):5d}  "
               + "/".join("-" if x is None else f"{x:.1f}" for x in m["per_layer_error_mm"]))
     print(f"  frames with a joint beyond {FAIL_MM:.0f} mm: their worst joints, and the reach error of the "
           f"finger that holds it (predicted - true root-to-tip distance, mm; - = estimated more curled):")

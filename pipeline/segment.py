@@ -6,7 +6,7 @@
    (10 mm) with ``min_support`` solid pixels seed flood fills, nearest bin first, over
    depth-continuous pixels (``continuity_mm``) within ``band_mm`` behind the bin; each pixel joins
    the first blob that reaches it. A blob of at least ``min_pixels`` grid pixels and at most
-   ``max_area_m2`` (a wall, a body) is a candidate, scored as a hand by three factors in [0, 1]:
+   ``max_area_m2`` (a wall, a body) is a candidate, scored as a hand by four factors in [0, 1]:
 
    - *area*: the metric area (each grid pixel covers (step·z/f)² mm²) of the solid pixels of its
      near part (within ``com_band_mm`` of its bin, the hand rather than the arm), over
@@ -16,7 +16,15 @@
      the band cut, the image border). A hand held up ends in depth edges but at the wrist; a body,
      or an arm coming at the camera at the edge of the view, goes on;
    - *nearness*: ``exp(-(z - z_nearest) / depth_scale_mm)`` behind the nearest candidate (the hand
-     is held in front of the body).
+     is held in front of the body);
+   - *not convex*: the near part's isoperimetric ratio, outline² / area in grid units (outline:
+     the 4-neighbour pixel sides counted above, area: its grid pixels). A disc has about 64/π ≈ 20
+     (8r sides around πr² pixels) and any convex blob 16–30; a hand, with its fingers and the
+     notches between them, 50–200 (a fist with its wrist about 30–50). The factor rises linearly
+     from ``convex_factor`` at ``convex_ratio`` to 1 at ``hand_ratio``: a cup, a ball, a head or
+     the other hand's fist beside the hand, which may end as freely and lie as near, scores less
+     than the hand. (Tracking's share of the best still compares area × ends freely alone, so a
+     fist that is tracked stays tracked.)
 
    The best score wins. Pieces of one hand (fingers cut off the palm by a depth jump) have their
    centres within one crop cube of the winner's: the nearest of them gives the centre.
@@ -88,12 +96,15 @@ class LocateConfig:
     max_area_m2: float = 0.3     # a larger blob is a wall or a body, not a hand (hand + arm: < 0.15)
     cube_mm: float = 300.0
     refine_iters: int = 3
-    # The hand score of a blob: area × ends freely × nearness (module docstring, 1.).
+    # The hand score of a blob: area × ends freely × nearness × not convex (module docstring, 1.).
     solid_fraction: float = 0.5  # of a grid pixel's step×step cell within continuity/2 of it to be a
     #                              surface (a seed); flying pixels and speckle are not
     hand_area_cm2: float = 60.0  # near-part area of a whole hand at its smallest (a fist, a hand edge-on);
     #                              a smaller blob scores in proportion (speckle: a few cm²)
     depth_scale_mm: float = 150.0  # nearness: the score falls by 1/e per this much behind the nearest blob
+    convex_ratio: float = 20.0   # not convex: outline²/area of a disc (the factor convex_factor) ...
+    hand_ratio: float = 80.0     # ... and of an open hand (the factor 1); linear between, clipped
+    convex_factor: float = 0.3
     # Tracking (module docstring, 2.): a stream looks near the last frame's hand first.
     track: bool = True
     track_radius_mm: float = 100.0  # how far the hand's centre moves between frames (3 m/s at 30 fps)
@@ -157,9 +168,10 @@ def _solid_order(depth, z_min, z_max, cont, step, solid_fraction, label, seed_bi
                 bins[2, b] += 1
 
 
-#: Columns of the candidate table (one row per blob that passes the gates, in sweep order).
-_X, _Y, _Z, _ZNEAR, _N, _AREA, _NEAR, _EDGE, _CUT, _SCORE = range(10)
-_CANDIDATE_COLUMNS = 10
+#: Columns of the candidate table (one row per blob that passes the gates, in sweep order; ``_M``: its
+#: near part's grid pixels).
+_X, _Y, _Z, _ZNEAR, _N, _AREA, _NEAR, _EDGE, _CUT, _SCORE, _M = range(11)
+_CANDIDATE_COLUMNS = 11
 
 
 @kernel(inline="always")
@@ -176,7 +188,8 @@ def _neighbour(v, u, q):
 
 @kernel
 def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min_support, min_pixels,
-            max_area_mm2, cube_half, iters, solid_fraction, hand_area_mm2, depth_scale, tracking, last,
+            max_area_mm2, cube_half, iters, solid_fraction, hand_area_mm2, depth_scale, convex_ratio,
+            hand_ratio, convex_factor, tracking, last,
             track_radius, track_min_score, track_share, label, seed_bin, queue, order, bins, table, out, info):
     """Centre (x, y, z) mm of the best-scoring hand into ``out``; returns its grid pixels (0: none).
 
@@ -263,6 +276,7 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
             t = table[rows]
             t[_X], t[_Y], t[_Z] = sx / m, sy / m, sz / m
             t[_ZNEAR], t[_N], t[_AREA], t[_NEAR], t[_EDGE], t[_CUT] = z_near, n, area, near_area, edge, cut
+            t[_M] = m
             rows += 1
             k += 1
     # Score every candidate: near-part area (up to a hand's) × how freely it ends × how near it is.
@@ -273,7 +287,10 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
         free = r[_EDGE] / max(r[_EDGE] + r[_CUT], 1.0)
         # A hand touching the body loses much of its free outline: the outline alone at most halves.
         shape = min(r[_NEAR] / hand_area_mm2, 1.0) * 0.5 * (1.0 + free)
-        score = shape * np.exp(-(r[_ZNEAR] - table[0, _ZNEAR]) / depth_scale)
+        ratio = (r[_EDGE] + r[_CUT]) ** 2 / max(r[_M], 1.0)
+        t = min(max((ratio - convex_ratio) / max(hand_ratio - convex_ratio, 1e-9), 0.0), 1.0)
+        not_convex = convex_factor + (1.0 - convex_factor) * t
+        score = shape * not_convex * np.exp(-(r[_ZNEAR] - table[0, _ZNEAR]) / depth_scale)
         r[_SCORE] = score
         if score > best:
             best, pick = score, j
@@ -462,7 +479,8 @@ class HandLocator:
         tracking = c.track and self._has_last
         n = _locate(depth_mm, K.fx, K.fy, K.cx, K.cy, c.z_min_mm, c.z_max_mm, c.band_mm, c.com_band_mm,
                     c.continuity_mm, c.step, c.min_support, c.min_pixels, c.max_area_m2 * 1e6, c.cube_mm / 2,
-                    c.refine_iters, c.solid_fraction, c.hand_area_cm2 * 100.0, c.depth_scale_mm, tracking,
+                    c.refine_iters, c.solid_fraction, c.hand_area_cm2 * 100.0, c.depth_scale_mm, c.convex_ratio,
+                    c.hand_ratio, c.convex_factor, tracking,
                     self._last, c.track_radius_mm, c.track_min_score, c.track_share, self._label, self._seed_bin,
                     self._queue, self._order, self._bins, self._table, self._out, self._info)
         centre = self._out

@@ -214,3 +214,19 @@ def test_an_oracle_variant_without_ground_truth_is_an_error_not_a_guess():
         est(f.depth_mm, f.intrinsics)
     est.truth = f.joints_mm
     assert est(f.depth_mm, f.intrinsics).status == "ok"
+
+
+def test_wrong_hand_frames_count_centres_far_from_every_true_joint():
+    from hhpe.pipeline.eval import wrong_hand_frames
+
+    truth = np.zeros((4, 21, 3))
+    truth[:, :, 2] = 600.0
+    truth[:, 20] = [0.0, 90.0, 600.0]                        # a fingertip 90 mm up
+    truth[3, :20] = np.nan                                   # a frame labelling one joint only
+    centres = np.array([[0.0, 0.0, 650.0],                   # 50 mm from the palm: the hand
+                        [0.0, 185.0, 600.0],                 # 95 mm beyond the fingertip: still the hand
+                        [250.0, 0.0, 600.0],                 # a blob beside it: another thing
+                        [np.nan, np.nan, np.nan]])           # no hand found: not counted here
+    assert wrong_hand_frames(centres, truth) == 1
+    centres[3] = [0.0, -20.0, 600.0]                         # 110 mm from the one labelled joint
+    assert wrong_hand_frames(centres, truth) == 2

@@ -126,3 +126,26 @@ def test_tracked_stream_is_localised_near_the_palm():
         assert centre is not None, i
         palm = f.joints_mm[[0, 2, 3, 4, 5]].mean(axis=0)
         assert np.linalg.norm(centre - palm) < 150, i
+
+
+def test_a_ball_beside_the_hand_loses_to_the_hand():
+    # An open hand (a palm with five fingers, ~1 mm a pixel at 600 mm) and, beside it and 20 mm
+    # nearer, a ball of about twice its area: both end freely, both are big enough to be a hand, and
+    # nearness favours the ball. The ball is convex (outline²/area of a disc, ~20); the hand's
+    # fingers and the gaps between them make its outline far longer for its area.
+    depth = np.zeros((480, 640), np.uint16)
+    palm = (slice(250, 340), slice(120, 200))          # 90 x 80 px
+    depth[palm] = 600
+    for k in range(4):                                  # four fingers, 14 px wide, 4 px apart
+        depth[180:250, 122 + 19 * k: 136 + 19 * k] = 600
+    depth[280:300, 200:250] = 600                       # the thumb, sideways
+    v, u = np.mgrid[:480, :640]
+    depth[(v - 290) ** 2 + (u - 450) ** 2 <= 70 ** 2] = 580
+    loc = HandLocator(LocateConfig(track=False))
+    centre = loc.locate(depth, NYU_KINECT)
+    uv = NYU_KINECT.project(centre[None])[0]
+    assert 110 <= uv[0] <= 250 and 170 <= uv[1] <= 345, uv
+    # Without the convexity factor the ball wins: the test sees the factor at work.
+    flat = HandLocator(LocateConfig(track=False, convex_factor=1.0))
+    uv = NYU_KINECT.project(flat.locate(depth, NYU_KINECT)[None])[0]
+    assert np.hypot(uv[0] - 450, uv[1] - 290) < 40, uv

@@ -23,6 +23,18 @@ around the true joints, and the layer itself is then scored as exact): how much 
 stage or layer causes. An oracle variant needs the frame's ground truth in ``est.truth``, which
 only ``hhpe-eval`` sets; without it a frame is an :class:`HhpeError`.
 
+The hand's size (``?cube_scale=``, ``hier_sa`` and ``hybr_hier_sa``): the networks were trained
+on crops of a ``crop.cube_mm`` cube, so a hand much bigger or smaller than the model hand fills
+its crop unlike anything they saw. ``cube_scale=S`` crops every frame with the cube × S;
+``cube_scale=auto`` learns S from the hand. While it learns, each frame runs layer 0 alone on
+the crop, takes the Umeyama scale of its palm against the model's palm (mm), crops again with
+the cube scaled by it when it differs by more than ``SCALE_TOLERANCE`` (up to ``SCALE_PROBES``
+times: the networks see a size far from the model's as nearer it than it is), and runs the
+cascade on that crop; the palm of the result joins a window. After ``SCALE_FRAMES`` posed frames the
+median is held (``Estimate.cube_mm`` says what each frame used) until :meth:`Estimator.forget_hand`
+(or ``reset``, a new stream). ``hhpe-eval`` on independent frames forgets the hand before each
+frame, so every frame is measured and cropped again.
+
 Every variant returns an :class:`Estimate` in the camera frame (mm, y down): status ``ok``,
 ``degraded`` (a deadline cut work short; ``degraded`` says what), ``no_hand`` (the localiser
 found none) or ``no_pose`` (the PSO found the CNN's palm unusable; ``reason`` says why). Model
@@ -73,6 +85,18 @@ from hhpe.pipeline.segment import DEFAULT_LOCATE, HandCrop, HandLocator, LocateC
 from hhpe.replay.errors import HhpeError
 
 MANIFEST = "manifest.json"
+
+
+#: The crop cube's scale against the models' ``crop.cube_mm``: its range, the change a probe must
+#: find to crop again, and the frames whose median is held (module docstring, *The hand's size*).
+CUBE_SCALES = (0.7, 1.4)
+SCALE_TOLERANCE = 0.04
+SCALE_FRAMES = 30
+SCALE_PROBES = 2
+
+
+class VariantOptionError(HhpeError, ValueError):
+    """A variant option out of its range (``hier_sa?cube_scale=3``)."""
 
 
 class ModelError(HhpeError):
@@ -165,6 +189,7 @@ class Estimate:
     hand_scale: float | None = None
     reason: str | None = None
     hand: str = "right"
+    cube_mm: float | None = None
 
 
 NO_JOINTS = np.full((21, 3), np.nan, dtype=np.float32)
@@ -192,7 +217,7 @@ class Estimator:
     uses_fine = False   # whether the variant's networks read the fine crop (when the models have one)
 
     def __init__(self, models: ModelSet | None = None, locate: LocateConfig = DEFAULT_LOCATE, *,
-                 hand: str = "right") -> None:
+                 hand: str = "right", cube_scale: float | str = 1.0) -> None:
         self.models = models or ModelSet()
         if hand not in HAND_SIDES:
             raise HhpeError(f"hand must be right or left, got {hand!r}")
@@ -213,6 +238,7 @@ class Estimator:
         self._img = np.empty((self.size, self.size), dtype=np.float32)
         fine = int(crop.get("fine", 0)) if self.uses_fine else 0
         self._fine = np.empty((fine, fine), dtype=np.float32) if fine else None
+        self._init_cube_scale(cube_scale)
 
     def __call__(self, depth_mm: np.ndarray, intrinsics: Intrinsics, deadline: float | None = None) -> Estimate:
         """The hand pose in ``depth_mm``; ``deadline`` (``time.perf_counter()`` s) applies the
@@ -248,9 +274,23 @@ class Estimator:
             lat["total"] = (now - t0) * 1e3
             return Estimate("no_hand", NO_JOINTS, self.name, lat, hand=self.hand)
         t = now
-        crop = self.locator.crop(depth_mm, intrinsics, centre, out=self._img, fine=self._fine)
+        crop = self.locator.crop(depth_mm, intrinsics, centre, out=self._img, fine=self._fine,
+                                 cube_mm=self.locator.config.cube_mm * self.cube_scale)
         now = time.perf_counter()
         lat["crops"] = (now - t) * 1e3
+        if self._measuring_scale:
+            # Learning the hand's size: layer 0's palm in this crop says how much bigger the cube
+            # must be for the hand to fill it as the model hand fills the default cube.
+            # The networks underestimate a size far from the model's: probe again in the new crop.
+            for _ in range(SCALE_PROBES):
+                s = self._probe_scale(crop, lat)
+                if s is None or abs(s - 1.0) <= SCALE_TOLERANCE:
+                    break
+                t = time.perf_counter()
+                scale = float(np.clip(crop.cube_mm / self.locator.config.cube_mm * s, *CUBE_SCALES))
+                crop = self.locator.crop(depth_mm, intrinsics, centre, out=self._img, fine=self._fine,
+                                         cube_mm=self.locator.config.cube_mm * scale)
+                lat["crops"] += (time.perf_counter() - t) * 1e3
         degraded: list[str] = []
         try:
             joints = self._estimate(crop, lat, deadline, degraded).astype(np.float32)
@@ -259,18 +299,56 @@ class Estimator:
             lat["total"] = (time.perf_counter() - t0) * 1e3
             return Estimate("no_pose", NO_JOINTS, self.name, lat, centre, reason=str(e), hand=self.hand,
                             **self._extras(False))
+        if self._measuring_scale:
+            self._observe_cube(crop, joints)
         lat["total"] = (time.perf_counter() - t0) * 1e3
         return Estimate("degraded" if degraded else "ok", joints, self.name, lat, centre, tuple(degraded),
-                        hand=self.hand, **self._extras(True))
+                        hand=self.hand, cube_mm=crop.cube_mm, **self._extras(True))
 
     def reset(self) -> None:
-        """Forget what earlier frames taught (a new stream): where the hand was, too."""
+        """Forget what earlier frames taught (a new stream): where the hand was, and its size."""
         self.locator.reset()
-        self.forget_motion()
+        self.forget_hand()
 
     def forget_motion(self) -> None:
         """Forget the previous frame's pose (the hand was lost, or the next frame is unrelated:
         hhpe-eval on a source of independent frames); the variants with a temporal prior use it."""
+
+    def forget_hand(self) -> None:
+        """Forget the hand itself, its size too (the next frame may show another person's hand:
+        hhpe-eval on a source of independent frames, a new stream); implies :meth:`forget_motion`."""
+        self.forget_motion()
+        self._cube_scales.clear()
+        self.cube_scale = self._cube_fixed
+        self._measuring_scale = self._cube_auto
+
+    def _init_cube_scale(self, cube_scale: float | str) -> None:
+        """``cube_scale``: a number (in CUBE_SCALES) scales the crop cube of every frame; ``auto``
+        learns it from the hand (module docstring, *The hand's size*)."""
+        if not (cube_scale == "auto" or (isinstance(cube_scale, (int, float))
+                                         and CUBE_SCALES[0] <= cube_scale <= CUBE_SCALES[1])):
+            raise VariantOptionError(f"cube_scale must be 'auto' or a number in [{CUBE_SCALES[0]}, "
+                                     f"{CUBE_SCALES[1]}], got {cube_scale!r}")
+        self._cube_auto = cube_scale == "auto"
+        self._cube_fixed = 1.0 if self._cube_auto else float(cube_scale)
+        self._cube_scales: list[float] = []
+        self.forget_hand()
+
+    def _probe_scale(self, crop: HandCrop, lat: dict[str, float]) -> float | None:
+        """How much bigger than the model hand the hand in ``crop`` is (None: no cue); the base
+        class has none."""
+        return None
+
+    def _observe_cube(self, crop: HandCrop, joints: np.ndarray) -> None:
+        """A posed frame while learning the hand's size: its palm's scale (against the model's,
+        in mm) joins the window; after ``SCALE_FRAMES`` of them their median is held."""
+        palm = joints[:6].astype(np.float64)
+        if not np.all(np.isfinite(palm)):
+            return
+        self._cube_scales.append(float(np.clip(palm_scale(self.shape.palm, palm), *CUBE_SCALES)))
+        if len(self._cube_scales) >= SCALE_FRAMES:
+            self.cube_scale = float(np.median(self._cube_scales))
+            self._measuring_scale = False
 
     def _extras(self, posed: bool) -> dict:
         """Variant-specific fields of the Estimate (``posed``: the frame has joints)."""
@@ -304,8 +382,9 @@ class HierSA(Estimator):
     uses_fine = True
 
     def __init__(self, models: ModelSet | None = None, locate: LocateConfig = DEFAULT_LOCATE, *,
-                 oracle: tuple[int, ...] = (), skip: tuple[str, ...] = (), hand: str = "right") -> None:
-        super().__init__(models, locate, hand=hand)
+                 oracle: tuple[int, ...] = (), skip: tuple[str, ...] = (), hand: str = "right",
+                 cube_scale: float | str = 1.0) -> None:
+        super().__init__(models, locate, hand=hand, cube_scale=cube_scale)
         m = self.models.manifest
         n = self.size
         self._lam = np.empty((6, 48, m["lambda_crop"], m["lambda_crop"]), dtype=np.float32)
@@ -371,6 +450,16 @@ class HierSA(Estimator):
         from_attended(self._A6, b, s0, res, out)
         # The finger layers attend at the angle of the refined palm, as they were trained.
         return out, float(in_plane_angle(out[0, :2], out[3, :2]))
+
+    def _probe_scale(self, crop: HandCrop, lat: dict[str, float]) -> float | None:
+        """Layer 0 alone on ``crop``: the Umeyama scale of its palm against the model's (mm)."""
+        t = time.perf_counter()
+        palm, _ = self._layer0(crop.image[None, None], {})
+        palm = crop.to_camera(palm)
+        lat["scale"] = lat.get("scale", 0.0) + (time.perf_counter() - t) * 1e3
+        if not np.all(np.isfinite(palm)):
+            return None
+        return palm_scale(self.shape.palm, palm) / (crop.cube_mm / self.locator.config.cube_mm)
 
     @property
     def needs_truth(self) -> bool:
@@ -534,8 +623,9 @@ class HybrHierSA(HierSA):
 
     def __init__(self, models: ModelSet | None = None, locate: LocateConfig = DEFAULT_LOCATE, *,
                  pso: PSOConfig = DEFAULT_PSO, hand_scale: float | str = 1.0, scale_frames: int = 30,
-                 oracle: tuple[int, ...] = (), skip: tuple[str, ...] = (), hand: str = "right") -> None:
-        super().__init__(models, locate, oracle=oracle, skip=skip, hand=hand)
+                 oracle: tuple[int, ...] = (), skip: tuple[str, ...] = (), hand: str = "right",
+                 cube_scale: float | str = 1.0) -> None:
+        super().__init__(models, locate, oracle=oracle, skip=skip, hand=hand, cube_scale=cube_scale)
         if not (hand_scale == "auto" or (isinstance(hand_scale, (int, float)) and 0.5 <= hand_scale <= 2.0)):
             raise HhpeError(f"hand_scale must be 'auto' or a number in [0.5, 2], got {hand_scale!r}")
         self.pso = PartialPSO(pso, self.shape)
@@ -645,6 +735,7 @@ def _layers_list(v: str) -> tuple[int, ...]:
 #: Options a variant spec may carry (``hybr_hier_sa?hand_scale=auto&generations=3``), parsed.
 VARIANT_OPTIONS: dict[str, Callable[[str], object]] = {
     "hand_scale": lambda v: v if v == "auto" else float(v),
+    "cube_scale": lambda v: v if v == "auto" else float(v),
     "particles": int, "generations": int, "seed": int,
     **{k: _flag for k in ("data", "surface", "collision", "temporal")},
     **{k: float for k in ("data_weight", "data_finger_weight", "data_sigma_mm", "data_tau_mm",
@@ -657,7 +748,7 @@ _PSO_OPTIONS = ("particles", "generations", "seed", "data", "surface", "collisio
                 "data_points")
 #: The variants that take each option.
 _OPTION_VARIANTS = {**{k: ("hybr_hier_sa",) for k in ("hand_scale", *_PSO_OPTIONS)},
-                    "oracle": ("hier_sa", "hybr_hier_sa"), "skip": ("hier_sa", "hybr_hier_sa")}
+                    **{k: ("hier_sa", "hybr_hier_sa") for k in ("oracle", "skip", "cube_scale")}}
 
 
 def parse_variant(spec: str) -> tuple[str, dict]:

@@ -297,7 +297,7 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
             if getattr(est, "needs_truth", False):
                 est.truth = f.joints_mm      # an oracle variant (``hier_sa?oracle=0``)
             if independent:
-                est.forget_motion()
+                est.forget_hand()
             t = time.perf_counter()
             e = est(f.depth_mm, f.intrinsics)
             ms[v][i] = (time.perf_counter() - t) * 1e3

@@ -492,17 +492,20 @@ class HandLocator:
         return centre.copy()
 
     def crop(self, depth_mm: np.ndarray, intrinsics: Intrinsics, centre_mm: np.ndarray,
-             out: np.ndarray | None = None, fine: np.ndarray | None = None) -> HandCrop:
+             out: np.ndarray | None = None, fine: np.ndarray | None = None,
+             cube_mm: float | None = None) -> HandCrop:
         """The normalised cube crop around ``centre_mm`` (into ``out``, else a new ``size``² array);
-        with ``fine`` (an (F, F) float32 array), the same cube also at F×F, as ``HandCrop.fine``."""
+        with ``fine`` (an (F, F) float32 array), the same cube also at F×F, as ``HandCrop.fine``.
+        ``cube_mm``: the cube's side (default ``config.cube_mm``; a bigger hand, a bigger cube)."""
         if out is None:
             out = np.empty((self.size, self.size), dtype=np.float32)
         K = intrinsics
         c = np.asarray(centre_mm, dtype=np.float64)
-        crop_cube(depth_mm, K.fx, K.fy, K.cx, K.cy, c, self.config.cube_mm / 2, out)
+        cube = self.config.cube_mm if cube_mm is None else float(cube_mm)
+        crop_cube(depth_mm, K.fx, K.fy, K.cx, K.cy, c, cube / 2, out)
         if fine is not None:
-            crop_cube(depth_mm, K.fx, K.fy, K.cx, K.cy, c, self.config.cube_mm / 2, fine)
-        return HandCrop(c, out, self.config.cube_mm, K, fine)
+            crop_cube(depth_mm, K.fx, K.fy, K.cx, K.cy, c, cube / 2, fine)
+        return HandCrop(c, out, cube, K, fine)
 
     def __call__(self, depth_mm: np.ndarray, intrinsics: Intrinsics) -> HandCrop | None:
         centre = self.locate(depth_mm, intrinsics)

@@ -151,3 +151,27 @@ def test_a_hand_the_networks_do_not_know_is_mirrored_to_theirs_exactly():
             if a.pose is not None:   # the PSO's pose is a right hand's, and places the joints
                 np.testing.assert_allclose(forward_kinematics(a.pose, DEFAULT_SHAPE.scaled(a.hand_scale)),
                                            a.joints_mm, atol=1e-3)
+
+
+def test_the_crop_cube_follows_the_hand_size():
+    import pytest
+
+    from hhpe.pipeline.estimator import SCALE_FRAMES, VariantOptionError
+
+    # A fixed scale: every frame's cube is the models' cube times it.
+    f = open_source("synthetic:nyu-test?frames=1")[0]
+    assert create_estimator("hier_sa?cube_scale=1.2")(f.depth_mm, f.intrinsics).cube_mm == pytest.approx(360.0)
+    with pytest.raises(VariantOptionError, match=r"cube_scale.*3\.0"):
+        create_estimator("hier_sa?cube_scale=3")
+    # Learning it: small hands (0.8 of the model's) get a smaller cube, big ones (1.25) a bigger one,
+    # frame by frame while learning, then held at the median.
+    cubes = {}
+    for scale in (0.8, 1.25):
+        src = open_source(f"synthetic:nyu?seed=77&frames={SCALE_FRAMES + 3}&mode=iid&hand_scale={scale}")
+        est = create_estimator("hier_sa?cube_scale=auto")
+        seen = [est(src[i].depth_mm, src[i].intrinsics).cube_mm for i in range(len(src))]
+        assert seen[-1] == seen[-2] == pytest.approx(300.0 * est.cube_scale)   # held
+        cubes[scale] = est.cube_scale
+        est.forget_hand()
+        assert est.cube_scale == 1.0
+    assert cubes[0.8] < 0.92 and cubes[1.25] > 1.08, cubes

@@ -27,12 +27,14 @@ The hand's size (``?cube_scale=``, ``hier_sa`` and ``hybr_hier_sa``): the networ
 on crops of a ``crop.cube_mm`` cube, so a hand much bigger or smaller than the model hand fills
 its crop unlike anything they saw. ``cube_scale=S`` crops every frame with the cube × S;
 ``cube_scale=auto`` learns S from the hand. While it learns, each frame runs layer 0 alone on
-the crop, takes the Umeyama scale of its palm against the model's palm (mm), crops again with
-the cube scaled by it when it differs by more than ``SCALE_TOLERANCE`` (up to ``SCALE_PROBES``
-times: the networks see a size far from the model's as nearer it than it is), and runs the
-cascade on that crop; the palm of the result joins a window. After ``SCALE_FRAMES`` posed frames the
-median is held (``Estimate.cube_mm`` says what each frame used) until :meth:`Estimator.forget_hand`
-(or ``reset``, a new stream). ``hhpe-eval`` on independent frames forgets the hand before each
+the crop, takes the Umeyama scale of its palm against the model's palm (mm), and when it
+differs by more than ``SCALE_TOLERANCE`` crops again with the cube scaled by it and looks
+again: a palm within ``SCALE_CONSISTENT`` of the model's in the new crop confirms it (and
+refines it); one still far from it means the first look was wrong (a big hand cut off by the
+cube looks small), and the frame keeps its cube. The cascade runs on that crop; the palm of
+the result joins a window. After ``SCALE_FRAMES`` posed frames the median is held
+(``Estimate.cube_mm`` says what each frame used) until :meth:`Estimator.forget_hand` (or
+``reset``, a new stream). ``hhpe-eval`` on independent frames forgets the hand before each
 frame, so every frame is measured and cropped again.
 
 Every variant returns an :class:`Estimate` in the camera frame (mm, y down): status ``ok``,
@@ -87,12 +89,13 @@ from hhpe.replay.errors import HhpeError
 MANIFEST = "manifest.json"
 
 
-#: The crop cube's scale against the models' ``crop.cube_mm``: its range, the change a probe must
-#: find to crop again, and the frames whose median is held (module docstring, *The hand's size*).
+#: The crop cube's scale against the models' ``crop.cube_mm``: its range, the change a look must
+#: find to crop again, the second look's agreement, and the frames whose median is held (module
+#: docstring, *The hand's size*).
 CUBE_SCALES = (0.7, 1.4)
 SCALE_TOLERANCE = 0.04
+SCALE_CONSISTENT = 0.12
 SCALE_FRAMES = 30
-SCALE_PROBES = 2
 
 
 class VariantOptionError(HhpeError, ValueError):
@@ -281,16 +284,18 @@ class Estimator:
         if self._measuring_scale:
             # Learning the hand's size: layer 0's palm in this crop says how much bigger the cube
             # must be for the hand to fill it as the model hand fills the default cube.
-            # The networks underestimate a size far from the model's: probe again in the new crop.
-            for _ in range(SCALE_PROBES):
-                s = self._probe_scale(crop, lat)
-                if s is None or abs(s - 1.0) <= SCALE_TOLERANCE:
-                    break
-                t = time.perf_counter()
-                scale = float(np.clip(crop.cube_mm / self.locator.config.cube_mm * s, *CUBE_SCALES))
-                crop = self.locator.crop(depth_mm, intrinsics, centre, out=self._img, fine=self._fine,
-                                         cube_mm=self.locator.config.cube_mm * scale)
-                lat["crops"] += (time.perf_counter() - t) * 1e3
+            s = self._probe_scale(crop, lat)
+            if s is not None and abs(s - 1.0) > SCALE_TOLERANCE:
+                crop = self._crop_scaled(depth_mm, intrinsics, centre, self.cube_scale * s, lat)
+                # Check in the new crop: a hand of the model's size there confirms it (and refines
+                # it); one still far from it means the first look was wrong (a big hand cut off by
+                # the cube looks small), and the frame keeps the cube it had.
+                s2 = self._probe_scale(crop, lat)
+                if s2 is not None and abs(s2 - 1.0) <= SCALE_CONSISTENT:
+                    if abs(s2 - 1.0) > SCALE_TOLERANCE:
+                        crop = self._crop_scaled(depth_mm, intrinsics, centre, self.cube_scale * s * s2, lat)
+                else:
+                    crop = self._crop_scaled(depth_mm, intrinsics, centre, self.cube_scale, lat)
         degraded: list[str] = []
         try:
             joints = self._estimate(crop, lat, deadline, degraded).astype(np.float32)
@@ -335,9 +340,17 @@ class Estimator:
         self.forget_hand()
 
     def _probe_scale(self, crop: HandCrop, lat: dict[str, float]) -> float | None:
-        """How much bigger than the model hand the hand in ``crop`` is (None: no cue); the base
-        class has none."""
+        """How much bigger than the model hand the hand in ``crop`` is, relative to the crop's
+        cube (None: no cue); the base class has none."""
         return None
+
+    def _crop_scaled(self, depth_mm: np.ndarray, intrinsics: Intrinsics, centre: np.ndarray, scale: float,
+                     lat: dict[str, float]) -> HandCrop:
+        t = time.perf_counter()
+        cube = self.locator.config.cube_mm * float(np.clip(scale, *CUBE_SCALES))
+        crop = self.locator.crop(depth_mm, intrinsics, centre, out=self._img, fine=self._fine, cube_mm=cube)
+        lat["crops"] += (time.perf_counter() - t) * 1e3
+        return crop
 
     def _observe_cube(self, crop: HandCrop, joints: np.ndarray) -> None:
         """A posed frame while learning the hand's size: its palm's scale (against the model's,

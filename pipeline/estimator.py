@@ -16,12 +16,11 @@ Variants (a registry, so ``--variant hier_sa`` is a lookup):
                   PSO's joints, and the output is a real hand (the model's bone lengths, every
                   angle within its limits).
 
-Diagnostics for ``hhpe-eval`` (variant options of ``hier_sa`` and ``hybr_hier_sa``):
-``?skip=l1.ref1+l3.ref1`` leaves those refinement stages out of the cascade, and ``?oracle=0+1``
-passes the ground truth of those layers on in place of the CNN's joints (the next layer crops
-around the true joints, and the layer itself is then scored as exact): how much of the error each
-stage or layer causes. An oracle variant needs the frame's ground truth in ``est.truth``, which
-only ``hhpe-eval`` sets; without it a frame is an :class:`HhpeError`.
+Each variant declares the options its spec may carry (``Estimator.options``:
+``hybr_hier_sa?generations=3``); :func:`create_estimator` parses them. The diagnostics of
+``hhpe-eval`` (``?oracle=``, ``?skip=``) are not run-time options: they live in
+:mod:`hhpe.pipeline.diagnostics`, which builds them on these classes through two hooks,
+:meth:`HierSA._pass_on` and :meth:`HierSA._select_stages`.
 
 The hand's size (``?cube_scale=``, ``hier_sa`` and ``hybr_hier_sa``): the networks were trained
 on crops of a ``crop.cube_mm`` cube, so a hand much bigger or smaller than the model hand fills
@@ -65,11 +64,12 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
 from hhpe.models.camera import Intrinsics
-from hhpe.models.hand import DEFAULT_SHAPE, HAND_SIDES, LAYER_JOINTS, mirror_x
+from hhpe.models.hand import DEFAULT_SHAPE, HAND_SIDES
 from hhpe.pipeline.attention import (
     CONTEXT,
     attend,
@@ -174,6 +174,28 @@ class ModelSet:
         return self._sessions[name]
 
 
+def _flag(v: str) -> bool:
+    if v not in ("0", "1"):
+        raise ValueError(v)
+    return v == "1"
+
+
+def _scale_option(v: str) -> float | str:
+    return v if v == "auto" else float(v)
+
+
+#: What ``hhpe.pipeline.diagnostics`` adds to a spec; create_estimator says so when given one.
+DIAGNOSTIC_OPTIONS = ("oracle", "skip")
+#: The partial PSO's options (fields of PSOConfig) of ``hybr_hier_sa``, parsed.
+PSO_OPTIONS: dict[str, Callable[[str], object]] = {
+    "particles": int, "generations": int, "seed": int,
+    **{k: _flag for k in ("data", "surface", "collision", "temporal")},
+    **{k: float for k in ("data_weight", "data_finger_weight", "data_sigma_mm", "data_tau_mm",
+                          "collision_sigma_mm", "temporal_sigma")},
+    "data_points": int,
+}
+
+
 @dataclass(frozen=True)
 class Estimate:
     """One frame's result. ``joints_mm`` (21, 3) float32 camera frame, NaN when ``no_hand`` or
@@ -218,6 +240,13 @@ class Estimator:
     name = "estimator"
     required: tuple[str, ...] = ()
     uses_fine = False   # whether the variant's networks read the fine crop (when the models have one)
+    #: the options a spec of this variant may carry (``name?key=value``): key → parser of the value
+    options: ClassVar[dict[str, Callable[[str], object]]] = {}
+
+    @classmethod
+    def configure(cls, options: dict) -> dict:
+        """Parsed ``options`` → keyword arguments of the constructor (ValueError: a bad combination)."""
+        return options
 
     def __init__(self, models: ModelSet | None = None, locate: LocateConfig = DEFAULT_LOCATE, *,
                  hand: str = "right", cube_scale: float | str = 1.0) -> None:
@@ -228,9 +257,6 @@ class Estimator:
         #: the hand model of the networks' side (the PSO fits it)
         self.shape = DEFAULT_SHAPE.with_side(self.models.hand)
         self.mirror = HandMirror() if hand != self.models.hand else None
-        self._truth_seen: np.ndarray | None = None
-        #: the frame's true joints (21, 3), camera frame mm: an oracle variant's input, set by hhpe-eval
-        self.truth: np.ndarray | None = None
         crop = self.models.manifest["crop"]
         if float(crop["cube_mm"]) != locate.cube_mm:
             locate = LocateConfig(**{**locate.__dict__, "cube_mm": float(crop["cube_mm"])})
@@ -251,12 +277,10 @@ class Estimator:
             DepthFrameError: ``depth_mm`` is not a uint16 image of the intrinsics' size.
         """
         if self.mirror is None:
-            self._truth_seen = self.truth
             return self._estimate_frame(depth_mm, intrinsics, deadline, {}, time.perf_counter())
         t0 = time.perf_counter()
         check_depth(depth_mm, intrinsics)
         depth_mm, intrinsics = self.mirror.depth_in(depth_mm, intrinsics)
-        self._truth_seen = None if self.truth is None else mirror_x(self.truth)
         lat = {"mirror": (time.perf_counter() - t0) * 1e3}
         est = self._estimate_frame(depth_mm, intrinsics, deadline, lat, t0)
         t = time.perf_counter()
@@ -394,9 +418,10 @@ class HierSA(Estimator):
     required = ("hier_sa.init", "hier_sa.ref0", "hier_sa.l1", "hier_sa.l2", "hier_sa.l3")
     uses_fine = True
 
+    options: ClassVar[dict[str, Callable[[str], object]]] = {"cube_scale": _scale_option}
+
     def __init__(self, models: ModelSet | None = None, locate: LocateConfig = DEFAULT_LOCATE, *,
-                 oracle: tuple[int, ...] = (), skip: tuple[str, ...] = (), hand: str = "right",
-                 cube_scale: float | str = 1.0) -> None:
+                 hand: str = "right", cube_scale: float | str = 1.0) -> None:
         super().__init__(models, locate, hand=hand, cube_scale=cube_scale)
         m = self.models.manifest
         n = self.size
@@ -416,13 +441,7 @@ class HierSA(Estimator):
         for layer, names in self._stages.items():
             while self.models.has(f"hier_sa.l{layer}.ref{len(names)}"):
                 names.append(f"hier_sa.l{layer}.ref{len(names)}")
-        refinements = {n[len("hier_sa."):] for names in self._stages.values() for n in names[1:]}
-        for stage in skip:
-            if stage not in refinements:
-                raise HhpeError(f"skip={stage!r}: not a refinement stage of these models (they have "
-                                f"{', '.join(sorted(refinements)) or 'none'})")
-        self._stages = {layer: [n for n in names if n[len("hier_sa."):] not in skip]
-                        for layer, names in self._stages.items()}
+        self._stages = self._select_stages(self._stages)
         for names in self._stages.values():
             for name in names[1:]:
                 self.models.session(name)
@@ -438,10 +457,6 @@ class HierSA(Estimator):
                                          f"shape {inputs['context']}; this run time makes {CONTEXT} values")
                     self._context_stages.add(name)
         self._ctx = np.empty((5, CONTEXT), dtype=np.float32)
-        if not set(oracle) <= {0, 1, 2, 3}:
-            raise HhpeError(f"oracle={'+'.join(map(str, oracle))}: layers are 0-3")
-        self.oracle = tuple(sorted(set(oracle)))
-        self._truth_crop: np.ndarray | None = None   # the truth in this frame's crop coordinates
         self._half = np.empty((1, 1, n // 2, n // 2), dtype=np.float32)
         self._quarter = np.empty((1, 1, n // 4, n // 4), dtype=np.float32)
         self._A6 = np.empty((6, 2, 3))
@@ -474,22 +489,19 @@ class HierSA(Estimator):
             return None
         return palm_scale(self.shape.palm, palm) / (crop.cube_mm / self.locator.config.cube_mm)
 
-    @property
-    def needs_truth(self) -> bool:
-        """Whether each frame's ground truth must be given in ``truth`` (an oracle variant)."""
-        return bool(self.oracle)
+    def _select_stages(self, stages: dict[int, list[str]]) -> dict[int, list[str]]:
+        """The networks each finger layer runs, of those the models have (``{layer: [name, ...]}``,
+        the initialiser first): all of them; a diagnostic leaves some out."""
+        return stages
+
+    def _pass_on(self, layer: int, joints_crop: np.ndarray, crop: HandCrop | None) -> np.ndarray:
+        """What of layer ``layer``'s CNN joints (crop coordinates) goes on (to the PSO, the next
+        layer): the joints themselves; a diagnostic passes on others (``crop`` None: the raw
+        cascade of :meth:`_pose`)."""
+        return joints_crop
 
     def _estimate(self, crop: HandCrop, lat: dict[str, float], deadline: float | None,
                   degraded: list[str]) -> np.ndarray:
-        if self.oracle:
-            if self._truth_seen is None:
-                raise HhpeError(f"variant {self.name!r} passes on the ground truth of layers "
-                                f"{self.oracle} and was given none (only hhpe-eval sets est.truth)")
-            self._truth_crop = crop.to_crop(np.asarray(self._truth_seen, np.float64))
-            rows = [j for layer in self.oracle for j in LAYER_JOINTS[layer]]
-            if not np.all(np.isfinite(self._truth_crop[rows])):
-                raise HhpeError(f"variant {self.name!r}: the frame's ground truth lacks joints of layers "
-                                f"{self.oracle} (the source does not label them)")
         fine = None if crop.fine is None else crop.fine[None, None]
         out = self._layers(crop.image[None, None], fine, lat, crop, deadline, degraded)
         return self._finish(out, crop, any(d.startswith("layers_") for d in degraded))
@@ -502,10 +514,9 @@ class HierSA(Estimator):
     def _layers(self, x: np.ndarray, fine: np.ndarray | None, lat: dict[str, float], crop: HandCrop | None,
                 deadline: float | None, degraded: list[str]) -> np.ndarray:
         s0, theta = self._layer0(x, lat)
-        oracle = self.oracle if crop is not None else ()
-        if 0 in oracle:
-            s0 = self._truth_crop[list(LAYER_JOINTS[0])]
-            theta = float(in_plane_angle(s0[0, :2], s0[3, :2]))
+        passed = self._pass_on(0, s0, crop)
+        if passed is not s0:
+            s0, theta = passed, float(in_plane_angle(passed[0, :2], passed[3, :2]))
         s0 = self._constrain(0, s0, crop, lat, deadline, degraded)
         out = np.empty((21, 3))
         out[:6] = s0
@@ -534,8 +545,7 @@ class HierSA(Estimator):
                 nxt = np.empty((5, 3))
                 from_attended(A, b, prev, res, nxt)
                 prev = nxt
-            if layer in oracle:
-                prev = self._truth_crop[list(LAYER_JOINTS[layer])]
+            prev = self._pass_on(layer, prev, crop)
             prev = np.ascontiguousarray(self._constrain(layer, prev, crop, lat, deadline, degraded))
             out[5 * layer + 1: 5 * layer + 6] = prev
         return out
@@ -633,12 +643,19 @@ class HybrHierSA(HierSA):
     """
 
     name = "hybr_hier_sa"
+    options: ClassVar[dict[str, Callable[[str], object]]] = {**HierSA.options, "hand_scale": _scale_option,
+                                                             **PSO_OPTIONS}
+
+    @classmethod
+    def configure(cls, options: dict) -> dict:
+        """The PSO's options become one PSOConfig (``pso``)."""
+        pso = {k: options.pop(k) for k in list(options) if k in PSO_OPTIONS}
+        return {**options, **({"pso": PSOConfig(**pso)} if pso else {})}
 
     def __init__(self, models: ModelSet | None = None, locate: LocateConfig = DEFAULT_LOCATE, *,
                  pso: PSOConfig = DEFAULT_PSO, hand_scale: float | str = 1.0, scale_frames: int = 30,
-                 oracle: tuple[int, ...] = (), skip: tuple[str, ...] = (), hand: str = "right",
-                 cube_scale: float | str = 1.0) -> None:
-        super().__init__(models, locate, oracle=oracle, skip=skip, hand=hand, cube_scale=cube_scale)
+                 hand: str = "right", cube_scale: float | str = 1.0) -> None:
+        super().__init__(models, locate, hand=hand, cube_scale=cube_scale)
         if not (hand_scale == "auto" or (isinstance(hand_scale, (int, float)) and 0.5 <= hand_scale <= 2.0)):
             raise HhpeError(f"hand_scale must be 'auto' or a number in [0.5, 2], got {hand_scale!r}")
         self.pso = PartialPSO(pso, self.shape)
@@ -723,71 +740,47 @@ ESTIMATORS: dict[str, Callable[..., Estimator]] = {
 
 
 def register_estimator(name: str) -> Callable:
-    def deco(factory):
-        ESTIMATORS[name] = factory
-        return factory
+    """A decorator that registers an :class:`Estimator` subclass as variant ``name``."""
+    def deco(cls: type[Estimator]) -> type[Estimator]:
+        if not (isinstance(cls, type) and issubclass(cls, Estimator)):
+            raise TypeError(f"register_estimator({name!r}): {cls!r} is not an Estimator subclass")
+        ESTIMATORS[name] = cls
+        return cls
     return deco
 
 
 def available_variants(models: ModelSet | None = None) -> list[str]:
     """The variants whose networks are all in ``models`` (default: the shipped ones)."""
     models = models or ModelSet()
-    return [n for n, f in sorted(ESTIMATORS.items()) if all(models.has(r) for r in getattr(f, "required", ()))]
-
-
-def _flag(v: str) -> bool:
-    if v not in ("0", "1"):
-        raise ValueError(v)
-    return v == "1"
-
-
-def _layers_list(v: str) -> tuple[int, ...]:
-    return tuple(int(x) for x in v.split("+"))
-
-
-#: Options a variant spec may carry (``hybr_hier_sa?hand_scale=auto&generations=3``), parsed.
-VARIANT_OPTIONS: dict[str, Callable[[str], object]] = {
-    "hand_scale": lambda v: v if v == "auto" else float(v),
-    "cube_scale": lambda v: v if v == "auto" else float(v),
-    "particles": int, "generations": int, "seed": int,
-    **{k: _flag for k in ("data", "surface", "collision", "temporal")},
-    **{k: float for k in ("data_weight", "data_finger_weight", "data_sigma_mm", "data_tau_mm",
-                          "collision_sigma_mm", "temporal_sigma")},
-    "data_points": int,
-    "oracle": _layers_list, "skip": lambda v: tuple(filter(None, v.split("+"))),
-}
-_PSO_OPTIONS = ("particles", "generations", "seed", "data", "surface", "collision", "temporal", "data_weight",
-                "data_finger_weight", "data_sigma_mm", "data_tau_mm", "collision_sigma_mm", "temporal_sigma",
-                "data_points")
-#: The variants that take each option.
-_OPTION_VARIANTS = {**{k: ("hybr_hier_sa",) for k in ("hand_scale", *_PSO_OPTIONS)},
-                    **{k: ("hier_sa", "hybr_hier_sa") for k in ("oracle", "skip", "cube_scale")}}
+    return [n for n, cls in sorted(ESTIMATORS.items()) if all(models.has(r) for r in cls.required)]
 
 
 def parse_variant(spec: str) -> tuple[str, dict]:
-    """``name?key=value&...`` → (name, keyword arguments of its factory). Raises HhpeError."""
+    """``name?key=value&...`` → (name, keyword arguments of its class), from the options the
+    variant's class declares (``options``, then ``configure``). Raises VariantOptionError, naming
+    the option, or HhpeError for an unknown variant."""
     name, _, query = spec.partition("?")
     if name not in ESTIMATORS:
         raise HhpeError(f"unknown variant {name!r}; known: {', '.join(sorted(ESTIMATORS))}")
-    kwargs: dict = {}
-    pso: dict = {}
+    cls = ESTIMATORS[name]
+    parsed: dict = {}
     for item in filter(None, query.split("&")):
         key, eq, value = item.partition("=")
-        if not eq or key not in VARIANT_OPTIONS:
-            raise HhpeError(f"variant {spec!r}: unknown option {item!r}; known: {', '.join(VARIANT_OPTIONS)}")
-        if name not in _OPTION_VARIANTS[key]:
-            raise HhpeError(f"variant {spec!r}: {name} does not take {key}")
+        if not eq:
+            raise VariantOptionError(f"variant {spec!r}: {item!r} is not key=value")
+        if key not in cls.options:
+            takes = ", ".join(cls.options) or "no options"
+            diagnostic = (f"; {key}= is an hhpe-eval diagnostic (hhpe.pipeline.diagnostics), not a run-time "
+                          "option" if key in DIAGNOSTIC_OPTIONS else "")
+            raise VariantOptionError(f"variant {spec!r}: {name} does not take {key} (it takes {takes}){diagnostic}")
         try:
-            parsed = VARIANT_OPTIONS[key](value)
+            parsed[key] = cls.options[key](value)
         except ValueError:
-            raise HhpeError(f"variant {spec!r}: {key}={value!r} is not valid") from None
-        (pso if key in _PSO_OPTIONS else kwargs)[key] = parsed
-    if pso:
-        try:
-            kwargs["pso"] = PSOConfig(**pso)
-        except ValueError as e:
-            raise HhpeError(f"variant {spec!r}: {e}") from None
-    return name, kwargs
+            raise VariantOptionError(f"variant {spec!r}: {key}={value!r} is not valid") from None
+    try:
+        return name, cls.configure(parsed)
+    except ValueError as e:
+        raise VariantOptionError(f"variant {spec!r}: {e}") from None
 
 
 def create_estimator(name: str, models: ModelSet | None = None, **kwargs) -> Estimator:

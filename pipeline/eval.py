@@ -246,7 +246,8 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
     OverlayError when the folder cannot be written, before any frame is estimated; an error when
     a labelled source has a frame without labels).
     """
-    from hhpe.pipeline.estimator import ModelSet, create_estimator
+    from hhpe.pipeline.diagnostics import Diagnostic, create_diagnostic
+    from hhpe.pipeline.estimator import ModelSet
     from hhpe.pipeline.fit import FitMeasure, summarise
     from hhpe.pipeline.mirror import hand_in_view
     from hhpe.pipeline.overlay import frame_overlay, overlay_dir, render_fit_overlay, slug, write_overlay
@@ -260,7 +261,7 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
     n = len(src) if frames is None else min(frames, len(src))
     models = ModelSet(models_dir)
     hand = hand_in_view(src, hand)
-    estimators = {v: create_estimator(v, models, hand=hand) for v in variants}
+    estimators = {v: create_diagnostic(v, models, hand=hand) for v in variants}
     overlay_dirs = ({v: overlay_dir(Path(overlay) / slug(source_uri) / slug(v)) for v in variants}
                     if overlay is not None else {})
     overlays = fit_overlays = 0
@@ -294,7 +295,7 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
             truth_fits.append(fit_measure.hand(f.depth_mm, f.intrinsics, joints_mm=f.joints_mm, centre_mm=centre,
                                                hand=hand, hand_scale=f.extras.get("hand_scale")))
         for v, est in estimators.items():
-            if getattr(est, "needs_truth", False):
+            if isinstance(est, Diagnostic):
                 est.truth = f.joints_mm      # an oracle variant (``hier_sa?oracle=0``)
             if independent:
                 est.forget_hand()

@@ -593,9 +593,6 @@ class Stream:
             if notice:
                 notify(notice)
             self.estimator = create_estimator(self.variant, ModelSet(config.models), hand=self.hand)
-            if getattr(self.estimator, "needs_truth", False):
-                raise StreamError(f"variant {self.variant!r} passes on the ground truth (oracle=): "
-                                  "an hhpe-eval diagnostic, not for a stream")
             self.takes_deadline = "deadline" in inspect.signature(self.estimator).parameters
             self.publisher = ZmqPublisher(config.zmq_bind, insecure=config.zmq_insecure,
                                           curve_secret_key=config.zmq_curve_key)

@@ -196,21 +196,24 @@ def test_oracle_and_skip_variants_say_where_the_error_comes_from(tmp_path):
     ("holi?oracle=0", "holi does not take oracle"), ("hier_sa?generations=3", "hier_sa does not take generations"),
 ])
 def test_bad_diagnostic_options_are_errors_naming_them(spec, says):
-    from hhpe.pipeline.estimator import create_estimator
-    from hhpe.replay.errors import HhpeError
+    from hhpe.pipeline.diagnostics import create_diagnostic
+    from hhpe.pipeline.estimator import VariantOptionError, create_estimator
 
-    with pytest.raises(HhpeError, match=says):
-        create_estimator(spec)
+    with pytest.raises(VariantOptionError, match=says):
+        create_diagnostic(spec)
+    # The run time takes no diagnostic, and says it is one.
+    if "oracle" in spec or "skip" in spec:
+        with pytest.raises(VariantOptionError, match="hhpe-eval diagnostic"):
+            create_estimator(spec)
 
 
 def test_an_oracle_variant_without_ground_truth_is_an_error_not_a_guess():
-    from hhpe.pipeline.estimator import create_estimator
-    from hhpe.replay.errors import HhpeError
+    from hhpe.pipeline.diagnostics import OracleError, create_diagnostic
     from hhpe.replay.sources import open_source
 
     f = open_source("synthetic:nyu-test?frames=1")[0]
-    est = create_estimator("hier_sa?oracle=1")
-    with pytest.raises(HhpeError, match="given none"):
+    est = create_diagnostic("hier_sa?oracle=1")
+    with pytest.raises(OracleError, match="given none"):
         est(f.depth_mm, f.intrinsics)
     est.truth = f.joints_mm
     assert est(f.depth_mm, f.intrinsics).status == "ok"

@@ -27,7 +27,7 @@ from test_oak import DEV, FakeDevices
 from hhpe.device import oak
 from hhpe.models.hand import mirror_x
 from hhpe.pipeline.client import subscribe
-from hhpe.pipeline.estimator import Estimate, HierSA, register_estimator
+from hhpe.pipeline.estimator import Estimate, HierSA, VariantOptionError, register_estimator
 from hhpe.pipeline.mirror import HandMirror
 from hhpe.pipeline.smooth import OneEuroParams
 from hhpe.pipeline.stream import (
@@ -631,5 +631,5 @@ def test_curve_encrypted_stream_reaches_a_subscriber_with_the_server_key(tmp_pat
 def test_an_oracle_variant_is_refused_by_the_stream(endpoint):
     """`hier_sa?oracle=…` needs each frame's ground truth: an hhpe-eval diagnostic, refused by name
     before the stream opens anything that would be left open."""
-    with pytest.raises(StreamError, match="oracle"):
+    with pytest.raises(VariantOptionError, match="oracle= is an hhpe-eval diagnostic"):
         Stream(_config("replay:nyu", endpoint, variant="hier_sa?oracle=0"))

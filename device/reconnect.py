@@ -157,6 +157,7 @@ class ReconnectingSource(Source):
         self.policy = reconnect
         self.frame_timeout_s = frame_timeout_s
         self.first_frame_timeout_s = first_frame_timeout_s
+        self.live = True
         self.on_status = on_status
         self._stop = threading.Event()
         self._lock = threading.Lock()

@@ -280,7 +280,7 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
     truth = np.full((n, 21, 3), np.nan)
     hidden = np.zeros((n, 21), bool)
     # Frames drawn independently (the synthetic test sets): no frame's pose informs the next.
-    independent = getattr(src, "mode", "sequence") == "iid"
+    independent = src.independent
     t0 = time.time()
     for i in range(n):
         f = src[i]

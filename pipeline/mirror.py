@@ -21,6 +21,7 @@ from hhpe.models.hand import HAND_SIDES, mirror_pose
 
 if TYPE_CHECKING:
     from hhpe.pipeline.estimator import Estimate
+    from hhpe.replay.sources import Source
 
 
 #: The hand to expect when neither the user nor the source says (NYU's and MSRA's subjects, and
@@ -28,13 +29,12 @@ if TYPE_CHECKING:
 DEFAULT_HAND = "right"
 
 
-def hand_in_view(source: object, given: str | None = None) -> str:
+def hand_in_view(source: Source, given: str | None = None) -> str:
     """The hand an estimator should expect: ``given`` (``--hand``), else the source's own
     (``Source.hand``, where it knows), else ``DEFAULT_HAND``."""
     if given is not None:
         return given
-    hand = getattr(source, "hand", "unknown")
-    return hand if hand in HAND_SIDES else DEFAULT_HAND
+    return source.hand if source.hand in HAND_SIDES else DEFAULT_HAND
 
 
 class HandMirror:

@@ -552,7 +552,7 @@ class Stream:
             live = parse_uri(config.source).scheme in LIVE_SCHEMES
             self.source = open_source(config.source)
             self._closers.append(self.source.close)
-            if getattr(self.source, "notice", None):
+            if self.source.notice:
                 notify(self.source.notice)
             self.indexed = isinstance(self.source, IndexedSource)
             if config.preload:
@@ -575,10 +575,10 @@ class Stream:
             if not self.source.fps:
                 notify(f"{config.source}: no recorded frame rate; assuming {FALLBACK_FPS:g} fps")
             # Pace replays ourselves, unless the source already keeps its recorded timing.
-            self.paced = not (config.fast or live or getattr(self.source, "paced", False))
+            self.paced = not (config.fast or live or self.source.paced)
             self.realtime = not config.fast or live
             self.budgets = Budgets(config.budget_ms or 1e3 / self.fps, dict(config.stage_budget_ms))
-            if hasattr(self.source, "on_status"):   # a camera: its reconnects go on the stream
+            if self.source.live:   # a camera: its reconnects go on the stream
                 self.source.on_status = self._on_device_status
                 self._on_device_status(self.source.status)
             #: the hand in view: --hand, else the source's, else DEFAULT_HAND
@@ -611,10 +611,9 @@ class Stream:
         self.stats = StreamStats(self.budgets)
         self.slot = LatestFrameSlot(lossless=not self.realtime)
         self.smoother = OneEuroFilter(config.smooth) if config.smooth is not None else None
-        locator = getattr(self.estimator, "locator", None)
         self.rerun_worker = None if self.rerun is None else RerunWorker(
             self.rerun, lossless=not self.realtime, stats=self.stats, budget_ms=self.budgets.total_ms,
-            cube_mm=locator.config.cube_mm if locator is not None else 300.0)
+            cube_mm=self.estimator.locator.config.cube_mm)
         self._producer = threading.Thread(target=self._guard, args=(self._produce,), name="hhpe-producer",
                                           daemon=True)
         self._consumer = threading.Thread(target=self._guard, args=(self._consume,), name="hhpe-estimator",
@@ -866,7 +865,7 @@ class Stream:
         error = mean_joint_error(joints, truth) if truth is not None and has_joints else None
         raw_error = mean_joint_error(raw, truth) if truth is not None and raw is not None else None
         degraded = list(est.degraded)
-        energy = tuple(getattr(est, "pso_energy", ()) or ())
+        energy = tuple(est.pso_energy)
         lat["total"] = (time.perf_counter() - arrival.handed_over_s) * 1e3
         if lat["total"] > budget:
             degraded.append("over_budget")
@@ -881,9 +880,8 @@ class Stream:
             header["error_mm"] = round(error, 3)
         if degraded:
             header["degraded"] = degraded
-        reason = getattr(est, "reason", None)
-        if status == "no_pose" and isinstance(reason, str) and reason:
-            header["reason"] = reason[:500]
+        if status == "no_pose" and est.reason:
+            header["reason"] = est.reason[:500]
         if energy:   # per layer, in the order the estimator gives them; non-finite ones left out
             header["pso_energy"] = {f"layer{i}": float(e) for i, e in enumerate(energy) if math.isfinite(e)}
         t = time.perf_counter()

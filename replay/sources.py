@@ -43,6 +43,14 @@ class Source(abc.ABC):
     name: str = "source"
     fps: float | None = None
     hand: str = "unknown"
+    #: a line for the user about what plays (a bundled clip, a recording cut short), or None
+    notice: str | None = None
+    #: whether the source keeps its recorded timing itself (the stream then does not pace it)
+    paced: bool = False
+    #: whether its frames are drawn independently (no frame's pose informs the next: a test set)
+    independent: bool = False
+    #: a camera: it reports a ``DeviceStatus`` (``status``) and calls ``on_status`` on each change
+    live: bool = False
 
     @abc.abstractmethod
     def __iter__(self) -> Iterator[Frame]: ...
@@ -114,7 +122,8 @@ class PreloadedSource(IndexedSource):
         self.name = source.name
         self.fps = source.fps
         self.hand = source.hand
-        self.notice = getattr(source, "notice", None)
+        self.notice = source.notice
+        self.independent = source.independent
         why = "allowed"
         if max_bytes is None:
             avail = available_memory_bytes()

@@ -134,6 +134,7 @@ class SyntheticSource(IndexedSource):
         self.seed = int(seed)
         self.frames = int(frames)
         self.mode = mode
+        self.independent = mode == "iid"
         self.keyframe_every = keyframe_every
         self.hand = hand
         self._default_shape = DEFAULT_SHAPE.with_side(hand)

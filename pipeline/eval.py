@@ -16,6 +16,7 @@ the fit of the ground truth itself (``truth_fit``: what the measure gives a perf
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import shlex
 import sys
@@ -252,15 +253,26 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
     from hhpe.pipeline.mirror import hand_in_view
     from hhpe.pipeline.overlay import frame_overlay, overlay_dir, render_fit_overlay, slug, write_overlay
     from hhpe.pipeline.segment import DEFAULT_LOCATE, HandLocator, LocateConfig
-    from hhpe.replay.sources import open_source
+    from hhpe.replay.sources import IndexedSource, open_source
 
     if overlay_every < 1:
         raise HhpeError(f"overlay_every must be at least 1, got {overlay_every}")
 
     src = open_source(source_uri)
+    hand = hand_in_view(src, hand)
+    independent = src.independent
+    if not isinstance(src, IndexedSource):
+        # A replay read in order (a RealSense .bag): its first frames, read once.
+        in_order = src
+        try:
+            if in_order.live:
+                raise HhpeError(f"{source_uri}: a camera; hhpe-eval takes recorded frames (record them with "
+                                "hhpe-record, then evaluate the recording)")
+            src = list(itertools.islice(in_order, frames))
+        finally:
+            in_order.close()
     n = len(src) if frames is None else min(frames, len(src))
     models = ModelSet(models_dir)
-    hand = hand_in_view(src, hand)
     estimators = {v: create_diagnostic(v, models, hand=hand) for v in variants}
     overlay_dirs = ({v: overlay_dir(Path(overlay) / slug(source_uri) / slug(v)) for v in variants}
                     if overlay is not None else {})
@@ -280,7 +292,6 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
     truth = np.full((n, 21, 3), np.nan)
     hidden = np.zeros((n, 21), bool)
     # Frames drawn independently (the synthetic test sets): no frame's pose informs the next.
-    independent = src.independent
     t0 = time.time()
     for i in range(n):
         f = src[i]

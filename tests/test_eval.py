@@ -233,3 +233,17 @@ def test_wrong_hand_frames_count_centres_far_from_every_true_joint():
     assert wrong_hand_frames(centres, truth) == 1
     centres[3] = [0.0, -20.0, 600.0]                         # 110 mm from the one labelled joint
     assert wrong_hand_frames(centres, truth) == 2
+
+
+def test_a_replay_read_in_order_is_evaluated_on_its_first_frames():
+    """A RealSense recording has no random access: hhpe-eval reads its first frames once (and
+    closes it) instead of failing on len()."""
+    pytest.importorskip("pyrealsense2")
+    from pathlib import Path
+
+    from hhpe.pipeline.eval import evaluate
+
+    bag = Path(__file__).parent / "data" / "realsense_sw.bag"
+    r = evaluate(f"replay:bag:{bag}", ["hier_sa"], frames=2, progress=False)
+    assert r["frames"] == 2 and not r["labelled"]
+    assert r["variants"]["hier_sa"]["no_hand_frames"] + r["variants"]["hier_sa"]["fit"]["frames_fitted"] == 2

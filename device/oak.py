@@ -52,6 +52,7 @@ from hhpe.device.reconnect import (  # noqa: F401 (re-exported: hhpe.device.oak'
     ReconnectPolicy,
     float_option,
     policy_from_spec,
+    session_file,
 )
 from hhpe.models.camera import Intrinsics
 from hhpe.replay.errors import SourceError
@@ -310,15 +311,9 @@ class OakSource(ReconnectingSource):
             raise DeviceNotFoundError(f"{self.name}: no OAK with id {self.device_id}; found "
                                       f"{', '.join(d.device_id for d in devices)}")
 
-    def _mcap_path(self) -> Path | None:
-        if self.record_mcap is None:
-            return None
-        if self._sessions == 0:
-            return self.record_mcap
-        return self.record_mcap.with_suffix(f".{self._sessions}{self.record_mcap.suffix}")
-
     def _start_session(self) -> OakSession:
-        return self._open(self.device_id, self.config, self._mcap_path())
+        mcap = None if self.record_mcap is None else session_file(self.record_mcap, self._sessions)
+        return self._open(self.device_id, self.config, mcap)
 
     def _frame(self, session: OakSession, msg: Any, index: int) -> Frame:
         return frame_from_imgframe(msg, index=index, source=self.name)

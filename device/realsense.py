@@ -35,6 +35,10 @@ What a frame holds (see :func:`frame_from_rs`):
   ``dropped_before``: frames the camera numbered but never delivered just before this one (a gap in
   frame numbers); :attr:`RealSenseSource.dropped_frames` sums them.
 
+``RealSenseSource(record_sdk=PATH)`` also has the SDK record each session to its own file
+(``rs.config.enable_record_to_file``: a ROS 2 ``.db3`` from SDK 2.57 on, :func:`sdk_recording_suffix`),
+which ``replay:bag:PATH`` plays; ``hhpe-record --keep-sdk-recording`` uses it.
+
 ``replay:bag:FILE[?paced=0&hand=unknown]`` plays a recording of the SDK (the RealSense Viewer's
 ``.bag``, ROS 1; the ``.db3``, ROS 2 bag, that SDK 2.57 and later record) through its playback
 device: by default as fast as it is read (``set_real_time(False)``: no frame dropped; the stream
@@ -69,6 +73,7 @@ from hhpe.device.reconnect import (
     ReconnectPolicy,
     float_option,
     policy_from_spec,
+    session_file,
 )
 from hhpe.models.camera import Intrinsics
 from hhpe.replay.errors import DatasetFormatError, SourceError
@@ -85,10 +90,22 @@ FILTERS = ("spatial", "temporal", "holes")
 POLL_S = 0.1
 #: A replay that delivers nothing for this long, and has not ended, is stalled.
 REPLAY_STALL_S = 10.0
+#: The first SDK release that records ROS 2 ``.db3`` (and refuses ``.bag`` names); before it, ROS 1 ``.bag``.
+ROS2_RECORDING_SDK = (2, 57)
 
 
 class RealSenseUnavailableError(DeviceNotFoundError):
     """pyrealsense2 is not installed, or its native library cannot load."""
+
+
+def sdk_recording_suffix(version: str) -> str:
+    """The file extension SDK ``version`` (``pyrealsense2.__version__``, e.g. ``"2.59.1"``) records to:
+    ``.db3`` from 2.57 on (it refuses any other name), ``.bag`` before."""
+    try:
+        major_minor = tuple(int(v) for v in version.split(".")[:2])
+    except ValueError:
+        raise SourceError(f"realsense: cannot read the SDK's version {version!r}") from None
+    return ".db3" if major_minor >= ROS2_RECORDING_SDK else ".bag"
 
 
 def import_realsense() -> Any:
@@ -286,7 +303,7 @@ class RealSenseConfig:
 DEFAULT_CONFIG = RealSenseConfig()
 
 DeviceFinder = Callable[[], list[DeviceDescription]]
-SessionOpener = Callable[[str | None, RealSenseConfig], RealSenseSession]
+SessionOpener = Callable[[str | None, RealSenseConfig, Path | None], RealSenseSession]
 
 
 def _info(rs: Any, dev: Any, key: str) -> str:
@@ -327,29 +344,57 @@ def preset_value(sensor: Any, name: str) -> float:
     return known[key]
 
 
-def open_device(serial: str | None, config: RealSenseConfig) -> RealSenseSession:
+def depth_sensor_of(dev: Any) -> Any:
+    """The sensor of ``dev`` that has the ``depth_units`` option: the depth sensor.
+
+    Found by its option rather than ``first_depth_sensor()``, which a recording device
+    (``enable_record_to_file``) around a ``software_device`` does not answer. Raises ``SourceError``
+    when no sensor has the option.
+    """
+    rs = import_realsense()
+    for sensor in dev.query_sensors():
+        if sensor.supports(rs.option.depth_units):
+            return sensor
+    raise SourceError("realsense: the device has no depth sensor (no sensor with the depth_units option)")
+
+
+def open_device(serial: str | None, config: RealSenseConfig, record_to: Path | None = None, *,
+                device: Any = None) -> RealSenseSession:
     """Start the z16 depth stream of a RealSense camera (needs hardware).
 
+    Args:
+        serial: the camera's serial number; None for the first one found.
+        config: what to stream.
+        record_to: the SDK also records the session to this file (``enable_record_to_file``; its
+            extension must be :func:`sdk_recording_suffix`'s); complete once the session is closed.
+        device: an SDK device to stream from instead of finding one (``pipeline.set_device``): the
+            seam where tests hand in a ``software_device``.
+
     Raises:
-        SourceError: the SDK cannot start that stream (a mode the camera lacks, a busy device) or set
-            the preset.
+        SourceError: the SDK cannot start that stream (a mode the camera lacks, a busy device, a file it
+            cannot record to) or set the preset.
     """
     rs = import_realsense()
     name = f"realsense{':' + serial if serial else ''}"
     pipeline = rs.pipeline()
     cfg = rs.config()
-    if serial:
+    if device is not None:
+        pipeline.set_device(device)
+    elif serial:
         cfg.enable_device(serial)
     cfg.enable_stream(rs.stream.depth, config.width, config.height, rs.format.z16, config.fps)
+    if record_to is not None:
+        cfg.enable_record_to_file(str(record_to))
     try:
         profile = pipeline.start(cfg)
     except RuntimeError as e:
+        recording = f", recording to {record_to}" if record_to is not None else ""
         raise SourceError(f"{name}: the SDK could not start a {config.width}x{config.height} z16 depth stream at "
-                          f"{config.fps} fps ({str(e).splitlines()[0] if str(e) else type(e).__name__}); "
+                          f"{config.fps} fps{recording} ({str(e).splitlines()[0] if str(e) else type(e).__name__}); "
                           f"rs-enumerate-devices lists the modes") from None
     try:
         dev = profile.get_device()
-        sensor = dev.first_depth_sensor()
+        sensor = depth_sensor_of(dev)
         if config.preset:
             sensor.set_option(rs.option.visual_preset, preset_value(sensor, config.preset))
         info = {"kind": "realsense", "device_id": _info(rs, dev, "serial_number"), "name": _info(rs, dev, "name"),
@@ -379,10 +424,14 @@ class RealSenseSource(ReconnectingSource):
         find: lists cameras (default: :func:`find_devices`); a seam for tests.
         open_session: opens one (default: :func:`open_device`); a seam for tests, which hand in a
             :class:`RealSenseSession` around a ``software_device``'s frame queue.
+        record_sdk: the SDK also records the first session to this file (``enable_record_to_file``;
+            extension :func:`sdk_recording_suffix`), each later one, after a reconnect, to
+            ``NAME.1.db3``, ``NAME.2.db3``... (:func:`~hhpe.device.reconnect.session_file`).
 
     Attributes:
         status, status_history, device_info, reconnects: see ``ReconnectingSource``.
         dropped_frames: frames lost between delivered ones, over every session.
+        sdk_recordings: the files the SDK records to (with ``record_sdk``), one per session opened so far.
 
     Raises (at open):
         RealSenseUnavailableError: pyrealsense2 is missing or cannot load.
@@ -395,7 +444,7 @@ class RealSenseSource(ReconnectingSource):
     def __init__(self, serial: str | None = None, *, config: RealSenseConfig = DEFAULT_CONFIG,
                  reconnect: ReconnectPolicy = DEFAULT_RECONNECT, hand: str = "unknown",
                  on_status: Callable[[DeviceStatus], None] | None = None, find: DeviceFinder | None = None,
-                 open_session: SessionOpener | None = None) -> None:
+                 open_session: SessionOpener | None = None, record_sdk: str | Path | None = None) -> None:
         if hand not in SOURCE_HANDS:
             raise SourceError(f"realsense: hand must be one of {', '.join(SOURCE_HANDS)}, got {hand!r}")
         self.name = f"realsense:{serial}" if serial else "realsense"
@@ -403,6 +452,8 @@ class RealSenseSource(ReconnectingSource):
         self.fps = float(config.fps)
         self.hand = hand
         self.dropped_frames = 0
+        self.record_sdk = None if record_sdk is None else Path(record_sdk)
+        self.sdk_recordings: list[Path] = []
         # Looked up at call time, so a test can replace the module's functions for a whole CLI run.
         self._find = find or (lambda: find_devices())
         self._open = open_session or (lambda *args: open_device(*args))
@@ -422,7 +473,13 @@ class RealSenseSource(ReconnectingSource):
                                       f"{', '.join(d.device_id for d in devices)}")
 
     def _start_session(self) -> RealSenseSession:
-        return self._open(self.device_id, self.config)
+        if self.record_sdk is None:
+            return self._open(self.device_id, self.config, None)
+        # A failed open leaves no session: the next attempt records to the same name again.
+        path = session_file(self.record_sdk, self._sessions)
+        session = self._open(self.device_id, self.config, path)
+        self.sdk_recordings.append(path)
+        return session
 
     def _frame(self, session: RealSenseSession, msg: Any, index: int) -> Frame:
         self.dropped_frames += session.dropped_before

@@ -16,6 +16,7 @@ import threading
 from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal, Protocol
 
 from hhpe.replay.errors import SourceError
@@ -126,6 +127,13 @@ def policy_from_spec(spec: SourceSpec) -> ReconnectPolicy:
     return ReconnectPolicy(initial_delay_s=float_option(spec, "backoff", 0.5, minimum=0.0),
                            max_delay_s=float_option(spec, "max_backoff", 5.0, minimum=0.0),
                            max_attempts=attempts or None)
+
+
+def session_file(path: Path, session: int) -> Path:
+    """Where a device's own recording of session ``session`` (0 = the first) goes, given the first's
+    ``path``: ``NAME.EXT``, then ``NAME.1.EXT``, ``NAME.2.EXT``... after each reconnect (a new session
+    must not overwrite what the SDK recorded before the unplug)."""
+    return path if session == 0 else path.with_suffix(f".{session}{path.suffix}")
 
 
 class DeviceSession(Protocol):

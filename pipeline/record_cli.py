@@ -1,10 +1,11 @@
 """``hhpe-record`` and ``hhpe-listen``. Each reports hhpe's typed errors once, in one line, exit code 2.
 
-- ``hhpe-record --source URI --out DIR [--frames N] [--mcap | --no-mcap]`` records any source
-  to hhpe's recording format (``replay:DIR`` plays it back). From an OAK it also records
-  depthai's own ``DIR.mcap`` next to it, with its sidecar ``DIR.mcap.json``
+- ``hhpe-record --source URI --out DIR [--frames N] [--mcap | --no-mcap] [--keep-sdk-recording]``
+  records any source to hhpe's recording format (``replay:DIR`` plays it back). From an OAK it
+  also records depthai's own ``DIR.mcap`` next to it, with its sidecar ``DIR.mcap.json``
   (``replay:DIR.mcap`` plays that); ``--mcap`` does the same for any other source, through a
-  host-only depthai pipeline.
+  host-only depthai pipeline. From a RealSense, ``--keep-sdk-recording`` also has the SDK record
+  its own ``DIR/realsense.db3`` (``replay:bag:DIR/realsense.db3`` plays it), named in meta.json.
 - ``hhpe-listen [--endpoint E] [--count N] [--out FILE.jsonl] [--timeout S] [--server-key PUB]``
   subscribes to ``hhpe-stream``'s ZeroMQ messages and prints one line per message, or records
   them as JSON lines; ``--server-key`` for a publisher with CURVE (``hhpe-keys``).
@@ -19,12 +20,19 @@ import sys
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
 from hhpe.pipeline.cli import run_cli as _run
 from hhpe.replay.errors import HhpeError
 from hhpe.replay.sources import SOURCE_HANDS
+
+#: The RealSense SDK's own recording inside the recording directory (``--keep-sdk-recording``):
+#: ``DIR/realsense.db3``, after a reconnect ``DIR/realsense.1.db3``, ...
+SDK_RECORDING_STEM = "realsense"
+#: meta.json's ``device`` key that lists them (names relative to the directory).
+SDK_RECORDINGS_KEY = "sdk_recordings"
 
 
 def mcap_path_for(out: Path) -> Path:
@@ -33,7 +41,8 @@ def mcap_path_for(out: Path) -> Path:
 
 
 class RecordError(HhpeError):
-    """A frame that cannot join the recording (e.g. the intrinsics changed mid-way)."""
+    """What was asked cannot be recorded: a bad option, or a frame that cannot join the recording
+    (e.g. the intrinsics changed mid-way)."""
 
 
 class _Terminated(Exception):
@@ -88,11 +97,47 @@ class _StopRequest:
 
 # -- hhpe-record ------------------------------------------------------------------------------
 
-def _open_for_recording(uri: str, out: Path, *, mcap: bool | None) -> tuple[Any, Path | None, bool]:
-    """(source, mcap path or None, whether the source itself records the mcap)."""
+@dataclass(frozen=True)
+class _Opened:
+    source: Any
+    mcap_path: Path | None         # where the .mcap goes, or None
+    device_records_mcap: bool      # the source (an OAK) records the .mcap itself
+    sdk_recordings: list[Path] | None   # the RealSense SDK's files (the source's live list), or None
+
+
+def _report_status(status: Any) -> None:
+    if status.state in ("reconnecting", "lost"):
+        print(f"hhpe-record: {status.message}", file=sys.stderr)
+
+
+def _open_realsense(spec: Any, out: Path, *, keep_sdk: bool) -> Any:
+    """A RealSenseSource; with ``keep_sdk`` the SDK records to ``out/realsense.db3`` (``out`` is created,
+    and removed again when the camera cannot be opened)."""
+    from hhpe.device.realsense import RealSenseSource, config_from_spec, import_realsense, sdk_recording_suffix
+
+    config, policy, hand = config_from_spec(spec)
+    record_sdk = None
+    created = False
+    if keep_sdk:
+        record_sdk = out / (SDK_RECORDING_STEM + sdk_recording_suffix(getattr(import_realsense(), "__version__", "")))
+        created = not out.exists()
+        out.mkdir(parents=True, exist_ok=True)
+    try:
+        return RealSenseSource(spec.path, config=config, reconnect=policy, hand=hand, on_status=_report_status,
+                               record_sdk=record_sdk)
+    except BaseException:
+        if created and not any(out.iterdir()):
+            out.rmdir()
+        raise
+
+
+def _open_for_recording(uri: str, out: Path, *, mcap: bool | None, keep_sdk: bool) -> _Opened:
     from hhpe.replay.sources import open_source, parse_uri
 
     spec = parse_uri(uri)
+    if keep_sdk and spec.scheme != "realsense":
+        raise RecordError(f"--keep-sdk-recording needs a live RealSense source (realsense or realsense:SERIAL), "
+                          f"got {uri}")
     is_oak = spec.scheme == "oak"
     path = mcap_path_for(out) if mcap or (is_oak and mcap is None) else None
     if path is not None and path.exists():
@@ -103,14 +148,12 @@ def _open_for_recording(uri: str, out: Path, *, mcap: bool | None) -> tuple[Any,
         from hhpe.device.oak import OakSource, config_from_spec
 
         config, policy = config_from_spec(spec)
-
-        def report(status: Any) -> None:
-            if status.state in ("reconnecting", "lost"):
-                print(f"hhpe-record: {status.message}", file=sys.stderr)
-
-        source = OakSource(spec.path, config=config, reconnect=policy, record_mcap=path, on_status=report)
-        return source, path, True
-    return open_source(uri), path, False
+        source = OakSource(spec.path, config=config, reconnect=policy, record_mcap=path, on_status=_report_status)
+        return _Opened(source, path, True, None)
+    if spec.scheme == "realsense":
+        source = _open_realsense(spec, out, keep_sdk=keep_sdk)
+        return _Opened(source, path, False, source.sdk_recordings if keep_sdk else None)
+    return _Opened(open_source(uri), path, False, None)
 
 
 def _record(args: argparse.Namespace) -> int:
@@ -126,24 +169,33 @@ def _record(args: argparse.Namespace) -> int:
     n = 0
     t0 = time.monotonic()
     with ExitStack() as stack, _StopRequest() as stop:
-        source, mcap_path, device_records = _open_for_recording(args.source, out, mcap=args.mcap)
+        opened = _open_for_recording(args.source, out, mcap=args.mcap, keep_sdk=args.keep_sdk_recording)
+        source, mcap_path, sdk_files = opened.source, opened.mcap_path, opened.sdk_recordings
         stack.callback(source.close)
         stop.source = source
         writer = mcap_writer = None
         first = None
+        listed = 0   # SDK recordings named in meta.json so far (a reconnect starts another)
         for frame in source:
             if writer is None:
                 first = frame
                 device = dict(getattr(source, "device_info", None) or getattr(source, "device", None) or {})
                 device.setdefault("source", args.source)
                 hand = args.hand or getattr(source, "hand", "unknown")
+                names = [p.name for p in sdk_files or ()]
+                if sdk_files is not None:
+                    device[SDK_RECORDINGS_KEY] = names
+                    listed = len(names)
                 writer = stack.enter_context(RecordingWriter(out, intrinsics=frame.intrinsics, fps=source.fps,
-                                                             device=device, hand=hand))
-                if mcap_path is not None and not device_records:
+                                                             device=device, hand=hand, beside=names))
+                if mcap_path is not None and not opened.device_records_mcap:
                     from hhpe.device.mcap import McapWriter
 
                     mcap_writer = stack.enter_context(McapWriter(mcap_path, fps=source.fps, device=device,
                                                                  hand=hand))
+            elif sdk_files is not None and len(sdk_files) != listed:
+                listed = len(sdk_files)
+                writer.update_device(**{SDK_RECORDINGS_KEY: [p.name for p in sdk_files]})
             try:
                 writer.write(frame)
             except ValueError as e:
@@ -158,7 +210,7 @@ def _record(args: argparse.Namespace) -> int:
         interrupted = stop.requested
         # Leaving the stack closes the writers, then the source (an OAK's .mcap gets its footer
         # when its pipeline stops).
-    if mcap_path is not None and device_records and first is not None and mcap_path.exists():
+    if mcap_path is not None and opened.device_records_mcap and first is not None and mcap_path.exists():
         from hhpe.device.mcap import write_sidecar
 
         write_sidecar(mcap_path, intrinsics=first.intrinsics, fps=source.fps,
@@ -167,6 +219,8 @@ def _record(args: argparse.Namespace) -> int:
     if not args.quiet and n >= 30:
         print(file=sys.stderr)
     extra = f" and {mcap_path}" if mcap_path is not None and mcap_path.exists() else ""
+    if sdk_files:
+        extra += f" and the SDK's {', '.join(map(str, sdk_files))}"
     print(f"recorded {n} frames from {args.source} to {out}{extra} in {dt:.1f} s"
           f"{' (interrupted)' if interrupted else ''}")
     if n == 0:
@@ -178,8 +232,9 @@ def _record(args: argparse.Namespace) -> int:
 def record_main(argv: Sequence[str] | None = None) -> int:
     """``hhpe-record --source URI --out DIR``: record a source to hhpe's recording format."""
     p = argparse.ArgumentParser(prog="hhpe-record", description=(
-        "Record any source (oak, oak:MXID, replay:..., synthetic:...) to hhpe's recording format, "
-        "which replay:DIR plays back. From an OAK, depthai's own DIR.mcap is recorded next to it."))
+        "Record any source (oak, oak:MXID, realsense, realsense:SERIAL, replay:..., synthetic:...) to hhpe's "
+        "recording format, which replay:DIR plays back. From an OAK, depthai's own DIR.mcap is recorded next "
+        "to it; from a RealSense, --keep-sdk-recording keeps the SDK's own file too."))
     p.add_argument("--source", required=True, help="source URI, e.g. oak or synthetic:oak?frames=300")
     p.add_argument("--out", required=True, help="directory to create (must not exist or be empty)")
     p.add_argument("--frames", type=int, default=None, help="stop after N frames (default: end of source or Ctrl-C)")
@@ -187,6 +242,11 @@ def record_main(argv: Sequence[str] | None = None) -> int:
     g.add_argument("--mcap", dest="mcap", action="store_true", default=None,
                    help="also record DIR.mcap through depthai (default for OAK sources)")
     g.add_argument("--no-mcap", dest="mcap", action="store_false", help="do not record the .mcap")
+    p.add_argument("--keep-sdk-recording", action="store_true",
+                   help="realsense sources only: the RealSense SDK also records the camera to its own file, "
+                        "DIR/realsense.db3 (a ROS 2 bag; .bag with SDKs before 2.57), which "
+                        "replay:bag:DIR/realsense.db3 plays; after a reconnect DIR/realsense.1.db3, and so on; "
+                        "meta.json's device.sdk_recordings names them")
     p.add_argument("--hand", choices=SOURCE_HANDS, default=None,
                    help="the hand in view, recorded in meta.json (replays then default to it; default: what "
                         "the source says, else unknown)")

@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Collection
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -95,6 +96,10 @@ def joints_from_json(value: Any) -> np.ndarray | None:
     return out
 
 
+def _meta_text(meta: dict) -> str:
+    return json.dumps(meta, indent=2, allow_nan=False) + "\n"
+
+
 class RecordingWriter:
     """Writes frames to a new recording directory (see the module docstring).
 
@@ -104,26 +109,29 @@ class RecordingWriter:
         fps: nominal frame rate, or None when unknown.
         device: free-form JSON-serialisable description of the camera.
         hand: the hand the frames show, ``right``, ``left`` or ``unknown``.
+        beside: names of files that another recorder writes into the directory next to ours (the
+            RealSense SDK's own recording, ``hhpe-record --keep-sdk-recording``); they may exist already.
 
     Raises:
-        RecordingExistsError: ``directory`` is a file or a non-empty directory.
+        RecordingExistsError: ``directory`` is a file, or a directory holding anything but ``beside``.
         ValueError: ``fps`` or ``hand`` is not valid.
         TypeError: ``device`` is not JSON-serialisable.
         OSError: a file cannot be written.
     """
 
     def __init__(self, directory: str | Path, *, intrinsics: Intrinsics, fps: float | None = None,
-                 device: dict | None = None, hand: str = "unknown") -> None:
+                 device: dict | None = None, hand: str = "unknown", beside: Collection[str] = ()) -> None:
         self.directory = Path(directory)
         if hand not in SOURCE_HANDS:
             raise ValueError(f"hand must be one of {', '.join(SOURCE_HANDS)}, got {hand!r}")
-        if self.directory.exists() and (not self.directory.is_dir() or any(self.directory.iterdir())):
+        if self.directory.exists() and (not self.directory.is_dir()
+                                        or any(e.name not in beside for e in self.directory.iterdir())):
             raise RecordingExistsError(f"{self.directory}: exists and is not an empty directory; "
                                        f"refusing to overwrite a recording")
         if fps is not None and not (math.isfinite(fps) and fps > 0):
             raise ValueError(f"fps must be positive or None, got {fps}")
         self.intrinsics = intrinsics
-        meta = {
+        self._meta = {
             "format": RECORDING_FORMAT,
             "version": RECORDING_VERSION,
             "intrinsics": intrinsics.to_dict(),
@@ -133,11 +141,27 @@ class RecordingWriter:
             "joint_order": list(JOINT_NAMES),
             "created": datetime.now(UTC).isoformat(timespec="seconds"),
         }
-        meta_text = json.dumps(meta, indent=2, allow_nan=False) + "\n"
+        meta_text = _meta_text(self._meta)   # a device that is not JSON fails before anything is written
         (self.directory / DEPTH_DIR).mkdir(parents=True, exist_ok=True)
-        (self.directory / META_FILE).write_text(meta_text, encoding="utf-8")
+        self._replace_meta(meta_text)
         self._frames = (self.directory / FRAMES_FILE).open("w", encoding="utf-8")
         self.count = 0
+
+    def _replace_meta(self, text: str) -> None:
+        # A new file renamed over the old one: a reader never sees half of it.
+        tmp = self.directory / f".{META_FILE}.tmp"
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, self.directory / META_FILE)
+
+    def update_device(self, **items: Any) -> None:
+        """Add or change entries of meta.json's ``device`` while recording (meta.json is rewritten).
+
+        Raises ``TypeError`` for a value that is not JSON-serialisable (meta.json is then left as it
+        was), ``OSError`` if it cannot be written.
+        """
+        meta = {**self._meta, "device": {**self._meta["device"], **items}}
+        self._replace_meta(_meta_text(meta))
+        self._meta = meta
 
     def write(self, frame: Frame) -> None:
         """Append ``frame`` (its PNG, then its line). Raises ``ValueError`` for other intrinsics,

@@ -63,14 +63,17 @@ JOIN_S = 60.0
 
 class SoftwareCamera:
     """A software device with one video stream (z16 depth unless told), its sensor started into a
-    frame queue, or into the SDK's recorder when ``record`` names a file."""
+    frame queue, or into the SDK's recorder when ``record`` names a file; with ``start=False`` left
+    for a pipeline to start (``open_device(..., device=cam.device)``)."""
 
     def __init__(self, k: Intrinsics = K, *, units_m: float = 0.001, fps: int = 30, fmt: str = "z16",
                  stream: str = "depth", intrinsics_size: tuple[int, int] | None = None,
-                 record: Path | None = None) -> None:
+                 record: Path | None = None, start: bool = True) -> None:
         self.k, self.fmt = k, getattr(rs.format, fmt)
         self.bpp = {"z16": 2, "y16": 2, "y8": 1}[fmt]
         self.device = rs.software_device()
+        self.device.register_info(rs.camera_info.name, DEV.name)   # a pipeline's device has a name
+        self.device.register_info(rs.camera_info.serial_number, DEV.device_id)
         self.sensor = self.device.add_sensor("Stereo Module")
         intr = rs.intrinsics()
         intr.width, intr.height = intrinsics_size or (k.width, k.height)
@@ -85,10 +88,11 @@ class SoftwareCamera:
         self.queue = rs.frame_queue(64, keep_frames=True)
         self.recorder = rs.recorder(str(record), self.device) if record is not None else None
         self.started = self.recorder.query_sensors()[0] if self.recorder is not None else self.sensor
-        self.started.open(self.profile)
-        self.started.start(self.queue)
+        if start:
+            self.started.open(self.profile)
+            self.started.start(self.queue)
         self._pixels: list[np.ndarray] = []   # the SDK may read them after on_video_frame returns
-        self._stopped = False
+        self._stopped = not start
 
     def inject(self, pixels: np.ndarray, *, number: int, timestamp_ms: float) -> None:
         # The SDK reads stride x height bytes whatever it is given: never hand it a shorter buffer.
@@ -132,7 +136,8 @@ def _source(cameras: list[SoftwareCamera], *, found: list[list[DeviceDescription
     def find() -> list[DeviceDescription]:
         return found.pop(0) if len(found) > 1 else found[0]
 
-    def open_session(serial, cfg):
+    def open_session(serial, cfg, record_to):
+        assert record_to is None
         cam = next(opened, None)
         if cam is None:
             raise SourceError("realsense: the SDK could not start the device (busy)")
@@ -442,6 +447,108 @@ def test_a_recording_without_depth_is_refused(tmp_path):
     cam.stop()
     with pytest.raises(DatasetFormatError, match="holds no z16 depth stream"):
         BagSource(path)
+
+
+# -- hhpe-record --keep-sdk-recording ---------------------------------------------------------
+
+def _lines(path: Path) -> int:
+    return path.read_text().count("\n") if path.exists() else 0
+
+
+def _feed(cam: SoftwareCamera, frames: list[tuple[int, int]], written: Path, *, unplug=None) -> None:
+    """Inject ``(index, number)`` frames in lockstep with the recording: frame ``index`` once ``written``
+    (frames.jsonl) has ``index`` lines, so no frame is superseded in the pipeline's queue; then
+    ``unplug()`` once the last one is written."""
+    deadline = time.monotonic() + JOIN_S
+    for index, number in [*frames, (frames[-1][0] + 1, None)]:
+        while _lines(written) < index:
+            if time.monotonic() > deadline:
+                return   # the test fails on what was recorded
+            time.sleep(0.005)
+        if number is None:
+            if unplug is not None:
+                unplug()
+            return
+        cam.inject(_counts(index), number=number, timestamp_ms=3000.0 + 33.25 * index)
+
+
+def test_record_keeps_the_sdk_recording_beside_ours(tmp_path, monkeypatch, capsys):
+    """hhpe-record --keep-sdk-recording through the real open_device: a pipeline on a software device
+    with enable_record_to_file. The camera stops after 3 frames and comes back (numbering from 0
+    again): the SDK's two files, played by replay:bag, give the mm of our recording, frame for frame,
+    and meta.json names them."""
+    from hhpe.device import realsense
+    from hhpe.pipeline.record_cli import record_main
+    from hhpe.replay.recording import RecordingSource
+
+    out = tmp_path / "rec"
+    written = out / "frames.jsonl"
+    batches = [[(0, 0), (1, 1), (2, 2)], [(3, 0), (4, 1)]]
+    cams = [SoftwareCamera(units_m=0.000125, start=False) for _ in batches]
+    real_open = realsense.open_device
+    asked: list[Path | None] = []
+
+    def open_device(serial, config, record_to):
+        k = len(asked)
+        asked.append(record_to)
+        session = real_open(serial, config, record_to, device=cams[k].device)
+        unplug = session.close if k == 0 else None   # the SDK stops delivering: the session is gone
+        threading.Thread(target=_feed, args=(cams[k], batches[k], written), kwargs={"unplug": unplug},
+                         daemon=True).start()
+        return session
+
+    monkeypatch.setattr(realsense, "find_devices", lambda: [DEV])
+    monkeypatch.setattr(realsense, "open_device", open_device)
+    uri = "realsense?width=64&height=40&timeout=30&backoff=0&attempts=3"
+    assert record_main(["--source", uri, "--out", str(out), "--frames", "5", "--keep-sdk-recording"]) == 0
+    suffix = realsense.sdk_recording_suffix(rs.__version__)
+    names = [f"realsense{suffix}", f"realsense.1{suffix}"]
+    assert asked == [out / n for n in names]
+    assert f"and the SDK's {out / names[0]}, {out / names[1]}" in capsys.readouterr().out
+    ours = list(RecordingSource(out))   # the SDK's files beside ours do not disturb replay:DIR
+    assert RecordingSource(out).device["sdk_recordings"] == names
+    sdk = [list(open_source(f"replay:bag:{out / n}")) for n in names]
+    assert [[f.extras["frame_number"] for f in frames] for frames in sdk] == [[0, 1, 2], [0, 1]]
+    sdk_frames = [f for frames in sdk for f in frames]
+    assert len(ours) == len(sdk_frames) == 5
+    for i, (a, b) in enumerate(zip(ours, sdk_frames, strict=True)):
+        want = np.rint(_counts(i).astype(np.float64) * 0.125).astype(np.uint16)   # counts x 0.125 mm
+        np.testing.assert_array_equal(a.depth_mm, want)
+        np.testing.assert_array_equal(b.depth_mm, a.depth_mm)
+        assert a.capture_ns == b.capture_ns == round((3000.0 + 33.25 * i) * 1e6)
+        assert a.intrinsics == b.intrinsics == K
+
+
+def test_record_keep_sdk_without_a_camera_is_one_line_and_leaves_no_directory(tmp_path, capsys):
+    if rs.context().query_devices().size():
+        pytest.skip("a RealSense camera is connected")
+    from hhpe.pipeline.record_cli import record_main
+
+    out = tmp_path / "rec"
+    assert record_main(["--source", "realsense", "--out", str(out), "--keep-sdk-recording"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("hhpe-record: error: realsense: no RealSense camera found") and "\n" not in err, err
+    assert not out.exists()
+
+
+def test_sdk_recording_suffix_is_what_the_installed_sdk_records(tmp_path):
+    """SDK 2.57 switched its recorder to ROS 2 .db3 and refuses other names; the suffix follows the version."""
+    from hhpe.device.realsense import open_device, sdk_recording_suffix
+
+    assert [sdk_recording_suffix(v) for v in ("2.55.1", "2.56.3", "2.57.0", "2.59.1", "3.0")] == \
+        [".bag", ".bag", ".db3", ".db3", ".db3"]
+    with pytest.raises(SourceError, match="cannot read the SDK's version"):
+        sdk_recording_suffix("dev")
+    suffix = sdk_recording_suffix(rs.__version__)
+    other = ".bag" if suffix == ".db3" else ".db3"
+    cam = SoftwareCamera(start=False)
+    if suffix == ".db3":   # this SDK refuses a .bag name, in one typed line naming the file
+        with pytest.raises(SourceError, match=rf"recording to .*x\{other}") as e:
+            open_device(None, SMALL, tmp_path / f"x{other}", device=cam.device)
+        assert "\n" not in str(e.value)
+    session = open_device(None, SMALL, tmp_path / f"x{suffix}", device=cam.device)
+    session.close()
+    assert (tmp_path / f"x{suffix}").exists()
 
 
 # -- real SR305 frames -----------------------------------------------------------------------

@@ -99,6 +99,9 @@ def test_errors_are_one_line_exit_2(tmp_path, capsys):
         ["--source", "synthetic:oak?frames=2", "--out", str(busy)],
         ["--source", "nonsense:x", "--out", str(tmp_path / "n")],
         ["--source", "synthetic:oak?frames=2", "--out", str(tmp_path / "f"), "--frames", "0"],
+        # the SDK's own file comes only from a live RealSense
+        ["--source", "synthetic:oak?frames=2", "--out", str(tmp_path / "k"), "--keep-sdk-recording"],
+        ["--source", "replay:bag:x.db3", "--out", str(tmp_path / "k"), "--keep-sdk-recording"],
     ]
     if not oak.find_devices():
         cases.append(["--source", "oak", "--out", str(tmp_path / "o")])
@@ -106,7 +109,10 @@ def test_errors_are_one_line_exit_2(tmp_path, capsys):
         assert record_main(argv) == 2, argv
         err = capsys.readouterr().err.strip()
         assert err.startswith("hhpe-record: error: ") and "\n" not in err, err
-    assert not (tmp_path / "n").exists() and not (tmp_path / "o").exists()
+    assert not (tmp_path / "n").exists() and not (tmp_path / "o").exists() and not (tmp_path / "k").exists()
+    for argv in cases[3:5]:
+        assert record_main(argv) == 2
+        assert "--keep-sdk-recording needs a live RealSense source" in capsys.readouterr().err
 
 
 def test_existing_mcap_is_not_overwritten(tmp_path, capsys):

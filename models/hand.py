@@ -382,10 +382,12 @@ def reference_bone_lengths(shape: HandShape = DEFAULT_SHAPE) -> np.ndarray:
     return np.concatenate([palm, shape.bones.reshape(-1)])
 
 
-def mirror_x(points: np.ndarray) -> np.ndarray:
-    """Mirror points in the camera's x (left hand ↔ right hand), (..., 3)."""
-    out = np.array(points, dtype=np.float64, copy=True)
-    out[..., 0] = -out[..., 0]
+def mirror_x(points: np.ndarray, dtype: type = np.float64) -> np.ndarray:
+    """Mirror points in the camera's x (left hand ↔ right hand): (..., 3) → a new (..., 3) array
+    of ``dtype``, x → −x. The one mirror of points: the estimator's (:mod:`hhpe.pipeline.mirror`)
+    maps its joints back with it too."""
+    out = np.array(points, dtype=dtype, copy=True)
+    out[..., 0] *= -1.0
     return out
 
 

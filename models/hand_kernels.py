@@ -12,24 +12,7 @@ import numpy as np
 
 from hhpe.models._numba import kernel
 from hhpe.models.hand import DEFAULT_SHAPE, HandShape
-
-
-@kernel
-def _quat_matrix(w, x, y, z, R):
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    if n > 0.0:
-        w, x, y, z = w / n, x / n, y / n, z / n
-    else:
-        w, x, y, z = 1.0, 0.0, 0.0, 0.0
-    R[0, 0] = 1 - 2 * (y * y + z * z)
-    R[0, 1] = 2 * (x * y - w * z)
-    R[0, 2] = 2 * (x * z + w * y)
-    R[1, 0] = 2 * (x * y + w * z)
-    R[1, 1] = 1 - 2 * (x * x + z * z)
-    R[1, 2] = 2 * (y * z - w * x)
-    R[2, 0] = 2 * (x * z - w * y)
-    R[2, 1] = 2 * (y * z + w * x)
-    R[2, 2] = 1 - 2 * (x * x + y * y)
+from hhpe.models.rotation_kernels import quat_to_matrix_nb
 
 
 @kernel
@@ -60,7 +43,7 @@ def fk_batch(poses, palm, root_frames, bones, out):
     L = np.empty((3, 3))
     T = np.empty((3, 3))
     for n in range(poses.shape[0]):
-        _quat_matrix(poses[n, 0], poses[n, 1], poses[n, 2], poses[n, 3], R)
+        quat_to_matrix_nb(poses[n, 0], poses[n, 1], poses[n, 2], poses[n, 3], R)
         for p in range(6):
             for i in range(3):
                 out[n, p, i] = (R[i, 0] * palm[p, 0] + R[i, 1] * palm[p, 1] + R[i, 2] * palm[p, 2]

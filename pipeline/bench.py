@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -40,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from hhpe.pipeline.measure import machine, machine_line, percentiles_ms
 from hhpe.replay.errors import HhpeError
 
 DEFAULT_VARIANTS = ("hybr_hier_sa", "hier_sa")
@@ -49,38 +49,6 @@ PEER_SEED = 2016
 
 class BenchError(HhpeError):
     """A benchmark that cannot run (missing peer graphs, a stream process that failed)."""
-
-
-# -- statistics -----------------------------------------------------------------------------------
-
-def percentiles(values: Iterable[float]) -> dict[str, float]:
-    """p50, p90, p99 (ms) and the count of a series of ms values."""
-    x = np.asarray(list(values), dtype=np.float64)
-    if not x.size:
-        return {"p50_ms": None, "p90_ms": None, "p99_ms": None, "n": 0}
-    p50, p90, p99 = np.percentile(x, [50, 90, 99])
-    return {"p50_ms": round(float(p50), 3), "p90_ms": round(float(p90), 3), "p99_ms": round(float(p99), 3),
-            "n": int(x.size)}
-
-
-def machine() -> dict[str, Any]:
-    """Facts about this machine that a number needs next to it."""
-    first: dict[str, str] = {}   # the first core's "model name" and "flags" lines of /proc/cpuinfo
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            first.setdefault(key.strip(), value.strip())
-    except OSError:
-        pass
-    cpu = first.get("model name") or platform.processor() or platform.machine()
-    flags = set(first.get("flags", "").split())
-    import onnxruntime
-
-    # INT8 speed depends on these (onnxruntime's U8S8 kernels: VNNI or not); None where unknown.
-    isa = {f: f in flags for f in ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8")} if flags else None
-    return {"cpu": cpu, "cores": os.cpu_count(), "machine": platform.machine(), "system": platform.system(),
-            "isa": isa, "python": platform.python_version(), "onnxruntime": onnxruntime.__version__,
-            "load_average": [round(v, 2) for v in os.getloadavg()] if hasattr(os, "getloadavg") else None}
 
 
 # -- the estimator's stages -------------------------------------------------------------------------
@@ -132,7 +100,7 @@ def bench_stages(variant: str, *, source: str, frames: int, models: str | None =
     from hhpe.pipeline.estimator import ModelSet, create_estimator
 
     est = create_estimator(variant, ModelSet(models))
-    return {k: percentiles(v) for k, v in stage_latencies(est, _frames(source, frames), gap_ms=gap_ms).items()}
+    return {k: percentiles_ms(v) for k, v in stage_latencies(est, _frames(source, frames), gap_ms=gap_ms).items()}
 
 
 # -- the stream, end to end -------------------------------------------------------------------------
@@ -147,19 +115,13 @@ def run_stream_fast(variant: str, *, source: str, frames: int, models: str | Non
     return run_stream(Stream(config), on_tick=on_tick, tick_s=tick_s)
 
 
-def _from_summary(p: dict[str, float]) -> dict[str, float]:
-    return {"p50_ms": p["p50"], "p90_ms": p["p90"], "p99_ms": p["p99"], "max_ms": p["max"]}
-
-
 def bench_end_to_end(variant: str, *, source: str, frames: int, models: str | None = None,
                      preload: bool = True) -> dict[str, Any]:
     s = run_stream_fast(variant, source=source, frames=frames, models=models, preload=preload)
     lat = s["latency_ms"]
     return {"source": source, "preload": preload, "frames": s["frames_in"], "published": s["published"],
-            **_from_summary(lat["total"]), "fps": s["fps"],
-            "publish": _from_summary(lat["publish"]) if "publish" in lat else None,
-            "estimate": _from_summary(lat["estimate"]) if "estimate" in lat else None,
-            "read": _from_summary(lat["read"]) if "read" in lat else None,
+            **lat["total"], "fps": s["fps"], "publish": lat.get("publish"), "estimate": lat.get("estimate"),
+            "read": lat.get("read"),
             "statuses": s["statuses"], "dropped": sum(s["dropped"].values())}
 
 
@@ -351,7 +313,7 @@ def bench_peer(name: str, *, threads: int = 1, repeats: int = 10, warmup: int = 
     if y.shape != peer.output_shape:
         raise BenchError(f"peer {name}: output {y.shape}, expected {peer.output_shape}")
     return {"title": peer.title, "threads": threads, "input": list(peer.input_shape),
-            "parameters": peer.parameters, **percentiles(times)}
+            "parameters": peer.parameters, **percentiles_ms(times)}
 
 
 # -- soak -------------------------------------------------------------------------------------------
@@ -385,7 +347,7 @@ def soak(frames: int, *, variant: str, source: str, warmup_frames: int = 2000,
             "rss_after_warmup_mb": round(base, 1), "rss_end_mb": round(end_rss, 1),
             "rss_max_mb": round(max([end_rss, *(r for _, r in samples)]), 1),
             "rss_growth_pct": round(100.0 * (end_rss - base) / base, 2), "warmup_frames": warmup_frames,
-            "latency_ms": {"total": _from_summary(s["latency_ms"]["total"])} if "total" in s["latency_ms"] else {}}
+            "latency_ms": {"total": s["latency_ms"]["total"]} if "total" in s["latency_ms"] else {}}
 
 
 # -- everything -------------------------------------------------------------------------------------
@@ -448,11 +410,7 @@ def run_bench(*, variants: Sequence[str] = DEFAULT_VARIANTS, source: str = DEFAU
 
 
 def print_table(r: dict[str, Any], out=sys.stdout) -> None:
-    m = r["machine"]
-    isa = m.get("isa")
-    vnni = "" if isa is None else (", VNNI" if isa.get("avx512_vnni") or isa.get("avx_vnni") else ", no VNNI")
-    print(f"machine: {m['cpu']}{vnni}, {m['cores']} cores, Python {m['python']}, onnxruntime {m['onnxruntime']}, "
-          f"load average {m['load_average']}", file=out)
+    print(f"machine: {machine_line(r['machine'])}", file=out)
     for v, res in r["variants"].items():
         print(f"\n{v}: per-stage latency, ms ({r['source']}, one thread)", file=out)
         print(f"  {'stage':<16}{'p50':>8}{'p90':>8}{'p99':>8}", file=out)

@@ -7,21 +7,20 @@ and each measurement is repeated (see ``_time``).
 
 from __future__ import annotations
 
-import os
-import platform
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from hhpe.pipeline.measure import machine, percentiles_ms
 from hhpe.replay.sources import IndexedSource, open_source
 
 
 def _time(source: IndexedSource, frames: int, read=None, repeats: int = 3) -> dict:
     """Time ``read(i)`` over the first ``frames`` frames, ``repeats`` times: ``fps`` is from the
     fastest pass (as ``timeit`` does: the others were slowed by something else on the machine),
-    ``p50_ms``/``p90_ms`` are over every frame of every pass."""
+    the percentiles (:func:`~hhpe.pipeline.measure.percentiles_ms`) are over every frame of every pass."""
     read = read or source.read
     n = min(frames, len(source))
     for i in range(min(5, n)):
@@ -34,13 +33,7 @@ def _time(source: IndexedSource, frames: int, read=None, repeats: int = 3) -> di
             times[r, i] = time.perf_counter() - t0
     best = float(times.sum(axis=1).min())
     return {"frames": n, "repeats": repeats, "fps": round(n / best, 1), "ms_per_frame": round(best / n * 1e3, 3),
-            "p50_ms": round(float(np.median(times)) * 1e3, 3),
-            "p90_ms": round(float(np.percentile(times, 90)) * 1e3, 3)}
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    return f"{cpu}, {os.cpu_count()} cores, {platform.system()}, Python {platform.python_version()}"
+            **percentiles_ms(times * 1e3)}
 
 
 def run_benchmarks(*, frames: int = 600, nyu: str | None = None, icvl: str | None = None,

@@ -142,6 +142,7 @@ def bench_sources_main(argv: Sequence[str] | None = None) -> int:
 
     def main(args: argparse.Namespace) -> int:
         from hhpe.pipeline.bench_sources import run_benchmarks
+        from hhpe.pipeline.measure import machine_line
 
         results = run_benchmarks(frames=args.frames, nyu=args.nyu, icvl=args.icvl, msra=args.msra)
         width = max(len(k) for k in results["results"])
@@ -149,7 +150,7 @@ def bench_sources_main(argv: Sequence[str] | None = None) -> int:
         for name, r in results["results"].items():
             print(f"{name:<{width}}  {r['fps']:8.1f}  {r['ms_per_frame']:9.3f}  {r['p50_ms']:8.3f}  "
                   f"{r['p90_ms']:8.3f}  ({r['frames']})")
-        print(f"machine: {results['machine']}")
+        print(f"machine: {machine_line(results['machine'])}")
         if args.json:
             with open(args.json, "w") as f:
                 json.dump(results, f, indent=2)
@@ -175,6 +176,7 @@ def bench_estimator_main(argv: Sequence[str] | None = None) -> int:
     def main(args: argparse.Namespace) -> int:
         from hhpe.pipeline.bench import BenchError, stage_latencies
         from hhpe.pipeline.estimator import ModelSet, available_variants, create_estimator
+        from hhpe.pipeline.measure import percentiles_ms
         from hhpe.replay.sources import open_source
 
         if not (np.isfinite(args.gap_ms) and 0 <= args.gap_ms <= 10_000):
@@ -186,11 +188,10 @@ def bench_estimator_main(argv: Sequence[str] | None = None) -> int:
         results = {}
         for v in args.variants.split(",") if args.variants else available_variants(models):
             lat = stage_latencies(create_estimator(v, models), frames, warmup=10, gap_ms=args.gap_ms)
-            results[v] = {k: {"p50_ms": round(float(np.median(x)), 3), "p90_ms": round(float(np.percentile(x, 90)), 3),
-                              "frames": len(x)} for k, x in lat.items()}
+            results[v] = {k: percentiles_ms(x) for k, x in lat.items()}
             print(f"{v}:")
             for k, r in results[v].items():
-                print(f"  {k:<14} p50 {r['p50_ms']:7.3f} ms   p90 {r['p90_ms']:7.3f} ms   ({r['frames']} frames)")
+                print(f"  {k:<14} p50 {r['p50_ms']:7.3f} ms   p90 {r['p90_ms']:7.3f} ms   ({r['n']} frames)")
         if args.json:
             with open(args.json, "w") as fh:
                 json.dump({"source": args.source, "gap_ms": args.gap_ms, "results": results}, fh, indent=2)

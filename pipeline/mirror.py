@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from hhpe.models.camera import Intrinsics
-from hhpe.models.hand import HAND_SIDES, mirror_pose
+from hhpe.models.hand import HAND_SIDES, mirror_pose, mirror_x
 
 if TYPE_CHECKING:
     from hhpe.pipeline.estimator import Estimate
@@ -63,18 +63,13 @@ class HandMirror:
         return self._buf, self._k[1]
 
     @staticmethod
-    def points_out(points_mm: np.ndarray) -> np.ndarray:
-        """(..., 3) points of the mirrored camera → the real camera (x → −x), float32."""
-        out = np.array(points_mm, dtype=np.float32, copy=True)
-        out[..., 0] *= -1.0
-        return out
-
-    def estimate_out(self, est: Estimate) -> Estimate:
-        """An estimate made on the mirrored frame, in the real camera: joints and centre x → −x,
-        the pose that of the other hand (``mirror_pose``)."""
+    def estimate_out(est: Estimate) -> Estimate:
+        """An estimate made on the mirrored frame, in the real camera: joints (float32) and centre
+        x → −x (``mirror_x``), the pose that of the other hand (``mirror_pose``)."""
         return replace(
             est,
-            joints_mm=self.points_out(est.joints_mm),
-            centre_mm=None if est.centre_mm is None else self.points_out(est.centre_mm).astype(np.float64),
+            joints_mm=mirror_x(est.joints_mm, np.float32),
+            # The centre goes through float32 as the joints do (what the estimates have always held).
+            centre_mm=None if est.centre_mm is None else mirror_x(est.centre_mm, np.float32).astype(np.float64),
             pose=None if est.pose is None else mirror_pose(est.pose),
         )

@@ -50,8 +50,9 @@ import numpy as np
 
 from hhpe.models._numba import kernel
 from hhpe.models.hand import DEFAULT_SHAPE, POSE_DIM, POSE_LIMITS, HandShape
-from hhpe.models.hand_kernels import _local_rotation, _quat_matrix, shape_arrays
+from hhpe.models.hand_kernels import _local_rotation, shape_arrays
 from hhpe.models.rotation import kabsch
+from hhpe.models.rotation_kernels import kabsch_nb, matrix_to_quat_nb, quat_to_matrix_nb
 from hhpe.pipeline.segment import HandCrop
 from hhpe.replay.errors import HhpeError
 
@@ -443,56 +444,6 @@ def _finger_prior(layer, joints, F, P, lo, hi, mu):
 
 
 @kernel(inline="always")
-def _kabsch(model, observed, R, t):
-    """Rigid fit ``R @ model + t ≈ observed`` of six points (proper rotation)."""
-    cm = np.zeros(3)
-    co = np.zeros(3)
-    n = model.shape[0]
-    for p in range(n):
-        for i in range(3):
-            cm[i] += model[p, i] / n
-            co[i] += observed[p, i] / n
-    H = np.zeros((3, 3))
-    for p in range(n):
-        for i in range(3):
-            for j in range(3):
-                H[i, j] += (model[p, i] - cm[i]) * (observed[p, j] - co[j])
-    U, _, Vt = np.linalg.svd(H)
-    Rt = Vt.T @ U.T
-    if np.linalg.det(Rt) < 0:
-        for i in range(3):
-            Vt[2, i] = -Vt[2, i]
-        Rt = Vt.T @ U.T
-    for i in range(3):
-        t[i] = co[i]
-        for j in range(3):
-            R[i, j] = Rt[i, j]
-            t[i] -= Rt[i, j] * cm[j]
-
-
-@kernel(inline="always")
-def _matrix_quat(R, q):
-    """Unit quaternion (w, x, y, z) of a rotation matrix (Shepperd's method), w ≥ 0."""
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        w, x, y, z = 0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        w, x, y, z = (R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        w, x, y, z = (R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s
-    else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        w, x, y, z = (R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    if w < 0:
-        n = -n
-    q[0], q[1], q[2], q[3] = w / n, x / n, y / n, z / n
-
-
-@kernel(inline="always")
 def _commit(layer, x, R0, t0, F, P, root_frames, palm, bones, out_joints, pose):
     """Fix φ_layer = ``x``: update the chain (R0/t0 or F, P), write its joints and pose entries."""
     M = np.empty((3, 3))
@@ -508,8 +459,8 @@ def _commit(layer, x, R0, t0, F, P, root_frames, palm, bones, out_joints, pose):
             for j in range(3):
                 R0[i, j] = T[i, j]
         # Re-orthonormalise through the quaternion, so pose and chain agree exactly.
-        _matrix_quat(R0, pose[0:4])
-        _quat_matrix(pose[0], pose[1], pose[2], pose[3], R0)
+        matrix_to_quat_nb(R0, pose[0:4])
+        quat_to_matrix_nb(pose[0], pose[1], pose[2], pose[3], R0)
         for i in range(3):
             pose[4 + i] = t0[i]
         for p in range(6):
@@ -600,7 +551,7 @@ def _run_layer(layer, cnn, mode, generations, cfg, bounds, Z, R0, t0, F, P, palm
             model_spread += (palm[p, 0] - mx) ** 2 + (palm[p, 1] - my) ** 2 + (palm[p, 2] - mz) ** 2
         if spread < 0.0625 * model_spread:
             return COLLAPSED
-        _kabsch(palm, cnn, R0, t0)
+        kabsch_nb(palm, cnn, R0, t0)
         d = math.sqrt((t0[0] - centre[0]) ** 2 + (t0[1] - centre[1]) ** 2 + (t0[2] - centre[2]) ** 2)
         if not (t0[2] > 1.0) or d > 2.0 * obs[5] + 100.0:
             return OUTSIDE
@@ -641,7 +592,7 @@ def _palm_previous(R0, t0, prev):
     """The previous frame's palm (``prev[4, :7]``: quaternion, wrist) as φ_0 = (ω, Δt) about
     this frame's fitted palm (``R0``, ``t0``), into ``prev[0, :6]``."""
     Rp = np.empty((3, 3))
-    _quat_matrix(prev[4, 0], prev[4, 1], prev[4, 2], prev[4, 3], Rp)
+    quat_to_matrix_nb(prev[4, 0], prev[4, 1], prev[4, 2], prev[4, 3], Rp)
     M = np.empty((3, 3))
     for i in range(3):
         for j in range(3):

@@ -64,6 +64,7 @@ import numpy as np
 
 from hhpe.models.camera import Intrinsics
 from hhpe.models.hand import HAND_SIDES
+from hhpe.pipeline.measure import percentiles_ms
 from hhpe.pipeline.smooth import OneEuroFilter, OneEuroParams
 from hhpe.replay.errors import DatasetFormatError, DatasetNotFoundError, HhpeError
 from hhpe.replay.frame import Frame
@@ -287,12 +288,6 @@ class _Series:
         return self.values[:self.n]
 
 
-def _percentiles(x: np.ndarray) -> dict[str, float]:
-    p50, p90, p99 = np.percentile(x, [50, 90, 99])
-    return {"p50": round(float(p50), 3), "p90": round(float(p90), 3), "p99": round(float(p99), 3),
-            "max": round(float(x.max()), 3), "mean": round(float(x.mean()), 3)}
-
-
 class StreamStats:
     """Counters and latencies of one run; shared by the threads (a lock guards every update)."""
 
@@ -365,7 +360,7 @@ class StreamStats:
                 "dropped": {r: self.dropped.get(r, 0) for r in DROP_REASONS},
                 "statuses": {s: self.statuses.get(s, 0) for s in STATUS_NAMES},
                 "degraded": dict(self.degraded),
-                "latency_ms": {s: _percentiles(v.data()) for s, v in self.latency.items() if v.n},
+                "latency_ms": {s: percentiles_ms(v.data()) for s, v in self.latency.items() if v.n},
                 "budget_ms": {s: round(self.budgets.for_stage(s), 3) for s in self.latency},
                 "budget_misses": {s: self.misses.get(s, 0) for s in self.latency},
                 "fps": round((len(t) - 1) / (t[-1] - t[0]), 2) if len(t) > 1 and t[-1] > t[0] else None,

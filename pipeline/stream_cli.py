@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import platform
 import signal
 import sys
 import time
@@ -26,6 +25,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from hhpe.pipeline.cli import run_cli
+from hhpe.pipeline.measure import machine_line
 from hhpe.pipeline.smooth import OneEuroParams
 from hhpe.pipeline.stream import (
     DEFAULT_VARIANT,
@@ -138,7 +138,7 @@ def summary_text(s: dict[str, Any]) -> str:
         f"  {'latency ms':<16}{'p50':>8}{'p90':>8}{'p99':>8}{'max':>8}   budget (misses)",
     ]
     for stage, p in sorted(s["latency_ms"].items(), key=lambda kv: (kv[0] != "total", kv[0])):
-        lines.append(f"    {stage:<14}{p['p50']:8.2f}{p['p90']:8.2f}{p['p99']:8.2f}{p['max']:8.2f}   "
+        lines.append(f"    {stage:<14}{p['p50_ms']:8.2f}{p['p90_ms']:8.2f}{p['p99_ms']:8.2f}{p['max_ms']:8.2f}   "
                      f"{s['budget_ms'][stage]:.2f} ({s['budget_misses'][stage]})")
     if "mean_error_mm" in s:
         raw = f" (raw, before smoothing: {s['mean_error_raw_mm']:.2f} mm)" if "mean_error_raw_mm" in s else ""
@@ -285,6 +285,10 @@ def stream_main(argv: Sequence[str] | None = None) -> int:
     return run_cli(main, p, argv)
 
 
+def _percentile_text(p: dict[str, Any]) -> str:
+    return f"p50 {p['p50_ms']:.2f}  p90 {p['p90_ms']:.2f}  p99 {p['p99_ms']:.2f}  max {p['max_ms']:.2f}"
+
+
 def bench_stream_main(argv: Sequence[str] | None = None) -> int:
     """``hhpe-bench-stream``: end-to-end latency and sustained fps of the stream on a replay with --fast."""
     p = argparse.ArgumentParser(prog="hhpe-bench-stream", description=(
@@ -306,16 +310,16 @@ def bench_stream_main(argv: Sequence[str] | None = None) -> int:
         print(f"{s['source']}, {s['variant']}, --fast: {s['published']} of {s['frames_in']} frames published "
               f"in {s['seconds']:.2f} s")
         print(f"  sustained {s['fps']:.1f} fps")
-        print(f"  end-to-end ms  p50 {t['p50']:.2f}  p90 {t['p90']:.2f}  p99 {t['p99']:.2f}  max {t['max']:.2f}")
+        print(f"  end-to-end ms  {_percentile_text(t)}")
         if e:
-            print(f"  estimator ms   p50 {e['p50']:.2f}  p90 {e['p90']:.2f}  p99 {e['p99']:.2f}  max {e['max']:.2f}")
+            print(f"  estimator ms   {_percentile_text(e)}")
         r = s["latency_ms"].get("rerun")
         if r and s.get("rerun"):
-            print(f"  Rerun ms       p50 {r['p50']:.2f}  p90 {r['p90']:.2f}  p99 {r['p99']:.2f}  max {r['max']:.2f}  "
+            print(f"  Rerun ms       {_percentile_text(r)}  "
                   f"(logging a frame, in its own thread; {s['rerun']['frames_logged']} frames logged)")
         if "mean_error_mm" in s:
             print(f"  mean joint error {s['mean_error_mm']:.2f} mm")
-        print(f"  machine: {platform.machine()}, {platform.system()}, Python {platform.python_version()}")
+        print(f"  machine: {machine_line()}")
         return code
 
     return run_cli(main, p, argv)

@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 from hhpe.models._numba import kernel
-from hhpe.models.hand_kernels import _quat_matrix
+from hhpe.models.rotation_kernels import quat_to_matrix_nb
 
 # Row layout of the primitive table: ax, ay, az, ra, bx, by, bz, rb.
 PRIM_COLS = 8
@@ -191,7 +191,7 @@ def hand_cones(pose, joints, palm_hand, radii, forearm_hand, scale, forearm_r0, 
     labels are the end of the finger, so the last sphere sits one radius back from the tip.
     """
     R = np.empty((3, 3))
-    _quat_matrix(pose[0], pose[1], pose[2], pose[3], R)
+    quat_to_matrix_nb(pose[0], pose[1], pose[2], pose[3], R)
     P = palm_hand.shape[0]
     for p in range(P):
         for e in range(2):

@@ -125,7 +125,7 @@ def test_bench_estimator_times_stages_back_to_back_or_with_a_cameras_gaps(tmp_pa
     assert bench_estimator_main(["--source", "replay:nyu", "--variants", "hier_sa", "--gap-ms", "2",
                                  "--json", str(out)]) == 0
     r = json.loads(out.read_text())
-    assert r["gap_ms"] == 2.0 and r["results"]["hier_sa"]["total"]["frames"] == 240
+    assert r["gap_ms"] == 2.0 and r["results"]["hier_sa"]["total"]["n"] == 240
     assert "layer3.onnx" in r["results"]["hier_sa"] and "hier_sa:" in capsys.readouterr().out
     assert bench_estimator_main(["--source", "replay:nyu", "--gap-ms", "-1"]) == 2
     assert "--gap-ms must be between 0 and 10000" in capsys.readouterr().err

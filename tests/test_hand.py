@@ -166,3 +166,6 @@ def test_mirror_x():
     p = np.array([[1.0, 2.0, 3.0]])
     assert np.array_equal(H.mirror_x(p), [[-1.0, 2.0, 3.0]])
     assert np.array_equal(H.mirror_x(H.mirror_x(p)), p)
+    # A new array, of the dtype asked for (the estimator's float32 joints), the input untouched.
+    q = H.mirror_x(p, np.float32)
+    assert q.dtype == np.float32 and np.array_equal(q, [[-1.0, 2.0, 3.0]]) and p[0, 0] == 1.0

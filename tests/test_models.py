@@ -145,7 +145,7 @@ def test_a_hand_the_networks_do_not_know_is_mirrored_to_theirs_exactly():
             depth, k = m.depth_in(f.depth_mm, f.intrinsics)
             b = own(depth, k)
             assert a.status == b.status and a.hand == "right" and b.hand == models.hand
-            np.testing.assert_array_equal(a.joints_mm, HandMirror.points_out(b.joints_mm))
+            np.testing.assert_array_equal(a.joints_mm, mirror_x(b.joints_mm, np.float32))
             np.testing.assert_allclose(a.centre_mm, mirror_x(b.centre_mm), atol=1e-4)
             assert "mirror" in a.latency_ms and a.latency_ms["total"] >= a.latency_ms["mirror"]
             if a.pose is not None:   # the PSO's pose is a right hand's, and places the joints

@@ -28,6 +28,7 @@ from hhpe.device import oak
 from hhpe.models.hand import mirror_x
 from hhpe.pipeline.client import subscribe
 from hhpe.pipeline.estimator import Estimate, HierSA, register_estimator
+from hhpe.pipeline.measure import PERCENTILE_KEYS
 from hhpe.pipeline.mirror import HandMirror
 from hhpe.pipeline.smooth import OneEuroParams
 from hhpe.pipeline.stream import (
@@ -140,8 +141,10 @@ def test_summary_accounts_for_every_frame(e2e):
     assert sum(s["statuses"].values()) == s["published"]
     assert s["statuses"]["no_hand"] == sum(h["status"] == "no_hand" for h in headers)
     for stage in ("total", "wait", "estimate", "segment", "publish", "read", "rerun"):
-        assert set(s["latency_ms"][stage]) >= {"p50", "p90", "p99"}
-        assert s["latency_ms"][stage]["p50"] <= s["latency_ms"][stage]["p99"]
+        p = s["latency_ms"][stage]
+        assert tuple(p) == PERCENTILE_KEYS, stage
+        assert 0 <= p["p50_ms"] <= p["p90_ms"] <= p["p99_ms"] <= p["max_ms"], stage
+    assert s["latency_ms"]["total"]["n"] == s["published"]       # one total per message
     assert set(s["budget_misses"]) == set(s["latency_ms"]) and "total" in s["budget_misses"]
     errors = [h["error_mm"] for h in headers if h.get("error_mm") is not None]
     assert s["mean_error_mm"] == pytest.approx(np.mean(errors), abs=0.01)
@@ -447,7 +450,6 @@ def test_mirroring_a_rendered_frame_is_the_mirrored_scene(clip):
     back, k2 = m.depth_in(left, kl)
     np.testing.assert_array_equal(back, f.depth_mm)
     assert k2 == k
-    np.testing.assert_array_equal(m.points_out(f.joints_mm), mirror_x(f.joints_mm).astype(np.float32))
 
 
 def test_each_hand_is_mirrored_to_the_networks_hand_and_its_joints_back_out(tmp_path, clip, endpoint):

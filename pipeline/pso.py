@@ -49,7 +49,7 @@ import cv2
 import numpy as np
 
 from hhpe.models._numba import kernel
-from hhpe.models.hand import DEFAULT_SHAPE, POSE_DIM, POSE_LIMITS, HandShape
+from hhpe.models.hand import DEFAULT_SHAPE, LAYER_JOINTS, N_JOINTS, POSE_DIM, POSE_LIMITS, HandShape, layer_slice
 from hhpe.models.hand_kernels import _local_rotation, shape_arrays
 from hhpe.models.rotation import kabsch
 from hhpe.models.rotation_kernels import kabsch_nb, matrix_to_quat_nb, quat_to_matrix_nb
@@ -110,11 +110,21 @@ class PSOConfig:
 
 DEFAULT_PSO = PSOConfig()
 
-# Observation parameters passed to the kernels, one float64 array:
-# 0-3 ax, bx, ay, by (camera → crop pixel), 4 zc, 5 r, 6-7 z_lo, z_hi (widened), 8 1/τ (px),
-# 9 depth margin, 10 1/depth σ, 11 front margin, 12 1/front σ, 13 pixel mm,
-# 14-21 fx, fy, cx, cy, cu, cv, su, sv (crop coordinates ↔ camera)
-_OBS = 23   # 22: the number of data points of the frame
+#: What the kernels know of the frame's crop, one record (a structured array of length 1; the
+#: kernels read ``obs[0].name``): ``ax``, ``bx``, ``ay``, ``by`` camera → crop pixel (``px = ax·x/z
+#: + bx``), ``zc``, ``r`` the cube's centre depth and half size (mm), ``z_lo``, ``z_hi`` the hand's
+#: depth range widened by ``depth_margin_mm``, ``inv_tau_px`` 1/τ of the silhouette term (per
+#: pixel), ``inv_depth_sigma``, ``front_margin_mm``, ``inv_front_sigma`` (1/mm), the intrinsics
+#: ``fx``, ``fy``, ``cx``, ``cy`` and the crop's centre ``cu``, ``cv`` and half size ``su``, ``sv``
+#: (pixels: crop coordinates ↔ camera), and ``n_pts`` the frame's data points.
+OBS_DTYPE = np.dtype([(name, np.float64) for name in (
+    "ax", "bx", "ay", "by", "zc", "r", "z_lo", "z_hi", "inv_tau_px", "depth_margin_mm", "inv_depth_sigma",
+    "front_margin_mm", "inv_front_sigma", "fx", "fy", "cx", "cy", "cu", "cv", "su", "sv")] + [("n_pts", np.int64)])
+
+#: The swarm's settings, one record: the ``seed`` of its draws, the inertia weight from ``w0`` to
+#: ``w1`` over the generations, and the acceleration constants ``c1`` (own best), ``c2`` (swarm's).
+SWARM_DTYPE = np.dtype([("seed", np.int64), ("w0", np.float64), ("w1", np.float64), ("c1", np.float64),
+                        ("c2", np.float64)])
 
 # The terms of ours, one float64 array ``Fit.terms``: the number of data points, the data
 # term's truncation τ (mm) and weight (n_eff / 2σ², n_eff points' worth), the collision weight
@@ -127,10 +137,39 @@ _TERMS = 12
 #: ``pts`` (M, 3) the frame's data points (camera mm), ``dfix`` (M,) each point's distance to the
 #: part of the model fixed so far, ``fidx`` (5, M) / ``fcnt`` (5,) the points each finger's bone
 #: of the current layer may explain, ``grid`` / ``gmeta`` the palm's distance grid (hand frame),
-#: ``terms``, ``prev`` (4, 10) the previous frame's φ per layer, ``radii`` (4, 5) the fingers'
-#: radii at each layer's joint, and scratch: ``ends`` (5, 3, N) the bones' ends per particle,
-#: ``acc`` / ``coll`` (N,) the data and collision sums, ``oldP`` (5, 3).
+#: ``terms``, ``prev`` (5, 10) the previous frame's φ per layer (row 4: its palm's quaternion and
+#: wrist), ``radii`` (4, 5) the fingers' radii at each layer's joint, and scratch: ``ends`` (5, 3, N)
+#: the bones' ends per particle, ``acc`` / ``coll`` (N,) the data and collision sums, ``oldP`` (5, 3).
 Fit = namedtuple("Fit", "pts dfix fidx fcnt grid gmeta terms prev radii ends acc coll oldP")
+
+#: The hand model the kernels place (:func:`hhpe.models.hand_kernels.shape_arrays`): ``palm`` (6, 3)
+#: the layer-0 joints in the hand frame, ``root_frames`` (5, 3, 3) the fingers' root frames in it,
+#: ``bones`` (3, 5) the bone lengths of layers 1-3 (mm).
+Hand = namedtuple("Hand", "palm root_frames bones")
+
+#: The chain fixed so far and its result: ``R0`` (3, 3), ``t0`` (3,) the palm's rotation and wrist
+#: (camera mm); ``F`` (5, 3, 3), ``P`` (5, 3) each finger's frame and joint at the last layer
+#: committed; ``joints`` (N_JOINTS, 3) camera mm, ``pose`` (POSE_DIM,), ``energy`` (4,) E of each
+#: layer's optimum.
+Chain = namedtuple("Chain", "R0 t0 F P joints pose energy")
+
+#: The frame's crop as the energy sees it: ``obs`` (OBS_DTYPE, 1), ``bmap`` / ``front`` (S·S,) the
+#: silhouette term and the depth a joint may not be in front of per crop pixel, ``centre`` (3,) the
+#: crop's centre (camera mm).
+Seen = namedtuple("Seen", "obs bmap front centre")
+
+#: The swarm: ``cfg`` (SWARM_DTYPE, 1), ``bounds`` (4, 4, 10) per layer (lo, hi, σ, 1/σ) of its
+#: parameters, ``Z`` (4, 10, N) the first generation's normal draws, particles ``X``, velocities
+#: ``V``, personal bests ``PB`` (10, N) and their energies ``PBE`` (N,), scratch ``work`` (2, N)
+#: (log E, Q) and ``vec`` (2, 10) (the prior's mean φ_l, the best φ_l).
+Swarm = namedtuple("Swarm", "cfg bounds Z X V PB PBE work vec")
+
+#: The first joint of each layer in the (N_JOINTS, 3) joints (a tuple the kernels index).
+_FIRST_JOINT = tuple(j[0] for j in LAYER_JOINTS)
+#: Each layer's joints, a slice of the (N_JOINTS, 3) joints.
+_LAYER_SLICE = tuple(slice(j[0], j[-1] + 1) for j in LAYER_JOINTS)
+#: Where each layer's φ begins in the (POSE_DIM,) pose (a tuple the kernels index).
+_FIRST_POSE = tuple(layer_slice(layer).start for layer in range(len(LAYER_JOINTS)))
 
 
 # -- small numba helpers ------------------------------------------------------------------------
@@ -175,22 +214,25 @@ def _soft(e):
 
 
 @kernel(inline="always")
-def _joint_score(x, y, z, bmap, front, obs, S):
+def _joint_score(x, y, z, seen, S):
     """B + D of one joint (each in [0, 1]), the maps (flattened S×S) sampled at the nearest crop
-    pixel. ``bmap``: B per pixel; ``front``: per pixel, the depth (mm) a joint may not be in
-    front of (-inf off the hand). Branch free, so the loop over particles vectorises."""
+    pixel. ``seen.bmap``: B per pixel; ``seen.front``: per pixel, the depth (mm) a joint may not be
+    in front of (-inf off the hand). Branch free, so the loop over particles vectorises."""
+    o = seen.obs[0]
+    bmap, front = seen.bmap, seen.front
     ok = z > 1.0
     zz = max(z, 1.0)
     iz = 1.0 / zz
-    px = obs[0] * x * iz + obs[1]
-    py = obs[2] * y * iz + obs[3]
+    px = o.ax * x * iz + o.bx
+    py = o.ay * y * iz + o.by
     cx = min(max(px, 0.0), S - 1.0)
     cy = min(max(py, 0.0), S - 1.0)
     idx = int(cy + 0.5) * S + int(cx + 0.5)
     # Outside the crop, B falls off further with the distance to it.
     out = abs(px - cx) + abs(py - cy)
-    B = bmap[idx] * _soft(out * obs[8])
-    D = _soft(max(obs[6] - zz, 0.0, zz - obs[7]) * obs[10]) * _soft(max(front[idx] - zz, 0.0) * obs[12])
+    B = bmap[idx] * _soft(out * o.inv_tau_px)
+    D = _soft(max(o.z_lo - zz, 0.0, zz - o.z_hi) * o.inv_depth_sigma) * _soft(max(front[idx] - zz, 0.0)
+                                                                              * o.inv_front_sigma)
     return (B + D) if ok else 0.0
 
 
@@ -234,15 +276,18 @@ def _cone_distance(qx, qy, qz, ax, ay, az, vx, vy, vz, inv_l2, ra, rb):
 
 
 @kernel(inline="always")
-def _evaluate(layer, X, n, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, fit, Q, E):
+def _evaluate(layer, X, n, mu, inv_sigma, chain, hand, seen, fit, Q, E):
     """log E of particles ``X[:, :n]`` (parameter-major) into ``E[:n]``: log P + log Q (the
-    paper's) + the data, collision and temporal terms of ``fit`` (see the module docstring).
+    paper's) + the data, collision and temporal terms of ``fit`` (see the module docstring), for
+    the ``hand`` model on the ``chain`` fixed so far and the crop ``seen``.
 
     Layer 0: the palm rotated by ``R0 · exp(ω)`` (Rodrigues with series coefficients, exact to
     1e-9 for |ω| < 1) and moved by Δt; layers 1-3: each finger's bone from its parent joint
     ``P`` in its parent frame ``F``. Loops run over particles innermost (vectorised) where they
     can; the data term loops over the points of each particle."""
-    S = int(math.sqrt(bmap.shape[0]) + 0.5)
+    R0, t0, F, P = chain.R0, chain.t0, chain.F, chain.P
+    palm, bones = hand.palm, hand.bones
+    S = int(math.sqrt(seen.bmap.shape[0]) + 0.5)
     terms, acc, coll = fit.terms, fit.acc, fit.coll
     n_pts = int(terms[_T_NPTS])
     tau = terms[_T_TAU]
@@ -278,7 +323,7 @@ def _evaluate(layer, X, n, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front
             for p in range(6):
                 a0, a1, a2 = palm[p, 0], palm[p, 1], palm[p, 2]
                 q += _joint_score(t00 * a0 + t01 * a1 + t02 * a2 + ox, t10 * a0 + t11 * a1 + t12 * a2 + oy,
-                                  t20 * a0 + t21 * a1 + t22 * a2 + oz, bmap, front, obs, S)
+                                  t20 * a0 + t21 * a1 + t22 * a2 + oz, seen, S)
             Q[s] = q * (1.0 / 12.0)
             if w_data > 0.0:
                 a = 0.0
@@ -308,12 +353,12 @@ def _evaluate(layer, X, n, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front
                 ends[f, 0, s], ends[f, 1, s], ends[f, 2, s] = ex, ey, ez
                 # The paper's: the joint (on the bone's axis). With the surface term: the joint
                 # and the bone's middle, each on the surface facing the camera.
-                qj = _joint_score(ex, ey, ez - surf * rb, bmap, front, obs, S)
+                qj = _joint_score(ex, ey, ez - surf * rb, seen, S)
                 if surf == 0.0:
                     Q[s] += 0.1 * qj
                 else:
                     Q[s] += 0.05 * (qj + _joint_score(0.5 * (p0 + ex), 0.5 * (p1 + ey),
-                                                      0.5 * (p2 + ez) - 0.5 * (ra + rb), bmap, front, obs, S))
+                                                      0.5 * (p2 + ez) - 0.5 * (ra + rb), seen, S))
             cnt = fit.fcnt[f]
             if w_data > 0.0 and cnt > 0:
                 inv_l2 = 1.0 / (b * b)
@@ -368,22 +413,24 @@ def _evaluate(layer, X, n, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front
 
 
 @kernel(inline="always")
-def _swarm(layer, mu, sigma, inv_sigma, lo, hi, generations, cfg, Z, R0, t0, F, P, palm, bones, bmap,
-           front, obs, fit, X, V, PB, PBE, E, Q, best):
-    """Maximise E = P·Q over φ_layer (``mu.shape[0]`` parameters) with N = ``X.shape[1]``
-    particles; the optimum goes to ``best``; returns log E of it. ``cfg``: seed, w0, w1, c1, c2;
-    ``Z`` (10, N) standard normal draws (fixed per seed and layer) place the first generation."""
+def _swarm(layer, mu, sigma, inv_sigma, lo, hi, generations, swarm, chain, hand, seen, fit, best):
+    """Maximise E = P·Q over φ_layer (``mu.shape[0]`` parameters) with the N particles of
+    ``swarm``; the optimum goes to ``best``; returns log E of it. ``swarm.Z[layer]`` (10, N),
+    standard normal draws (fixed per seed and layer), place the first generation."""
+    X, V, PB, PBE, Z = swarm.X, swarm.V, swarm.PB, swarm.PBE, swarm.Z[layer]
+    E, Q = swarm.work[0], swarm.work[1]
+    cfg = swarm.cfg[0]
     D = mu.shape[0]
     N = X.shape[1]
-    w0, w1, c1, c2 = cfg[1], cfg[2], cfg[3], cfg[4]
-    key = (int(cfg[0]) * 0x2545F491 + layer * 0x9E3779B9) & 0xFFFFFFFF
+    w0, w1, c1, c2 = cfg.w0, cfg.w1, cfg.c1, cfg.c2
+    key = (cfg.seed * 0x2545F491 + layer * 0x9E3779B9) & 0xFFFFFFFF
     for k in range(D):
         m, sg, a, b = mu[k], sigma[k], lo[k], hi[k]
         for s in range(N):
             X[k, s] = min(max(m + sg * Z[k, s], a), b)
             V[k, s] = 0.0
         X[k, 0] = m  # particle 0 is the CNN's φl itself
-    _evaluate(layer, X, N, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, fit, Q, E)
+    _evaluate(layer, X, N, mu, inv_sigma, chain, hand, seen, fit, Q, E)
     g_best, g_idx = -np.inf, 0
     for s in range(N):
         PBE[s] = E[s]
@@ -408,7 +455,7 @@ def _swarm(layer, mu, sigma, inv_sigma, lo, hi, generations, cfg, Z, R0, t0, F, 
                 hit = (xn < a) | (xn > b)
                 X[k, s] = min(max(xn, a), b)
                 V[k, s] = 0.0 if hit else v
-        _evaluate(layer, X, N, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, fit, Q, E)
+        _evaluate(layer, X, N, mu, inv_sigma, chain, hand, seen, fit, Q, E)
         for s in range(N):
             if E[s] > PBE[s]:
                 PBE[s] = E[s]
@@ -444,8 +491,10 @@ def _finger_prior(layer, joints, F, P, lo, hi, mu):
 
 
 @kernel(inline="always")
-def _commit(layer, x, R0, t0, F, P, root_frames, palm, bones, out_joints, pose):
+def _commit(layer, x, chain, hand):
     """Fix φ_layer = ``x``: update the chain (R0/t0 or F, P), write its joints and pose entries."""
+    R0, t0, F, P, out_joints, pose = chain.R0, chain.t0, chain.F, chain.P, chain.joints, chain.pose
+    palm, root_frames, bones = hand.palm, hand.root_frames, hand.bones
     M = np.empty((3, 3))
     T = np.empty((3, 3))
     L = np.empty((3, 3))
@@ -474,7 +523,7 @@ def _commit(layer, x, R0, t0, F, P, root_frames, palm, bones, out_joints, pose):
                                   + R0[i, 2] * root_frames[f, 2, j])
         return
     for f in range(5):
-        base = 7 + 15 * (layer - 1) + 3 * f
+        base = _FIRST_POSE[layer] + 3 * f
         pose[base], pose[base + 1], pose[base + 2] = x[2 * f], x[2 * f + 1], 0.0
         _local_rotation(x[2 * f], x[2 * f + 1], 0.0, L)
         for i in range(3):
@@ -485,7 +534,7 @@ def _commit(layer, x, R0, t0, F, P, root_frames, palm, bones, out_joints, pose):
             for j in range(3):
                 F[f, i, j] = T[i, j]
             P[f, i] = P[f, i] + b * F[f, i, 1]
-            out_joints[5 * layer + 1 + f, i] = P[f, i]
+            out_joints[_FIRST_JOINT[layer] + f, i] = P[f, i]
 
 
 # Status codes of run_layer.
@@ -495,39 +544,40 @@ STATUS_TEXT = {NON_FINITE: "layer-0 joints are not finite", COLLAPSED: "layer-0 
 
 
 @kernel
-def run_layer(layer, cnn_in, mode, generations, cfg, bounds, Z, R0, t0, F, P, palm, root_frames, bones, bmap, front,
-              obs, fit, centre, X, V, PB, PBE, work, vec, joints, pose, energy, out_crop):
-    """One layer of the partial PSO: φ_layer from the CNN's joints ``cnn_in`` (camera mm in
-    mode 0, crop coordinates in mode 2) or held at ``vec[0]`` (mode 1), searched for
-    ``generations`` (0: none), committed to the chain; the layer's joints also go to
-    ``out_crop`` in crop coordinates. Returns a status code (OK, or why layer 0 admits no palm)."""
+def run_layer(layer, cnn_in, mode, generations, hand, chain, seen, swarm, fit, out_crop):
+    """One layer of the partial PSO on the ``hand`` model: φ_layer from the CNN's joints
+    ``cnn_in`` (camera mm in mode 0, crop coordinates of ``seen`` in mode 2) or held at
+    ``swarm.vec[0]`` (mode 1), searched for ``generations`` (0: none), committed to the
+    ``chain``; the layer's joints also go to ``out_crop`` in crop coordinates. Returns a status
+    code (OK, or why layer 0 admits no palm)."""
+    o = seen.obs[0]
     n_in = cnn_in.shape[0]
     cnn = np.empty((n_in, 3))
     for p in range(n_in):
         if mode == 2:
-            z = obs[4] + obs[5] * cnn_in[p, 2]
-            cnn[p, 0] = (obs[18] + obs[20] * cnn_in[p, 0] - obs[16]) * z / obs[14]
-            cnn[p, 1] = (obs[19] + obs[21] * cnn_in[p, 1] - obs[17]) * z / obs[15]
+            z = o.zc + o.r * cnn_in[p, 2]
+            cnn[p, 0] = (o.cu + o.su * cnn_in[p, 0] - o.cx) * z / o.fx
+            cnn[p, 1] = (o.cv + o.sv * cnn_in[p, 1] - o.cy) * z / o.fy
             cnn[p, 2] = z
         else:
             for i in range(3):
                 cnn[p, i] = cnn_in[p, i]
-    status = _run_layer(layer, cnn, mode, generations, cfg, bounds, Z, R0, t0, F, P, palm, root_frames, bones, bmap,
-                        front, obs, fit, centre, X, V, PB, PBE, work, vec, joints, pose, energy)
+    status = _run_layer(layer, cnn, mode, generations, hand, chain, seen, swarm, fit)
     if status == OK:
-        first = 0 if layer == 0 else 5 * layer + 1
+        first = _FIRST_JOINT[layer]
+        joints = chain.joints
         for p in range(out_crop.shape[0]):
             x, y, z = joints[first + p, 0], joints[first + p, 1], joints[first + p, 2]
-            out_crop[p, 0] = (obs[14] * x / z + obs[16] - obs[18]) / obs[20]
-            out_crop[p, 1] = (obs[15] * y / z + obs[17] - obs[19]) / obs[21]
-            out_crop[p, 2] = (z - obs[4]) / obs[5]
+            out_crop[p, 0] = (o.fx * x / z + o.cx - o.cu) / o.su
+            out_crop[p, 1] = (o.fy * y / z + o.cy - o.cv) / o.sv
+            out_crop[p, 2] = (z - o.zc) / o.r
     return status
 
 
 @kernel(inline="always")
-def _run_layer(layer, cnn, mode, generations, cfg, bounds, Z, R0, t0, F, P, palm, root_frames, bones, bmap, front,
-               obs, fit, centre, X, V, PB, PBE, work, vec, joints, pose, energy):
-    mu, best = vec[0], vec[1]
+def _run_layer(layer, cnn, mode, generations, hand, chain, seen, swarm, fit):
+    R0, t0, F, P, palm, bones, bounds = chain.R0, chain.t0, chain.F, chain.P, hand.palm, hand.bones, swarm.bounds
+    mu, best = swarm.vec[0], swarm.vec[1]
     D = 6 if layer == 0 else 10
     lo, hi, sigma, inv_sigma = bounds[layer, 0, :D], bounds[layer, 1, :D], bounds[layer, 2, :D], bounds[layer, 3, :D]
     if layer == 0:
@@ -552,8 +602,9 @@ def _run_layer(layer, cnn, mode, generations, cfg, bounds, Z, R0, t0, F, P, palm
         if spread < 0.0625 * model_spread:
             return COLLAPSED
         kabsch_nb(palm, cnn, R0, t0)
+        centre = seen.centre
         d = math.sqrt((t0[0] - centre[0]) ** 2 + (t0[1] - centre[1]) ** 2 + (t0[2] - centre[2]) ** 2)
-        if not (t0[2] > 1.0) or d > 2.0 * obs[5] + 100.0:
+        if not (t0[2] > 1.0) or d > 2.0 * seen.obs[0].r + 100.0:
             return OUTSIDE
         for k in range(D):
             mu[k] = 0.0
@@ -568,20 +619,19 @@ def _run_layer(layer, cnn, mode, generations, cfg, bounds, Z, R0, t0, F, P, palm
     if layer > 0 and mode != 1 and data:
         _assign(layer, cnn, P, bones, fit)
     if generations > 0:
-        e = _swarm(layer, mu[:D], sigma, inv_sigma, lo, hi, generations, cfg, Z[layer], R0, t0, F, P, palm, bones,
-                   bmap, front, obs, fit, X, V, PB, PBE, work[0], work[1], best)
+        e = _swarm(layer, mu[:D], sigma, inv_sigma, lo, hi, generations, swarm, chain, hand, seen, fit, best)
     else:
+        X, work = swarm.X, swarm.work
         for k in range(D):
             best[k] = mu[k]
             X[k, 0] = mu[k]
-        _evaluate(layer, X, 1, mu[:D], inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, fit, work[1],
-                  work[0])
+        _evaluate(layer, X, 1, mu[:D], inv_sigma, chain, hand, seen, fit, work[1], work[0])
         e = work[0, 0]
-    energy[layer] = math.exp(e)
+    chain.energy[layer] = math.exp(e)
     for f in range(5):
         for i in range(3):
             fit.oldP[f, i] = P[f, i]
-    _commit(layer, best, R0, t0, F, P, root_frames, palm, bones, joints, pose)
+    _commit(layer, best, chain, hand)
     if data:
         _fix(layer, R0, t0, P, bones, fit)
     return OK
@@ -658,29 +708,32 @@ def _fix(layer, R0, t0, P, bones, fit):
 
 
 @kernel
-def observe(img, dt, obs, bmap, front, pts):
-    """Per-frame maps of the energy, flattened S×S: ``bmap`` (B of each crop pixel from the
-    distance transform ``dt``), ``front`` (the depth, mm, a joint may not be in front of; -inf
-    off the hand); and the depth range (obs[6:8]): 2nd and 98th percentile depth (mm) of the
-    crop's in-cube pixels (a 256-bin histogram) widened by the margin obs[9]. Returns the number
-    of in-cube pixels."""
+def observe(img, dt, seen, pts):
+    """Per-frame maps of the energy, flattened S×S: ``seen.bmap`` (B of each crop pixel from the
+    distance transform ``dt``), ``seen.front`` (the depth, mm, a joint may not be in front of;
+    -inf off the hand); the depth range (``z_lo``, ``z_hi`` of ``seen.obs``): 2nd and 98th
+    percentile depth (mm) of the crop's in-cube pixels (a 256-bin histogram) widened by the margin
+    ``depth_margin_mm``; and the data points ``pts`` (``n_pts`` of them). Returns the number of
+    in-cube pixels."""
+    o = seen.obs[0]
+    bmap, front = seen.bmap, seen.front
     S = img.shape[0]
     hist = np.zeros(256, dtype=np.int64)
     n = 0
-    zc, r = obs[4], obs[5]
+    zc, r = o.zc, o.r
     for i in range(S):
         for j in range(S):
-            bmap[i * S + j] = _soft(dt[i, j] * obs[8])
+            bmap[i * S + j] = _soft(dt[i, j] * o.inv_tau_px)
             t = img[i, j]
             if t < 1.0:
                 hist[min(int((t + 1.0) * 128.0), 255)] += 1
                 n += 1
-                front[i * S + j] = zc + r * t - obs[11]
+                front[i * S + j] = zc + r * t - o.front_margin_mm
             else:
                 front[i * S + j] = -np.inf
     if n == 0:
-        obs[6], obs[7] = obs[4] - obs[5], obs[4] + obs[5]
-        obs[22] = 0
+        o.z_lo, o.z_hi = o.zc - o.r, o.zc + o.r
+        o.n_pts = 0
         return 0
     lo_n, hi_n = 0.02 * n, 0.98 * n
     acc = 0
@@ -693,25 +746,25 @@ def observe(img, dt, obs, bmap, front, pts):
         if acc >= hi_n:
             hi_b = b
             break
-    obs[6] = obs[4] + obs[5] * (lo_b / 128.0 - 1.0) - obs[9]
-    obs[7] = obs[4] + obs[5] * ((hi_b + 1) / 128.0 - 1.0) + obs[9]
+    o.z_lo = o.zc + o.r * (lo_b / 128.0 - 1.0) - o.depth_margin_mm
+    o.z_hi = o.zc + o.r * ((hi_b + 1) / 128.0 - 1.0) + o.depth_margin_mm
     # The data points: every k-th in-cube pixel in raster order, back-projected (camera mm).
     M = pts.shape[0]
     step = max(n // M, 1)
-    seen = m = 0
+    counted = m = 0
     first = step // 2
     for i in range(S):
         for j in range(S):
             t = img[i, j]
             if t < 1.0:
-                if seen >= first and (seen - first) % step == 0 and m < M:
+                if counted >= first and (counted - first) % step == 0 and m < M:
                     z = zc + r * t
-                    pts[m, 0] = (j - obs[1]) * z / obs[0]
-                    pts[m, 1] = (i - obs[3]) * z / obs[2]
+                    pts[m, 0] = (j - o.bx) * z / o.ax
+                    pts[m, 1] = (i - o.by) * z / o.ay
                     pts[m, 2] = z
                     m += 1
-                seen += 1
-    obs[22] = m
+                counted += 1
+    o.n_pts = m
     return n
 
 
@@ -725,35 +778,37 @@ class PartialPSO:
         self._fit: Fit | None = None
         self.set_shape(shape)
         N = c.particles
-        # Particles parameter-major (10, N): the loops over particles vectorise.
-        self._X, self._V, self._PB = np.zeros((10, N)), np.zeros((10, N)), np.zeros((10, N))
-        self._PBE = np.empty(N)
-        self._work = np.empty((2, N))
         self._out_crop = np.empty((2, 6, 3))
-        self._vec = np.zeros((2, 10))
-        self._obs = np.zeros(_OBS)
-        self._obs[4:6] = (1.0, 1.0)
-        self._centre = np.zeros(3)
-        self._cfg = np.array([c.seed, c.inertia[0], c.inertia[1], c.c1, c.c2], dtype=np.float64)
+        obs = np.zeros(1, dtype=OBS_DTYPE)
+        obs[0]["zc"] = obs[0]["r"] = 1.0
+        self._seen = Seen(obs=obs, bmap=np.zeros(4, dtype=np.float32), front=np.full(4, -np.inf, dtype=np.float32),
+                          centre=np.zeros(3))
         self._dt = np.zeros((1, 1), dtype=np.float32)
         self._mask = np.zeros((1, 1), dtype=np.uint8)
-        self._bmap = np.zeros(4, dtype=np.float32)
-        self._front = np.full(4, -np.inf, dtype=np.float32)
         self.R0, self.t0 = np.eye(3), np.zeros(3)
         self.F, self.P = np.empty((5, 3, 3)), np.empty((5, 3))
-        self.joints = np.full((21, 3), np.nan)
+        self.joints = np.full((N_JOINTS, 3), np.nan)
         self.pose = np.zeros(POSE_DIM)
         self.energy = np.zeros(4)
+        self._chain = Chain(R0=self.R0, t0=self.t0, F=self.F, P=self.P, joints=self.joints, pose=self.pose,
+                            energy=self.energy)
         # bounds[layer] = (lo, hi, σ, 1/σ) of φ_layer's searched parameters (6 for layer 0).
-        self._bounds = np.zeros((4, 4, 10))
+        bounds = np.zeros((4, 4, 10))
         lim = POSE_LIMITS[7:].reshape(3, 5, 3, 2)[:, :, :2, :].reshape(3, 10, 2)
-        self._bounds[1:, 0], self._bounds[1:, 1] = lim[..., 0], lim[..., 1]
-        self._bounds[1:, 2] = (lim[..., 1] - lim[..., 0]) * c.sigma_range_fraction
+        bounds[1:, 0], bounds[1:, 1] = lim[..., 0], lim[..., 1]
+        bounds[1:, 2] = (lim[..., 1] - lim[..., 0]) * c.sigma_range_fraction
         s0 = np.array([c.sigma_rot_rad] * 3 + [c.sigma_xyz_mm] * 3)
-        self._bounds[0, 0, :6], self._bounds[0, 1, :6], self._bounds[0, 2, :6] = -3 * s0, 3 * s0, s0
-        self._bounds[0, 2, 6:] = 1.0
-        self._bounds[:, 3] = 1.0 / self._bounds[:, 2]
-        self._Z = np.random.default_rng([c.seed, 0x9E3779B9]).standard_normal((4, 10, N))
+        bounds[0, 0, :6], bounds[0, 1, :6], bounds[0, 2, :6] = -3 * s0, 3 * s0, s0
+        bounds[0, 2, 6:] = 1.0
+        bounds[:, 3] = 1.0 / bounds[:, 2]
+        self._bounds = bounds
+        cfg = np.zeros(1, dtype=SWARM_DTYPE)
+        cfg[0] = (c.seed, c.inertia[0], c.inertia[1], c.c1, c.c2)
+        # Particles parameter-major (10, N): the loops over particles vectorise.
+        self._swarm = Swarm(cfg=cfg, bounds=bounds,
+                            Z=np.random.default_rng([c.seed, 0x9E3779B9]).standard_normal((4, 10, N)),
+                            X=np.zeros((10, N)), V=np.zeros((10, N)), PB=np.zeros((10, N)), PBE=np.empty(N),
+                            work=np.empty((2, N)), vec=np.zeros((2, 10)))
         terms = np.zeros(_TERMS)
         terms[_T_TAU] = c.data_tau_mm
         terms[_T_WDATA] = c.data_weight / (2.0 * c.data_sigma_mm ** 2) if c.data else 0.0
@@ -771,7 +826,7 @@ class PartialPSO:
     def set_shape(self, shape: HandShape) -> None:
         """The hand model the forward kinematics uses (e.g. after a hand-scale estimate)."""
         self.shape = shape
-        self._palm, self._root_frames, self._bones = shape_arrays(shape)
+        self._hand = Hand(*shape_arrays(shape))
         self._radii = np.ascontiguousarray(shape.radii, dtype=np.float64)
         self._grid, self._gmeta = palm_distance_grid(shape, self.config.data_tau_mm)
         if self._fit is not None:
@@ -796,11 +851,11 @@ class PartialPSO:
         if self._dt.shape != img.shape:
             self._dt = np.zeros(img.shape, dtype=np.float32)
             self._mask = np.zeros(img.shape, dtype=np.uint8)
-            self._bmap = np.zeros(img.size, dtype=np.float32)
-            self._front = np.zeros(img.size, dtype=np.float32)
+            self._seen = self._seen._replace(bmap=np.zeros(img.size, dtype=np.float32),
+                                             front=np.zeros(img.size, dtype=np.float32))
         np.greater_equal(img, 1.0, out=self._mask.view(bool))
         cv2.distanceTransform(self._mask, cv2.DIST_L2, 3, dst=self._dt)
-        self._centre[:] = crop.centre_mm
+        self._seen.centre[:] = crop.centre_mm
         K = crop.intrinsics
         r = crop.cube_mm / 2.0
         zc = float(crop.centre_mm[2])
@@ -809,28 +864,25 @@ class PartialPSO:
         su, sv = K.fx * r / zc, K.fy * r / zc
         pixel_mm = 2.0 * r / S
         c = self.config
-        o = self._obs
-        o[0] = K.fx * S / (2 * su)
-        o[1] = ((K.cx - cu) / su + 1.0) * S / 2.0 - 0.5
-        o[2] = K.fy * S / (2 * sv)
-        o[3] = ((K.cy - cv) / sv + 1.0) * S / 2.0 - 0.5
-        o[4], o[5] = zc, r
-        o[8] = pixel_mm / c.silhouette_tau_mm  # inverse scales: the kernels multiply
-        o[9], o[10], o[11], o[12] = c.depth_margin_mm, 1 / c.depth_sigma_mm, c.front_margin_mm, 1 / c.front_sigma_mm
-        o[13] = pixel_mm
-        o[14:22] = K.fx, K.fy, K.cx, K.cy, cu, cv, su, sv
-        n = int(observe(img, self._dt, o, self._bmap, self._front, self._fit.pts))
-        self._fit.terms[_T_NPTS] = o[22]
+        o = self._seen.obs[0]
+        o["ax"] = K.fx * S / (2 * su)
+        o["bx"] = ((K.cx - cu) / su + 1.0) * S / 2.0 - 0.5
+        o["ay"] = K.fy * S / (2 * sv)
+        o["by"] = ((K.cy - cv) / sv + 1.0) * S / 2.0 - 0.5
+        o["zc"], o["r"] = zc, r
+        o["inv_tau_px"] = pixel_mm / c.silhouette_tau_mm  # inverse scales: the kernels multiply
+        o["depth_margin_mm"], o["inv_depth_sigma"] = c.depth_margin_mm, 1 / c.depth_sigma_mm
+        o["front_margin_mm"], o["inv_front_sigma"] = c.front_margin_mm, 1 / c.front_sigma_mm
+        o["fx"], o["fy"], o["cx"], o["cy"] = K.fx, K.fy, K.cx, K.cy
+        o["cu"], o["cv"], o["su"], o["sv"] = cu, cv, su, sv
+        n = int(observe(img, self._dt, self._seen, self._fit.pts))
+        self._fit.terms[_T_NPTS] = o["n_pts"]
         return n
 
     def _call(self, layer: int, cnn: np.ndarray, mode: int, generations: int | None) -> int:
         g = self.config.generations if generations is None else generations
         out = self._out_crop[0] if layer == 0 else self._out_crop[1, :5]
-        return run_layer(layer, cnn, mode, g, self._cfg, self._bounds, self._Z, self.R0, self.t0, self.F, self.P,
-                         self._palm, self._root_frames, self._bones, self._bmap, self._front, self._obs, self._fit,
-                         self._centre,
-                         self._X, self._V, self._PB, self._PBE, self._work, self._vec, self.joints, self.pose,
-                         self.energy, out)
+        return run_layer(layer, cnn, mode, g, self._hand, self._chain, self._seen, self._swarm, self._fit, out)
 
     def layer(self, layer: int, joints_mm: np.ndarray, generations: int | None = None) -> np.ndarray:
         """φ_layer from the CNN's joints of ``layer`` (camera mm; six for layer 0, five after),
@@ -838,7 +890,7 @@ class PartialPSO:
         Returns the layer's optimised joints (camera mm, a view). Layer 0 raises
         :class:`NoValidPose` for joints that admit no palm."""
         self._layer(layer, joints_mm, 0, generations)
-        return self.joints[0:6] if layer == 0 else self.joints[5 * layer + 1: 5 * layer + 6]
+        return self.joints[_LAYER_SLICE[layer]]
 
     def layer_crop(self, layer: int, joints_crop: np.ndarray, generations: int | None = None) -> np.ndarray:
         """:meth:`layer` with the CNN's joints and the result in the crop's coordinates (what
@@ -847,7 +899,7 @@ class PartialPSO:
         return self._out_crop[0] if layer == 0 else self._out_crop[1, :5]
 
     def _layer(self, layer: int, joints: np.ndarray, mode: int, generations: int | None) -> None:
-        n = 6 if layer == 0 else 5
+        n = len(LAYER_JOINTS[layer])
         j = np.ascontiguousarray(joints, dtype=np.float64)
         if j.shape != (n, 3):
             raise ValueError(f"layer {layer} takes ({n}, 3) joints, got {j.shape}")
@@ -858,13 +910,13 @@ class PartialPSO:
     def hold(self, layer: int, angles: np.ndarray) -> np.ndarray:
         """Fix φ_layer (layers 1-3) to given (flex, abd) angles (10,), clipped to the limits,
         e.g. the last good pose's when the frame is over budget."""
-        self._vec[0] = np.clip(angles, self._bounds[layer, 0], self._bounds[layer, 1])
+        self._swarm.vec[0] = np.clip(angles, self._bounds[layer, 0], self._bounds[layer, 1])
         self._call(layer, self.joints[:5], 1, 0)
-        return self.joints[5 * layer + 1: 5 * layer + 6]
+        return self.joints[_LAYER_SLICE[layer]]
 
     def angles(self, layer: int) -> np.ndarray:
         """(10,) (flex, abd) of each finger of ``layer`` in :attr:`pose`."""
-        return self.pose[7 + 15 * (layer - 1): 7 + 15 * layer].reshape(5, 3)[:, :2].reshape(10).copy()
+        return self.pose[layer_slice(layer)].reshape(5, 3)[:, :2].reshape(10).copy()
 
     def energy_of(self, layer: int, x: np.ndarray, mu: np.ndarray | None = None) -> float:
         """E = P·Q of parameters ``x`` of ``layer`` against the chain fixed so far (tests, tools):
@@ -874,15 +926,14 @@ class PartialPSO:
         X[:, 0] = x
         m = X[:, 0].copy() if mu is None else np.ascontiguousarray(mu, dtype=np.float64)
         work = np.empty((2, 1))
-        _energy_kernel(layer, X, m, np.ascontiguousarray(self._bounds[layer, 3, :D]), self.R0, self.t0, self.F,
-                       self.P, self._palm, self._bones, self._bmap, self._front, self._obs, self._fit, work)
+        _energy_kernel(layer, X, m, np.ascontiguousarray(self._bounds[layer, 3, :D]), self._chain, self._hand,
+                       self._seen, self._fit, work)
         return math.exp(work[0, 0])
 
 
 @kernel
-def _energy_kernel(layer, X, mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, fit, work):
-    _evaluate(layer, X, X.shape[1], mu, inv_sigma, R0, t0, F, P, palm, bones, bmap, front, obs, fit, work[1],
-              work[0])
+def _energy_kernel(layer, X, mu, inv_sigma, chain, hand, seen, fit, work):
+    _evaluate(layer, X, X.shape[1], mu, inv_sigma, chain, hand, seen, fit, work[1], work[0])
 
 
 def palm_distance_grid(shape: HandShape, tau_mm: float, voxel_mm: float = 2.0) -> tuple[np.ndarray, np.ndarray]:

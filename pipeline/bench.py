@@ -42,7 +42,8 @@ import numpy as np
 
 from hhpe.replay.errors import HhpeError
 
-DEFAULT_VARIANTS = ("hybr_hier_sa", "hier_sa")
+#: The stream's default variant first (the headline), then the paper's full method.
+DEFAULT_VARIANTS = ("hier_sa", "hybr_hier_sa")
 DEFAULT_SOURCE = "replay:nyu"
 PEER_SEED = 2016
 
@@ -108,6 +109,57 @@ def stage_latencies(estimator: Callable, frames: Iterable, *, warmup: int = 10,
         for k, ms in estimator(f.depth_mm, f.intrinsics).latency_ms.items():
             lat.setdefault(k, []).append(ms)
     return lat
+
+
+#: The three ways a frame is waited for in :func:`paced_latencies`, in the order they take turns.
+PACED_MODES = ("back_to_back", "asleep", "awake")
+
+
+def paced_latencies(estimator: Callable, frames: Iterable, *, gap_ms: float = GAP_MS, spin_ms: float,
+                    warmup: int = 10) -> tuple[dict[str, dict[str, list[float]]], float]:
+    """A camera's pace, A/B/C frame by frame: each frame is estimated either at once after the
+    last (``back_to_back``), or ``gap_ms`` later with the thread asleep until then (``asleep``),
+    or ``gap_ms`` later awake for the last ``spin_ms`` of it (``awake``, the stream's
+    ``--spin-ms``), the three taking turns so that a busy machine weighs on each alike.
+    Returns mode → ``Estimate.latency_ms`` series, and the seconds spent awake per awake frame."""
+    from hhpe.pipeline.stream import stay_awake
+
+    frames = iter(frames)
+    for _, f in zip(range(warmup), frames, strict=False):
+        estimator(f.depth_mm, f.intrinsics)
+    lat: dict[str, dict[str, list[float]]] = {m: {} for m in PACED_MODES}
+    awake_s = []
+    for i, f in enumerate(frames):
+        mode = PACED_MODES[i % len(PACED_MODES)]
+        if mode != "back_to_back":
+            due = time.perf_counter() + gap_ms / 1e3
+            spin = spin_ms / 1e3 if mode == "awake" else 0.0
+            s = stay_awake(due - spin, due)
+            if mode == "awake":
+                awake_s.append(s)
+        for k, ms in estimator(f.depth_mm, f.intrinsics).latency_ms.items():
+            lat[mode].setdefault(k, []).append(ms)
+    return lat, float(np.mean(awake_s)) if awake_s else 0.0
+
+
+def bench_paced(variant: str, *, source: str, frames: int, spin_ms: float, models: str | None = None
+                ) -> dict[str, Any]:
+    """:func:`paced_latencies` of ``variant``: each mode's stage percentiles, and the paced totals'
+    p50 and p99 over the back-to-back ones (the ratios the stream's latency at a camera's pace is
+    judged by)."""
+    from hhpe.pipeline.estimator import ModelSet, create_estimator
+
+    est = create_estimator(variant, ModelSet(models))
+    lat, awake_s = paced_latencies(est, _frames(source, frames), spin_ms=spin_ms)
+    out: dict[str, Any] = {"gap_ms": round(GAP_MS, 3), "spin_ms": spin_ms, "frames": frames,
+                           "awake_ms_per_frame": round(awake_s * 1e3, 3),
+                           **{m: {k: percentiles(v) for k, v in lat[m].items()} for m in PACED_MODES}}
+    base = out["back_to_back"].get("total")
+    for m in ("asleep", "awake"):
+        t = out[m].get("total")
+        if base and t and base["p50_ms"] and base["p99_ms"]:
+            out[f"{m}_ratio"] = {q: round(t[f"{q}_ms"] / base[f"{q}_ms"], 3) for q in ("p50", "p99")}
+    return out
 
 
 def _frames(source: str, n: int) -> Iterable:
@@ -191,11 +243,22 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def first_pose_s(variant: str, *, source: str, frames: int, numba_cache: str | None, timeout_s: float = 300.0
-                 ) -> tuple[float, float]:
-    """Seconds from starting a fresh ``hhpe-stream`` process to the first joints message a
-    subscriber here receives, and that process's peak RSS in MB. ``numba_cache``: the
-    ``NUMBA_CACHE_DIR`` of the process (None: this process's environment)."""
+@dataclass(frozen=True)
+class FirstPose:
+    """A fresh ``hhpe-stream`` process until its first pose: wall seconds, peak RSS (MB), the CPU
+    seconds it and its children used to the end, and what it wrote on stderr."""
+
+    seconds: float
+    rss_mb: float
+    cpu_s: float
+    stderr: str
+
+
+def first_pose_s(variant: str, *, source: str, frames: int, numba_cache: str | None, timeout_s: float = 600.0,
+                 env: dict[str, str] | None = None) -> FirstPose:
+    """A fresh ``hhpe-stream`` process, timed from its start to the first joints message a
+    subscriber here receives. ``numba_cache``: the ``NUMBA_CACHE_DIR`` of the process (None: this
+    process's environment); ``env``: more variables for it."""
     import zmq
 
     port = _free_port()
@@ -205,7 +268,9 @@ def first_pose_s(variant: str, *, source: str, frames: int, numba_cache: str | N
     sub.setsockopt(zmq.RECONNECT_IVL, 5)   # retry fast: the publisher binds only once it is up
     sub.setsockopt(zmq.SUBSCRIBE, b"hhpe.joints")
     sub.connect(f"tcp://127.0.0.1:{port}")
-    env = dict(os.environ) if numba_cache is None else {**os.environ, "NUMBA_CACHE_DIR": numba_cache}
+    env = {**os.environ, **(env or {})}
+    if numba_cache is not None:
+        env["NUMBA_CACHE_DIR"] = numba_cache
     cmd = [sys.executable, "-c", _STREAM, "--source", source, "--variant", variant, "--fast",
            "--frames", str(frames), "--rerun", "off", "--zmq-bind", f"tcp://127.0.0.1:{port}",
            "--wait-subscriber", "30", "--status-every", "0"]
@@ -243,16 +308,41 @@ def first_pose_s(variant: str, *, source: str, frames: int, numba_cache: str | N
         raise BenchError(f"hhpe-stream {' '.join(cmd[3:])}: exit code {proc.returncode}"
                          f"{'' if first else ', nothing published'}: {err.strip()[-500:]}")
     peak = [int(line[len(_PEAK_LINE):]) for line in err.splitlines() if line.startswith(_PEAK_LINE)]
-    return first, (peak[-1] if peak else usage.ru_maxrss) / 1024.0
+    return FirstPose(first, (peak[-1] if peak else usage.ru_maxrss) / 1024.0, usage.ru_utime + usage.ru_stime,
+                     "\n".join(line for line in err.splitlines() if not line.startswith(_PEAK_LINE)))
+
+
+def _first_run_line(err: str) -> str | None:
+    return next((line for line in err.splitlines() if "first run:" in line), None)
 
 
 def bench_cold_start(variant: str, *, source: str, frames: int) -> dict[str, Any]:
-    """Cold (empty numba cache) and warm (the same cache, now filled) starts, and the warm run's peak RSS."""
-    with tempfile.TemporaryDirectory(prefix="hhpe-numba-") as cache:
-        cold, _ = first_pose_s(variant, source=source, frames=frames, numba_cache=cache)
-        warm, rss = first_pose_s(variant, source=source, frames=frames, numba_cache=cache)
-    return {"cold_s": round(cold, 3), "warm_s": round(warm, 3), "stream_peak_rss_mb": round(rss, 1),
-            "frames": frames}
+    """A fresh install's first start (an empty numba cache and an empty hhpe cache, so that the
+    bundled clip renders too), then a warm one (both caches filled); the warm run's peak RSS. The
+    kernels every process of the cold start compiled (``COMPILE_LOG_ENV``): kernel, wall and CPU s."""
+    from hhpe.models._numba import COMPILE_LOG_ENV
+
+    with tempfile.TemporaryDirectory(prefix="hhpe-cold-") as tmp:
+        numba_cache, hhpe_cache, log = (str(Path(tmp) / n) for n in ("numba", "hhpe", "compiled.tsv"))
+        env = {"HHPE_CACHE_DIR": hhpe_cache}
+        cold = first_pose_s(variant, source=source, frames=frames, numba_cache=numba_cache,
+                            env={**env, COMPILE_LOG_ENV: log})
+        warm = first_pose_s(variant, source=source, frames=frames, numba_cache=numba_cache, env=env)
+        kernels = []
+        if Path(log).is_file():
+            pids: dict[str, str] = {}
+            for line in Path(log).read_text().splitlines():
+                pid, name, wall, cpu = line.split("\t")
+                pids.setdefault(pid, "stream" if not pids else f"process {len(pids) + 1}")
+                kernels.append({"kernel": name, "process": pids[pid], "wall_s": float(wall), "cpu_s": float(cpu)})
+    return {"cold_s": round(cold.seconds, 3), "warm_s": round(warm.seconds, 3),
+            "cold_cpu_s": round(cold.cpu_s, 2), "warm_cpu_s": round(warm.cpu_s, 2),
+            "stream_peak_rss_mb": round(warm.rss_mb, 1), "frames": frames, "what": (
+                "cold: a fresh install (empty NUMBA_CACHE_DIR and HHPE_CACHE_DIR: every kernel compiles and the "
+                "bundled clip renders); warm: the same caches, filled; cpu_s: the process and its children, "
+                f"to the end of {frames} frames"),
+            "cold_first_run_line": _first_run_line(cold.stderr), "warm_first_run_line": _first_run_line(warm.stderr),
+            "kernels_compiled": kernels}
 
 
 # -- peers ------------------------------------------------------------------------------------------
@@ -393,7 +483,7 @@ def soak(frames: int, *, variant: str, source: str, warmup_frames: int = 2000,
 def run_bench(*, variants: Sequence[str] = DEFAULT_VARIANTS, source: str = DEFAULT_SOURCE, frames: int = 300,
               e2e_frames: int = 1000, peers: Sequence[str] | None = None, peer_repeats: int = 10,
               threads: Sequence[int] = (1,), cold_start: bool = True, cold_frames: int = 240,
-              models: str | None = None, decoding: bool = True, gap_frames: int = 150,
+              models: str | None = None, decoding: bool = True, gap_frames: int = 150, spin_ms: float | None = None,
               log: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
     """The whole benchmark as a JSON-ready dict (see the module docstring)."""
     out: dict[str, Any] = {"variant": variants[0], "source": source, "machine": machine(),
@@ -415,11 +505,18 @@ def run_bench(*, variants: Sequence[str] = DEFAULT_VARIANTS, source: str = DEFAU
                                                                          models=models, preload=False)
     out["stages"] = out["variants"][variants[0]]["stages"]
     if gap_frames:
-        log(f"{variants[0]}: per-stage latency over {gap_frames} frames, {GAP_MS:.1f} ms apart "
-            "(a 30 fps camera's gaps)")
-        out["stages_with_gap"] = {"gap_ms": round(GAP_MS, 3), "frames": gap_frames, "variant": variants[0],
-                                  "stages": bench_stages(variants[0], source=source, frames=gap_frames, models=models,
-                                                         gap_ms=GAP_MS)}
+        from hhpe.pipeline.stream import DEFAULT_SPIN_MS
+
+        spin = DEFAULT_SPIN_MS if spin_ms is None else spin_ms
+        for v in variants:
+            log(f"{v}: at a camera's pace, {gap_frames} frames of each of back to back, {GAP_MS:.1f} ms asleep, and "
+                f"{GAP_MS:.1f} ms with the last {spin:g} ms awake, frame by frame in turn")
+            out["variants"][v]["paced"] = bench_paced(v, source=source, frames=3 * gap_frames, spin_ms=spin,
+                                                      models=models)
+        paced = out["variants"][variants[0]]["paced"]
+        # What the stream does by default (awake for --spin-ms before each frame), as before under this key.
+        out["stages_with_gap"] = {"gap_ms": paced["gap_ms"], "frames": gap_frames, "variant": variants[0],
+                                  "spin_ms": spin, "stages": paced["awake" if spin else "asleep"]}
     out["end_to_end"] = out["variants"][variants[0]]["end_to_end"]
     if "end_to_end_decoding" in out["variants"][variants[0]]:
         out["end_to_end_decoding"] = out["variants"][variants[0]]["end_to_end_decoding"]
@@ -469,16 +566,34 @@ def print_table(r: dict[str, Any], out=sys.stdout) -> None:
                               ("publish", "publish (encode + ZeroMQ send)")):
                 if e.get(key):
                     print(f"    {what}: p50 {e[key]['p50_ms']:.3f}  p99 {e[key]['p99_ms']:.3f} ms", file=out)
-    g = r.get("stages_with_gap")
-    if g:
-        t, t0 = g["stages"]["total"], r["variants"][g["variant"]]["stages"]["total"]
-        print(f"\n{g['variant']} with {g['gap_ms']:.1f} ms of idle before each frame (a 30 fps camera's gaps): "
-              f"p50 {t['p50_ms']:.2f}  p99 {t['p99_ms']:.2f} ms (back to back: p50 {t0['p50_ms']:.2f}  "
-              f"p99 {t0['p99_ms']:.2f} ms)", file=out)
+    paced = {v: res["paced"] for v, res in r["variants"].items() if res.get("paced")}
+    if paced:
+        g = next(iter(paced.values()))
+        print(f"\nat a camera's pace ({g['gap_ms']:.1f} ms before each frame), the estimator's total, ms; the three "
+              f"take turns frame by frame ({g['frames'] // 3} frames each):", file=out)
+        print(f"  {'variant':<14}{'back to back p50/p99':>22}{'asleep p50/p99 (x)':>30}"
+              f"{'awake last ' + format(g['spin_ms'], 'g') + ' ms p50/p99 (x)':>38}", file=out)
+        for v, g in paced.items():
+            b, a, w = (g[m]["total"] for m in PACED_MODES)
+            ra, rw = g.get("asleep_ratio", {}), g.get("awake_ratio", {})
+            print(f"  {v:<14}{b['p50_ms']:>12.2f} /{b['p99_ms']:>7.2f}"
+                  f"{a['p50_ms']:>12.2f} /{a['p99_ms']:>7.2f} ({ra.get('p50', 0):.2f}/{ra.get('p99', 0):.2f})"
+                  f"{w['p50_ms']:>14.2f} /{w['p99_ms']:>7.2f} ({rw.get('p50', 0):.2f}/{rw.get('p99', 0):.2f})",
+                  file=out)
+        print(f"  awake costs {g['awake_ms_per_frame']:.2f} ms of one core per frame "
+              f"({100 * g['awake_ms_per_frame'] / g['gap_ms']:.1f} % at 30 fps)", file=out)
     c = r.get("cold_start_s") or {}
     if c:
-        print(f"\ncold start to the first published pose: {c['cold_s']:.2f} s with an empty numba cache, "
-              f"{c['warm_s']:.2f} s with a warm one", file=out)
+        print(f"\ncold start to the first published pose: {c['cold_s']:.2f} s for a fresh install (empty numba and "
+              f"hhpe caches; {c['cold_cpu_s']:.1f} CPU s), {c['warm_s']:.2f} s warm ({c['warm_cpu_s']:.1f} CPU s)",
+              file=out)
+        if c.get("cold_first_run_line"):
+            print(f"  it said: {c['cold_first_run_line']}", file=out)
+        ks = c.get("kernels_compiled") or []
+        if ks:
+            print(f"  {len(ks)} kernels compiled, {sum(k['cpu_s'] for k in ks):.1f} CPU s in all:", file=out)
+            for k in ks:
+                print(f"    {k['kernel']:<48}{k['process']:>10}{k['wall_s']:8.2f} s{k['cpu_s']:8.2f} CPU s", file=out)
     print(f"peak RSS: {r['peak_rss_mb']:.1f} MB ({r['peak_rss_of']})", file=out)
     if r["peers"]:
         ours = r["end_to_end"]["p50_ms"]
@@ -526,7 +641,10 @@ def bench_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--peer-repeats", type=int, default=10, help="timed runs per peer (default 10)")
     p.add_argument("--threads", type=_ints, default=[1], help="intra-op threads for the peers, e.g. 1,2 (default 1)")
     p.add_argument("--gap-frames", type=int, default=150,
-                   help="frames timed with a 30 fps camera's idle gap before each (default 150; 0: skip)")
+                   help="frames timed at a 30 fps camera's pace, of each of back to back, asleep and awake for "
+                        "--spin-ms (default 150; 0: skip)")
+    p.add_argument("--spin-ms", type=float, default=None,
+                   help="the paced frames' awake window, ms (default: the stream's default --spin-ms)")
     p.add_argument("--no-cold-start", action="store_true", help="skip the cold/warm start processes")
     p.add_argument("--cold-frames", type=int, default=240, help="frames the cold-start processes stream (default 240)")
     p.add_argument("--soak", type=int, default=None, metavar="N",
@@ -569,7 +687,7 @@ def bench_main(argv: Sequence[str] | None = None) -> int:
             result = run_bench(variants=variants, source=args.source, frames=args.frames, e2e_frames=args.e2e_frames,
                                peers=peers, peer_repeats=args.peer_repeats, threads=args.threads,
                                cold_start=not args.no_cold_start, cold_frames=args.cold_frames, models=args.models,
-                               gap_frames=args.gap_frames, log=log)
+                               gap_frames=args.gap_frames, spin_ms=args.spin_ms, log=log)
             print_table(result)
             code = 0
         if args.json:

@@ -52,6 +52,7 @@ from __future__ import annotations
 import fnmatch
 import inspect
 import math
+import signal
 import threading
 import time
 import warnings
@@ -186,6 +187,26 @@ def hand_points(depth_mm: np.ndarray, k: Intrinsics, centre_mm: np.ndarray, cube
 
 # -- the hand-off ---------------------------------------------------------------------------
 
+#: How long before a real-time frame is due the estimator thread stays awake (polling instead of
+#: sleeping), ms. A CPU that idles for a camera's 33 ms between frames is slow to wake: the thread
+#: itself, the core's idle state, a VM's halted CPU (docs/streaming.md, "Latency at a camera's
+#: pace"). Costs this long of one core per frame at most (the summary's ``spin``); 0: sleep.
+DEFAULT_SPIN_MS = 2.0
+
+
+def stay_awake(wake_s: float, until_s: float, *, ready: Callable[[], bool] = lambda: False,
+               sleep: Callable[[float], object] = time.sleep) -> float:
+    """Wait for ``ready()`` until ``until_s`` (``time.perf_counter`` s): asleep (``sleep(s)``, which
+    may return early) until ``wake_s``, then awake, polling ``ready`` and releasing the GIL between
+    polls. Returns the seconds spent awake (the CPU it cost)."""
+    now = time.perf_counter()
+    if wake_s > now and not ready():
+        sleep(wake_s - now)
+    t0 = time.perf_counter()
+    while not ready() and time.perf_counter() < until_s:
+        time.sleep(0)   # releases the GIL (the producer may be handing the frame over) and stays runnable
+    return time.perf_counter() - t0
+
 @dataclass(frozen=True)
 class Arrival:
     """A frame as the producer hands it over: ``handed_over_s`` (perf_counter), ``read_ms``."""
@@ -238,6 +259,12 @@ class LatestFrameSlot:
         if self.lossless and isinstance(item, Arrival):
             item = replace(item, handed_over_s=time.perf_counter())
         return item
+
+    def wait_item(self, timeout_s: float) -> None:
+        """Sleep until an item is waiting (or closed), at most ``timeout_s``; takes nothing."""
+        with self._cond:
+            if self._item is None and not self._closed:
+                self._cond.wait(timeout_s)
 
     def serve(self, handle: Callable[[Any], None], between: Callable[[], None]) -> None:
         """The consumer's loop: ``handle`` each item until closed and empty, calling ``between``
@@ -311,6 +338,15 @@ class StreamStats:
         self.publish_s = _Series()      # perf_counter of each publish, for fps
         self.first_in_s: float | None = None
         self.warnings: Counter[str] = Counter()
+        self.spin_s = 0.0           # seconds the estimator thread spent awake waiting for frames
+        self.spin_waits = 0
+        self.spin_caught = 0        # frames that came while it was awake
+
+    def spun(self, seconds: float, caught: bool) -> None:
+        with self._lock:
+            self.spin_s += seconds
+            self.spin_waits += 1
+            self.spin_caught += int(caught)
 
     def frame_in(self) -> None:
         with self._lock:
@@ -370,6 +406,9 @@ class StreamStats:
                 "budget_misses": {s: self.misses.get(s, 0) for s in self.latency},
                 "fps": round((len(t) - 1) / (t[-1] - t[0]), 2) if len(t) > 1 and t[-1] > t[0] else None,
                 "seconds": round(wall, 3),
+                "spin": {"waits": self.spin_waits, "caught": self.spin_caught,
+                         "ms_per_wait": round(1e3 * self.spin_s / self.spin_waits, 3) if self.spin_waits else 0.0,
+                         "core_share": round(self.spin_s / wall, 4) if wall > 0 else 0.0},
             }
             if self.errors.n:
                 out["mean_error_mm"] = round(float(self.errors.data().mean()), 3)
@@ -477,6 +516,8 @@ class StreamConfig:
         wait_subscriber_s: wait up to this long for a subscriber before starting, s.
         rerun: ``--rerun`` value (``hhpe.pipeline.rerun_sink``); ``off`` for none.
         rerun_depth_every: log the depth image every N-th frame.
+        spin_ms: in real time, the estimator thread stays awake this long before the next frame
+            is due (``DEFAULT_SPIN_MS``; 0: it sleeps until the frame comes).
     """
 
     source: str = "replay:nyu"
@@ -496,6 +537,7 @@ class StreamConfig:
     wait_subscriber_s: float = 0.0
     rerun: str = "off"
     rerun_depth_every: int = 1
+    spin_ms: float = DEFAULT_SPIN_MS
 
     def __post_init__(self) -> None:
         if self.hand is not None and self.hand not in HANDS:
@@ -508,6 +550,8 @@ class StreamConfig:
             raise StreamError(f"--wait-subscriber must be >= 0 s, got {self.wait_subscriber_s}")
         if self.rerun_depth_every < 1:
             raise StreamError(f"--rerun-depth-every must be >= 1, got {self.rerun_depth_every}")
+        if not (math.isfinite(self.spin_ms) and self.spin_ms >= 0):
+            raise StreamError(f"--spin-ms must be >= 0, got {self.spin_ms}")
 
 
 @dataclass
@@ -548,8 +592,12 @@ class Stream:
         self._status_messages: list[tuple[str, str]] = []
         self._error: BaseException | None = None
         self.end_reason = "end_of_source"
+        self._first_run_told = False
+        self._models = None   # the ModelSet, once made (its ONNX sessions are made once)
         try:
-            live = parse_uri(config.source).scheme in LIVE_SCHEMES
+            spec = parse_uri(config.source)
+            live = spec.scheme in LIVE_SCHEMES
+            self._prepare_bundled_clip(spec)
             self.source = open_source(config.source)
             self._closers.append(self.source.close)
             if getattr(self.source, "notice", None):
@@ -592,7 +640,7 @@ class Stream:
             self.variant, notice = choose_variant(config.variant, config.models)
             if notice:
                 notify(notice)
-            self.estimator = create_estimator(self.variant, ModelSet(config.models), hand=self.hand)
+            self.estimator = create_estimator(self.variant, self._models or ModelSet(config.models), hand=self.hand)
             if getattr(self.estimator, "needs_truth", False):
                 raise StreamError(f"variant {self.variant!r} passes on the ground truth (oracle=): "
                                   "an hhpe-eval diagnostic, not for a stream")
@@ -618,10 +666,58 @@ class Stream:
         self.rerun_worker = None if self.rerun is None else RerunWorker(
             self.rerun, lossless=not self.realtime, stats=self.stats, budget_ms=self.budgets.total_ms,
             cube_mm=locator.config.cube_mm if locator is not None else 300.0)
+        # --fast on frames held in memory: one thread reads (a lookup) and estimates, with no hand-off
+        # between two threads (whose wake-ups and GIL hand-overs the estimator would pay for).
+        self.one_thread = not self.realtime and isinstance(self.source, PreloadedSource)
+        self._spin_s = config.spin_ms / 1e3 if self.realtime else 0.0
+        self._next_due_s: float | None = None   # when the next real-time frame should come
         self._producer = threading.Thread(target=self._guard, args=(self._produce,), name="hhpe-producer",
                                           daemon=True)
         self._consumer = threading.Thread(target=self._guard, args=(self._consume,), name="hhpe-estimator",
                                           daemon=True)
+
+    # -- a first run --------------------------------------------------------------------------
+    def _tell_first_run(self, what: str) -> None:
+        """The one line a first run prints (once): what it does, and that it happens once."""
+        if not self._first_run_told:
+            self._first_run_told = True
+            self.notify(f"first run: {what}: a one-time cost, later runs start in seconds")
+
+    def _compiling(self, variant: str, also: str = ""):
+        """``watch_compiles`` that tells the user (once) when a kernel of ``variant`` compiles."""
+        from hhpe.models._numba import cache_location, watch_compiles
+
+        return watch_compiles(on_first=lambda kernel: self._tell_first_run(
+            f"compiling the numba kernels of {variant}{also} (cached in {cache_location()})"))
+
+    def _prepare_bundled_clip(self, spec: Any) -> None:
+        """``replay:nyu`` without a dataset plays hhpe's bundled clip, rendered on first use: a
+        child process renders it while this one compiles the estimator's kernels (two cores, half
+        the wait; docs/benchmarks.md, "Cold start")."""
+        from hhpe.replay.nyu import plays_bundled_clip
+
+        if not plays_bundled_clip(spec):
+            return
+        from hhpe.replay.bundled import cache_root, start_rendering
+
+        child = start_rendering()
+        if child is None:
+            return
+        try:
+            from hhpe.pipeline.estimator import ModelSet, create_estimator
+            from hhpe.pipeline.warmup import warm_up
+
+            variant, _ = choose_variant(self.config.variant, self.config.models)
+            self._models = ModelSet(self.config.models)
+            clip = f"hhpe's bundled clip into {cache_root()}"
+            with self._compiling(variant, also=f" while a second process renders {clip}"):
+                warm_up(create_estimator(variant, self._models, hand=self._models.hand))
+            self._tell_first_run(f"rendering {clip}")
+            child.wait()
+        except BaseException:
+            child.send_signal(signal.SIGINT)   # it removes its half-rendered folder
+            child.wait()
+            raise
 
     # -- lifecycle ------------------------------------------------------------------------------
     def close(self) -> None:
@@ -659,7 +755,8 @@ class Stream:
                     self.notify(f"no subscriber within {self.config.wait_subscriber_s:g} s; streaming anyway")
                     break
         self._consumer.start()
-        self._producer.start()
+        if not self.one_thread:
+            self._producer.start()
 
     def wait(self, timeout_s: float) -> bool:
         """Wait up to ``timeout_s`` for the run to finish; True when it has (or never started)."""
@@ -714,21 +811,22 @@ class Stream:
             self.slot.close()
 
     def _warm_up(self) -> None:
-        """One untimed estimate before the clock starts (numba kernels and ONNX sessions load on
-        first use: about half a second), on the first frame of a replay or a blank frame."""
-        if self.indexed and len(self.source):
+        """Untimed estimates before the clock starts: on a drawn hand (``hhpe.pipeline.warmup``:
+        every kernel compiles, or loads from numba's cache, now), then on a replay's first frame."""
+        from hhpe.pipeline.warmup import warm_up
+
+        with self._compiling(self.variant):
+            warm_up(self.estimator)
+            if not (self.indexed and len(self.source)):
+                return
             try:
                 f = self.source[0]
             except (DatasetFormatError, DatasetNotFoundError):
                 return
-            depth, k = f.depth_mm, f.intrinsics
-        else:
-            k = Intrinsics(fx=500.0, fy=500.0, cx=319.5, cy=199.5, width=640, height=400)
-            depth = np.zeros(k.shape, dtype=np.uint16)
-        try:
-            self.estimator(depth, k)
-        except HhpeError:   # a frame the estimator refuses: the stream counts it when its turn comes
-            pass
+            try:
+                self.estimator(f.depth_mm, f.intrinsics)
+            except HhpeError:   # a frame the estimator refuses: the stream counts it when its turn comes
+                pass
 
     def _frames(self) -> Iterator[Frame | _Unreadable]:
         """Frames of the source, again and again with ``loop``; unreadable ones as markers."""
@@ -750,7 +848,9 @@ class Stream:
             if not self.config.loop or n == 0 or self.stop_event.is_set():
                 return
 
-    def _produce(self) -> None:
+    def _produce(self, hand_over: Callable[[Arrival], None] | None = None) -> None:
+        """Read the source, paced or not, and ``hand_over`` each frame (default: into the slot)."""
+        hand_over = hand_over or self._put
         stop = self.stop_event
         limit = self.config.frames
         period_s = 1.0 / self.fps
@@ -792,18 +892,20 @@ class Stream:
                         if delay > 0 and stop.wait(delay):
                             self.stats.drop("shutdown")
                             break
-                    arrival = Arrival(item, time.perf_counter(), read_ms)
-                    old = self.slot.put(arrival, stop)
-                    if old is arrival:
-                        self.stats.drop("shutdown")
-                    elif old is not None:
-                        self.stats.drop("superseded")
-                    time.sleep(0)   # let the estimator thread have the GIL now, not a switch interval later
+                    hand_over(Arrival(item, time.perf_counter(), read_ms))
                 if limit is not None and count >= limit:
                     self.end_reason = "frame_limit"
                     break
         finally:
             self.slot.close()
+
+    def _put(self, arrival: Arrival) -> None:
+        old = self.slot.put(arrival, self.stop_event)
+        if old is arrival:
+            self.stats.drop("shutdown")
+        elif old is not None:
+            self.stats.drop("superseded")
+        time.sleep(0)   # let the estimator thread have the GIL now, not a switch interval later
 
     def _on_device_status(self, status: Any) -> None:
         """From the producer thread (a camera's reconnects): published by the estimator thread."""
@@ -819,7 +921,31 @@ class Stream:
                 self.rerun_worker.message(message, "INFO" if state == "streaming" else "WARN")
 
     def _consume(self) -> None:
-        self.slot.serve(self._take, self._flush_status)
+        if self.one_thread:
+            def inline(arrival: Arrival) -> None:
+                self._flush_status()
+                self._take(arrival)
+
+            self._produce(inline)
+            self._flush_status()
+        else:
+            self.slot.serve(self._take, self._between)
+
+    def _between(self) -> None:
+        """Before the estimator thread waits for a frame: device statuses, then, in real time,
+        awake from ``spin_ms`` before the next frame is due until it comes (at most as long again
+        after it was due); asleep before that."""
+        self._flush_status()
+        due = self._next_due_s
+        if not self._spin_s or due is None or self.slot.waiting:
+            return
+        self._next_due_s = None   # once per frame: a frame that is later still is waited for asleep
+
+        def ready() -> bool:
+            return self.slot.waiting or self.stop_event.is_set()
+
+        awake = stay_awake(due - self._spin_s, due + self._spin_s, ready=ready, sleep=self.slot.wait_item)
+        self.stats.spun(awake, awake > 0 and self.slot.waiting)
 
     def _take(self, arrival: Arrival) -> None:
         if self.stop_event.is_set() and self.end_reason == "interrupted":
@@ -834,6 +960,8 @@ class Stream:
 
     def _process(self, arrival: Arrival) -> None:
         t0 = time.perf_counter()
+        if self._spin_s:
+            self._next_due_s = arrival.handed_over_s + 1.0 / self.fps
         frame = arrival.frame
         budget = self.budgets.total_ms
         wait_ms = (t0 - arrival.handed_over_s) * 1e3

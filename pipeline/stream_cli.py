@@ -28,6 +28,7 @@ from typing import Any, TextIO
 from hhpe.pipeline.cli import run_cli
 from hhpe.pipeline.smooth import OneEuroParams
 from hhpe.pipeline.stream import (
+    DEFAULT_SPIN_MS,
     DEFAULT_VARIANT,
     FALLBACK_VARIANT,
     HANDS,
@@ -140,6 +141,10 @@ def summary_text(s: dict[str, Any]) -> str:
     for stage, p in sorted(s["latency_ms"].items(), key=lambda kv: (kv[0] != "total", kv[0])):
         lines.append(f"    {stage:<14}{p['p50']:8.2f}{p['p90']:8.2f}{p['p99']:8.2f}{p['max']:8.2f}   "
                      f"{s['budget_ms'][stage]:.2f} ({s['budget_misses'][stage]})")
+    spin = s.get("spin") or {}
+    if spin.get("waits"):
+        lines.append(f"  awake before each frame: {spin['ms_per_wait']:.2f} ms ({100 * spin['core_share']:.1f} % of "
+                     f"one core; --spin-ms), {spin['caught']} of {spin['waits']} frames came while awake")
     if "mean_error_mm" in s:
         raw = f" (raw, before smoothing: {s['mean_error_raw_mm']:.2f} mm)" if "mean_error_raw_mm" in s else ""
         lines.append(f"  mean joint error {s['mean_error_mm']:.2f} mm over {s['error_frames']} frames{raw}")
@@ -161,7 +166,8 @@ def _config(args: argparse.Namespace, variant: str | None, rerun: str) -> Stream
                         frames=args.frames, budget_ms=args.budget_ms, stage_budget_ms=dict(args.stage_budget or ()),
                         hand=args.hand, smooth=smooth, zmq_bind=args.zmq_bind, zmq_insecure=args.zmq_insecure,
                         zmq_curve_key=args.zmq_curve_key,
-                        wait_subscriber_s=args.wait_subscriber, rerun=rerun, rerun_depth_every=args.rerun_depth_every)
+                        wait_subscriber_s=args.wait_subscriber, rerun=rerun, rerun_depth_every=args.rerun_depth_every,
+                        spin_ms=args.spin_ms)
 
 
 def _check_writable(path: str | None) -> None:
@@ -253,6 +259,10 @@ def _add_stream_options(p: argparse.ArgumentParser, *, bench: bool) -> None:
     p.add_argument("--zmq-curve-key", metavar="KEY",
                    help="CURVE secret key (hhpe-keys --out STEM writes STEM.key): encrypted messages; "
                         "subscribers need STEM.pub")
+    p.add_argument("--spin-ms", type=float, default=DEFAULT_SPIN_MS, metavar="MS",
+                   help="in real time, keep the estimator thread awake this long before each frame is due: a CPU "
+                        f"that sleeps between a camera's frames wakes slowly (default {DEFAULT_SPIN_MS:g}; 0: sleep; "
+                        "the summary reports the CPU it costs)")
     p.add_argument("--wait-subscriber", type=float, default=0.0, metavar="S",
                    help="wait up to S seconds for a subscriber before starting (default 0)")
     p.add_argument("--summary-json", metavar="PATH", help="also write the summary as JSON")

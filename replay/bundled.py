@@ -10,6 +10,8 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -47,12 +49,32 @@ def _render_clip(root: Path) -> None:
             yield frame.depth_mm
 
     # write_nyu_split consumes the frames before it writes the labels, so joints are complete.
-    write_nyu_split(root, "test", depth_frames(), joints, src.intrinsics)
+    write_nyu_split(root, "test", depth_frames(), joints, src.intrinsics, writers=os.cpu_count() or 1)
     (root / "hhpe-clip.json").write_text(json.dumps({
         "what": "hhpe's bundled synthetic clip in NYU layout (view 1, test split)",
         "version": CLIP_VERSION, "preset": CLIP_PRESET, "seed": CLIP_SEED, "frames": CLIP_FRAMES,
         "keyframe_every": CLIP_KEYFRAME_EVERY,
     }, indent=2) + "\n")
+
+
+def _clip_dir() -> Path:
+    return cache_root() / _CLIP_DIR
+
+
+def clip_rendered() -> bool:
+    """Whether the bundled clip is in the cache already (a look at one file)."""
+    return (_clip_dir() / "hhpe-clip.json").is_file()
+
+
+def start_rendering() -> subprocess.Popen | None:
+    """Render the bundled clip into the cache in a child process (``python -m hhpe.replay.bundled``),
+    so that a first run compiles its estimator meanwhile; None when it is rendered already. The
+    caller waits for the process; :func:`nyu_clip_root` then finds the clip (or, had the child
+    failed, renders it itself and raises what went wrong)."""
+    if clip_rendered():
+        return None
+    return subprocess.Popen([sys.executable, "-m", "hhpe.replay.bundled"], stdin=subprocess.DEVNULL,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 def nyu_clip_root() -> Path:
@@ -61,8 +83,8 @@ def nyu_clip_root() -> Path:
     Safe against concurrent first uses: each renders into its own temporary folder and the
     first to finish renames it into place.
     """
-    final = cache_root() / _CLIP_DIR
-    if (final / "hhpe-clip.json").is_file():
+    final = _clip_dir()
+    if clip_rendered():
         return final
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{_CLIP_DIR}-", dir=final.parent))
@@ -77,3 +99,7 @@ def nyu_clip_root() -> Path:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return final
+
+
+if __name__ == "__main__":   # start_rendering's child
+    nyu_clip_root()

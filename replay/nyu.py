@@ -37,7 +37,9 @@ from __future__ import annotations
 import os
 import re
 import zlib
+from collections import deque
 from collections.abc import Iterable
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -157,7 +159,7 @@ def _flip_y(points: np.ndarray) -> np.ndarray:
 
 
 def write_nyu_split(root: str | Path, split: str, depth_frames: Iterable[np.ndarray],
-                    joints21_mm: np.ndarray, intrinsics: Intrinsics = NYU_KINECT) -> Path:
+                    joints21_mm: np.ndarray, intrinsics: Intrinsics = NYU_KINECT, *, writers: int = 1) -> Path:
     """Write one split in NYU's layout (view 1 only): ``depth_1_NNNNNNN.png`` and ``joint_data.mat``.
 
     Args:
@@ -167,6 +169,8 @@ def write_nyu_split(root: str | Path, split: str, depth_frames: Iterable[np.ndar
         joints21_mm: (N, 21, 3) our joints, camera frame, mm, y down.
         intrinsics: camera of the frames (640×480), used for ``joint_uvd``. The reader assumes
             ``NYU_KINECT`` unless told otherwise.
+        writers: threads that encode and write the PNGs while the next frames come (OpenCV
+            releases the GIL: a frame renderer and the PNG encoders share the cores).
 
     ``joint_xyz`` is written (1, N, 36, 3) float64 with y up as NYU's, ``joint_uvd`` (1, N, 36,
     3) (u px, v px, depth mm), ``joint_names`` a 1×36 cell of the NYU names. The 21 → 36
@@ -193,17 +197,29 @@ def write_nyu_split(root: str | Path, split: str, depth_frames: Iterable[np.ndar
     out_dir.mkdir(parents=True, exist_ok=True)
     n = joints.shape[0]
     count = 0
-    for depth in depth_frames:
-        if count == n:
-            raise ValueError(f"more depth frames than the {n} joint rows")
-        depth = np.asarray(depth)
-        if depth.dtype != np.uint16 or depth.shape != NYU_DEPTH_SHAPE[:2]:
-            raise ValueError(f"depth frame {count} must be (480, 640) uint16, got {depth.dtype} "
-                             f"{depth.shape}")
-        path = out_dir / nyu_depth_name(1, count)
-        if not cv2.imwrite(str(path), encode_nyu_depth(depth)):
+    pending: deque[tuple[Path, Future]] = deque()
+
+    def written(path: Path, done: Future) -> None:
+        if not done.result():
             raise OSError(f"{path}: OpenCV could not write the PNG")
-        count += 1
+
+    with ThreadPoolExecutor(max_workers=max(writers, 1), thread_name_prefix="hhpe-nyu-png") as pool:
+        for depth in depth_frames:
+            if count == n:
+                raise ValueError(f"more depth frames than the {n} joint rows")
+            depth = np.asarray(depth)
+            if depth.dtype != np.uint16 or depth.shape != NYU_DEPTH_SHAPE[:2]:
+                raise ValueError(f"depth frame {count} must be (480, 640) uint16, got {depth.dtype} "
+                                 f"{depth.shape}")
+            path = out_dir / nyu_depth_name(1, count)
+            pending.append((path, pool.submit(cv2.imwrite, str(path), encode_nyu_depth(depth))))
+            while len(pending) > 2 * writers or pending[0][1].done():   # a few frames in flight at most
+                written(*pending.popleft())
+                if not pending:
+                    break
+            count += 1
+        while pending:
+            written(*pending.popleft())
     if count != n:
         raise ValueError(f"{count} depth frames for {n} joint rows")
     points = hhpe21_to_nyu36(joints)
@@ -320,6 +336,11 @@ class NyuSource(IndexedSource):
                              joints_mm=self._joints[i], path=path, extras=extras)
 
 
+def plays_bundled_clip(spec: SourceSpec) -> bool:
+    """Whether ``replay:nyu`` with ``spec`` plays hhpe's bundled clip: no PATH and no ``$HHPE_NYU_ROOT``."""
+    return spec.scheme == "replay:nyu" and not (spec.path or os.environ.get(NYU_ROOT_ENV))
+
+
 @register_source("replay:nyu")
 def open_nyu(spec: SourceSpec) -> NyuSource:
     """``replay:nyu[:PATH][?split=test|train&view=1|2|3]``.
@@ -330,9 +351,8 @@ def open_nyu(spec: SourceSpec) -> NyuSource:
     spec.check_options({"split", "view"})
     split = spec.option("split", "test") or "test"
     view = spec.int_option("view", 1)
-    root = spec.path or os.environ.get(NYU_ROOT_ENV) or None
-    if root is not None:
-        return NyuSource(root, split, view)
+    if not plays_bundled_clip(spec):
+        return NyuSource(spec.path or os.environ[NYU_ROOT_ENV], split, view)
     if split != "test":
         raise SourceError(f"{spec.uri}: the bundled clip has only the test split; give a PATH or "
                           f"{NYU_ROOT_ENV} for split={split}")

@@ -72,17 +72,22 @@ def test_short_bench_writes_the_documented_json_without_torch_or_onnx(tmp_path):
                        capture_output=True, text=True, timeout=240, cwd=tmp_path)
     assert p.returncode == 0, p.stderr
     r = json.loads(out.read_text())
-    assert r["variant"] == "hybr_hier_sa" and set(r["variants"]) == {"hybr_hier_sa", "hier_sa"}
+    assert r["variant"] == "hier_sa" and set(r["variants"]) == {"hybr_hier_sa", "hier_sa"}   # the stream's default first
     for v, stages in ((v, r["variants"][v]["stages"]) for v in r["variants"]):
         assert {"segment", "crops", "layer0.onnx", "layer3.onnx", "total"} <= set(stages), v
         for p_ in stages.values():
             assert {"p50_ms", "p90_ms", "p99_ms"} <= set(p_) and p_["p50_ms"] <= p_["p99_ms"]
-    assert {"pso", "pso.layer0", "pso.layer3", "layer1.crops"} <= set(r["stages"])
+    assert {"pso", "pso.layer0", "pso.layer3", "layer1.crops"} <= set(r["variants"]["hybr_hier_sa"]["stages"])
     e = r["end_to_end"]
     assert {"p50_ms", "p99_ms", "fps"} <= set(e) and e["published"] == 12 and e["fps"] > 0
     assert e["publish"]["p50_ms"] >= 0 and e["preload"] is True
     g = r["stages_with_gap"]
     assert g["gap_ms"] == pytest.approx(1e3 / 30, abs=1e-3) and g["frames"] == 3 and "total" in g["stages"]
+    for v in r["variants"]:   # at a camera's pace, three ways in turn, side by side with back to back
+        paced = r["variants"][v]["paced"]
+        assert all(paced[m]["total"]["n"] == 3 for m in ("back_to_back", "asleep", "awake")), v
+        assert paced["spin_ms"] == g["spin_ms"] > 0 and set(paced["awake_ratio"]) == {"p50", "p99"}
+    assert "back to back p50/p99" in p.stdout and "awake last" in p.stdout
     d = r["end_to_end_decoding"]          # the same stream decoding each frame as it is read
     assert d["preload"] is False and d["published"] == 12 and d["read"]["p50_ms"] > 0
     assert r["peers"]["deepprior"]["p50_ms"] > 0 and r["peers"]["deepprior"]["ratio_vs_ours_e2e_p50"] > 0
@@ -95,8 +100,27 @@ def test_short_bench_writes_the_documented_json_without_torch_or_onnx(tmp_path):
 
 
 def test_a_fresh_stream_process_publishes_its_first_pose():
-    seconds, rss_mb = first_pose_s("hier_sa", source="replay:nyu", frames=3, numba_cache=None)
-    assert seconds > 0 and rss_mb > 50
+    first = first_pose_s("hier_sa", source="replay:nyu", frames=3, numba_cache=None)
+    assert first.seconds > 0 and first.rss_mb > 50 and first.cpu_s > 0
+
+
+def test_a_first_run_says_once_that_it_compiles_and_a_warm_one_says_nothing(tmp_path):
+    """An empty numba cache: one line says what compiles and that it is a one-time cost, and the
+    compile log lists the kernels; the same cache again: no such line, nothing compiled."""
+    from hhpe.models._numba import COMPILE_LOG_ENV
+
+    log = tmp_path / "compiled.tsv"
+    cold = first_pose_s("hier_sa", source="replay:nyu", frames=3, numba_cache=str(tmp_path / "numba"),
+                        env={COMPILE_LOG_ENV: str(log)})
+    told = [line for line in cold.stderr.splitlines() if "first run:" in line]
+    assert len(told) == 1 and "compiling the numba kernels of hier_sa" in told[0] and "one-time" in told[0], told
+    kernels = {line.split("\t")[1] for line in log.read_text().splitlines()}
+    assert {"hhpe.pipeline.segment._locate", "hhpe.pipeline.attention.attend"} <= kernels
+    assert not any(k.startswith("hhpe.pipeline.pso") for k in kernels)   # Hier_SA has no PSO to compile
+    log.unlink()
+    warm = first_pose_s("hier_sa", source="replay:nyu", frames=3, numba_cache=str(tmp_path / "numba"),
+                        env={COMPILE_LOG_ENV: str(log)})
+    assert "first run:" not in warm.stderr and not log.exists()
 
 
 def test_bench_option_errors_are_one_line(tmp_path):

@@ -39,6 +39,7 @@ from hhpe.pipeline.stream import (
     StreamConfig,
     StreamError,
     run_stream,
+    stay_awake,
 )
 from hhpe.pipeline.wire import STATUSES, StatusMessage
 from hhpe.replay.frame import Frame
@@ -633,3 +634,41 @@ def test_an_oracle_variant_is_refused_by_the_stream(endpoint):
     before the stream opens anything that would be left open."""
     with pytest.raises(StreamError, match="oracle"):
         Stream(_config("replay:nyu", endpoint, variant="hier_sa?oracle=0"))
+
+
+# -- one thread for --fast from memory; awake before real-time frames -----------------------------
+
+def test_fast_frames_from_memory_go_through_one_thread(tmp_path, clip, endpoint):
+    """--fast --preload: the estimator thread reads each frame itself (a lookup), no producer
+    thread and no hand-off; every frame is still read, published and accounted for."""
+    uri = _write_recording(tmp_path / "c", clip, fps=30.0)
+    stream = Stream(_config(uri, endpoint, fast=True, preload=True))
+    assert stream.one_thread
+    s = run_stream(stream)
+    assert stream._producer.ident is None and s["handoff_max_waiting"] == 0
+    _accounted(s)
+    assert s["frames_in"] == s["published"] == len(clip) and s["spin"]["waits"] == 0
+    assert not Stream(_config(uri, endpoint, fast=True)).one_thread   # decoding: the producer reads ahead
+
+
+def test_real_time_frames_are_waited_for_awake_and_the_cost_is_reported(tmp_path, clip, endpoint):
+    uri = _write_recording(tmp_path / "c", clip, fps=30.0)
+    s = run_stream(Stream(_config(uri, endpoint, spin_ms=3.0)))
+    _accounted(s)
+    spin = s["spin"]
+    assert 0 < spin["waits"] <= s["published"] and 0 <= spin["caught"] <= spin["waits"]
+    assert 0 < spin["core_share"] < 1
+    s = run_stream(Stream(_config(uri, endpoint, spin_ms=0.0)))
+    assert s["spin"] == {"waits": 0, "caught": 0, "ms_per_wait": 0.0, "core_share": 0.0}
+    with pytest.raises(StreamError, match="spin-ms"):
+        StreamConfig(spin_ms=-1.0)
+
+
+def test_stay_awake_sleeps_until_the_window_then_polls_until_ready():
+    slept = []
+    polls = iter([False, False, False, True])
+    t = time.perf_counter()
+    awake = stay_awake(t + 0.010, t + 5.0, ready=lambda: next(polls), sleep=slept.append)
+    assert len(slept) == 1 and 0 < slept[0] <= 0.010     # asleep until the window opened
+    assert 0 <= awake < 5.0                               # awake only until ready
+    assert stay_awake(t - 1.0, t - 0.5) == pytest.approx(0.0, abs=1e-3)   # a window already past: no wait

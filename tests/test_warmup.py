@@ -1,0 +1,87 @@
+"""A first run's one-time costs: the drawn warm-up hand, what warming up compiles, the compile watch."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from hhpe.models._numba import kernel, watch_compiles
+from hhpe.pipeline.segment import HandLocator
+from hhpe.pipeline.warmup import WARMUP_DEPTH_MM, warmup_frame
+
+
+def test_the_drawn_hand_is_found_where_it_was_drawn():
+    """The localiser takes the drawn hand, and its centre back-projects to where it was drawn:
+    on the optical axis's column, at the palm's depth (the fingers are 10 mm nearer)."""
+    depth, k = warmup_frame()
+    assert depth.dtype == np.uint16 and depth.shape == (k.height, k.width)
+    assert set(np.unique(depth)) == {0, int(WARMUP_DEPTH_MM) - 10, int(WARMUP_DEPTH_MM)}
+    centre = HandLocator().locate(depth, k)
+    assert centre is not None
+    assert abs(centre[0]) < 15.0                       # the fingers fan out almost symmetrically
+    assert WARMUP_DEPTH_MM - 12 <= centre[2] <= WARMUP_DEPTH_MM
+
+
+# A fresh process: its dispatchers hold no compiled signature until it calls them. Warming up on
+# the drawn hand must give each kernel every signature real frames then call.
+_PROBE = """
+import json, sys
+from numba.core.registry import CPUDispatcher
+from hhpe.models._numba import watch_compiles
+from hhpe.pipeline.estimator import ModelSet, create_estimator
+from hhpe.pipeline.warmup import warm_up
+from hhpe.replay.sources import open_source
+
+def signatures():
+    return {f"{name}.{k}": [str(s) for s in obj.signatures] for name, mod in list(sys.modules.items())
+            if name.startswith("hhpe") for k, obj in vars(mod).items()
+            if isinstance(obj, CPUDispatcher) and obj.py_func.__module__ == name}
+
+src = open_source("replay:nyu")
+frames = [src[i] for i in (0, 60, 120)]
+out = {}
+for variant in sys.argv[1:]:
+    est = create_estimator(variant, ModelSet(), hand=src.hand)
+    warm_up(est)
+    before = signatures()
+    with watch_compiles() as compiled:
+        statuses = [est(f.depth_mm, f.intrinsics).status for f in frames]
+    out[variant] = {"before": before, "after": signatures(), "compiled": [c[0] for c in compiled],
+                    "statuses": statuses}
+print(json.dumps(out))
+"""
+
+
+def test_warming_up_compiles_every_kernel_real_frames_call():
+    p = subprocess.run([sys.executable, "-c", _PROBE, "hier_sa", "hybr_hier_sa"], capture_output=True, text=True,
+                       timeout=1800)
+    assert p.returncode == 0, p.stderr
+    for variant, r in json.loads(p.stdout.splitlines()[-1]).items():
+        assert r["statuses"] == ["ok"] * 3, variant           # the frames went through every stage
+        assert r["compiled"] == [], variant
+        assert r["after"] == r["before"], variant             # no kernel gained a signature
+        warmed = {k for k, sigs in r["before"].items() if sigs}
+        assert {"hhpe.pipeline.segment._locate", "hhpe.pipeline.segment.crop_cube",
+                "hhpe.pipeline.attention.attend", "hhpe.pipeline.attention.pyramid"} <= warmed, variant
+        assert ("hhpe.pipeline.pso.run_layer" in warmed) == (variant == "hybr_hier_sa"), variant
+        assert all(len(sigs) == 1 for sigs in r["before"].values() if sigs), variant   # one specialisation each
+
+
+def test_the_compile_watch_tells_once_and_only_of_real_compilations():
+    @kernel(cache=False)
+    def twice(x):
+        return 2 * x
+
+    told = []
+    with watch_compiles(on_first=told.append, prefix=__name__) as compiled:
+        assert twice(2) == 4
+        assert twice(3) == 6           # compiled already: nothing to tell
+        assert twice(1.5) == 3.0       # a second signature compiles, but the user was told once
+    assert told == [f"{__name__}.{twice.py_func.__qualname__}"]
+    assert [c[0] for c in compiled] == told * 2 and all(wall > 0 and cpu > 0 for _, wall, cpu in compiled)
+    with watch_compiles(on_first=told.append, prefix=__name__) as compiled:
+        assert twice(4) == 8
+    assert compiled == [] and len(told) == 1

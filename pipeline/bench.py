@@ -252,6 +252,7 @@ class FirstPose:
     rss_mb: float
     cpu_s: float
     stderr: str
+    pid: int
 
 
 def first_pose_s(variant: str, *, source: str, frames: int, numba_cache: str | None, timeout_s: float = 600.0,
@@ -309,7 +310,7 @@ def first_pose_s(variant: str, *, source: str, frames: int, numba_cache: str | N
                          f"{'' if first else ', nothing published'}: {err.strip()[-500:]}")
     peak = [int(line[len(_PEAK_LINE):]) for line in err.splitlines() if line.startswith(_PEAK_LINE)]
     return FirstPose(first, (peak[-1] if peak else usage.ru_maxrss) / 1024.0, usage.ru_utime + usage.ru_stime,
-                     "\n".join(line for line in err.splitlines() if not line.startswith(_PEAK_LINE)))
+                     "\n".join(line for line in err.splitlines() if not line.startswith(_PEAK_LINE)), proc.pid)
 
 
 def _first_run_line(err: str) -> str | None:
@@ -330,11 +331,10 @@ def bench_cold_start(variant: str, *, source: str, frames: int) -> dict[str, Any
         warm = first_pose_s(variant, source=source, frames=frames, numba_cache=numba_cache, env=env)
         kernels = []
         if Path(log).is_file():
-            pids: dict[str, str] = {}
             for line in Path(log).read_text().splitlines():
                 pid, name, wall, cpu = line.split("\t")
-                pids.setdefault(pid, "stream" if not pids else f"process {len(pids) + 1}")
-                kernels.append({"kernel": name, "process": pids[pid], "wall_s": float(wall), "cpu_s": float(cpu)})
+                kernels.append({"kernel": name, "process": "stream" if int(pid) == cold.pid else "clip renderer",
+                                "wall_s": float(wall), "cpu_s": float(cpu)})
     return {"cold_s": round(cold.seconds, 3), "warm_s": round(warm.seconds, 3),
             "cold_cpu_s": round(cold.cpu_s, 2), "warm_cpu_s": round(warm.cpu_s, 2),
             "stream_peak_rss_mb": round(warm.rss_mb, 1), "frames": frames, "what": (

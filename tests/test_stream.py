@@ -656,7 +656,7 @@ def test_real_time_frames_are_waited_for_awake_and_the_cost_is_reported(tmp_path
     s = run_stream(Stream(_config(uri, endpoint, spin_ms=3.0)))
     _accounted(s)
     spin = s["spin"]
-    assert 0 < spin["waits"] <= s["published"] and 0 <= spin["caught"] <= spin["waits"]
+    assert 0 < spin["waits"] <= s["frames_in"] and 0 <= spin["caught"] <= spin["waits"]   # one per frame at most
     assert 0 < spin["core_share"] < 1
     s = run_stream(Stream(_config(uri, endpoint, spin_ms=0.0)))
     assert s["spin"] == {"waits": 0, "caught": 0, "ms_per_wait": 0.0, "core_share": 0.0}

@@ -125,11 +125,12 @@ def paced_latencies(estimator: Callable, frames: Iterable, *, gap_ms: float = GA
     from hhpe.pipeline.stream import stay_awake
 
     frames = iter(frames)
-    for _, f in zip(range(warmup), frames, strict=False):
+    head = [f for _, f in zip(range(warmup), frames, strict=False)]
+    for f in head:   # untimed, then timed again with the rest, as stage_latencies does
         estimator(f.depth_mm, f.intrinsics)
     lat: dict[str, dict[str, list[float]]] = {m: {} for m in PACED_MODES}
     awake_s = []
-    for i, f in enumerate(frames):
+    for i, f in enumerate((*head, *frames)):
         mode = PACED_MODES[i % len(PACED_MODES)]
         if mode != "back_to_back":
             due = time.perf_counter() + gap_ms / 1e3

@@ -21,9 +21,10 @@ RECIPES = REPO / "models" / "recipes"
 MANIFEST = json.loads((REPO / "models" / "weights" / "manifest.json").read_text())
 #: The shipped networks' last training round, as it was run (docs/training.md).
 SHIPPED_ROUND = (
-    "hhpe-train --workdir WORK --frames 60000 --variants hier_sa --from-models models/weights --hand left "
-    "--emitter other --epochs hier_sa.init=30,hier_sa.ref0=18,hier_sa.l1=47,hier_sa.l1.ref1=32,hier_sa.l2=46,"
-    "hier_sa.l2.ref1=32,hier_sa.l3=46,hier_sa.l3.ref1=32 --restart-lr 2e-4 --loss worst --export WORK/export")
+    "hhpe-train --workdir WORK --frames 80000 --variants hier_sa --from-models models/weights --hand left "
+    "--emitter other --domain classic,wide --epochs hier_sa.init=32,hier_sa.ref0=20,hier_sa.l1=49,"
+    "hier_sa.l1.ref1=34,hier_sa.l2=48,hier_sa.l2.ref1=34,hier_sa.l3=48,hier_sa.l3.ref1=34 --restart-lr 3e-4 "
+    "--loss worst --export WORK/export")
 
 
 def _train(argv: list[str]):
@@ -42,7 +43,7 @@ def test_the_shipped_recipe_is_the_command_line_of_the_shipped_round():
 def test_the_shipped_recipe_trains_what_the_manifest_says_the_shipped_networks_had():
     args = _train(["--config", str(RECIPES / "shipped.toml"), "--workdir", "WORK"])
     # The same frames (the manifest lists every chunk: preset, seed, hand, emitter), the hand it records.
-    train, val = data_specs(args.frames, args.val_frames, hand=args.hand, emitter=args.emitter)
+    train, val = data_specs(args.frames, args.val_frames, hand=args.hand, emitter=args.emitter, domain=args.domain)
     assert json.loads(json.dumps([s.__dict__ for s in train + val])) == MANIFEST["training"]["data"]
     assert args.hand == MANIFEST["hand"]
     # Every Hier_SA network of the folder it continues, to the epochs the manifest counts, the last with this loss.

@@ -486,8 +486,9 @@ def print_table(r: dict[str, Any], out=sys.stdout) -> None:
         print(f"  {'architecture':<46}{'threads':>8}{'p50 ms':>10}{'p90 ms':>10}   ours ({r['variant']}, end to end "
               f"p50 {ours:.2f} ms) is", file=out)
         for p in r["peers"].values():
-            ratio = p["ratio_vs_ours_e2e_p50"]
-            than = "n/a" if not ratio else f"{ratio:.1f}× faster" if ratio >= 1 else f"{1 / ratio:.1f}× slower"
+            # From the p50s themselves: the rounded ratio is 0.0 for a peer over 20x faster than ours.
+            factor = p["p50_ms"] / ours if ours > 0 else None   # how many times ours is faster
+            than = "n/a" if not factor else f"{factor:.1f}× faster" if factor >= 1 else f"{1 / factor:.1f}× slower"
             print(f"  {p['title']:<46}{p['threads']:>8}{p['p50_ms']:10.2f}{p['p90_ms']:10.2f}   {than}", file=out)
 
 

@@ -1,4 +1,5 @@
-"""Shared fixtures: a private cache for the bundled clip, so every run renders it from scratch."""
+"""Shared fixtures: a private cache for the bundled clip, so every run renders it from scratch, and
+registrations of test sources and variants that end with the test."""
 
 from __future__ import annotations
 
@@ -17,3 +18,62 @@ def _private_cache(tmp_path_factory: pytest.TempPathFactory):
         os.environ.pop("HHPE_CACHE_DIR", None)
     else:
         os.environ["HHPE_CACHE_DIR"] = old
+
+
+class _Registrations:
+    """Sources and estimator variants a test registers, through the real ``register_source`` and
+    ``register_estimator``; the ``registered`` fixture removes them when the test ends."""
+
+    def __init__(self) -> None:
+        self._added: list[tuple[dict, str]] = []
+
+    def source(self, scheme: str, factory) -> None:
+        from hhpe.replay import sources
+
+        assert scheme not in sources.registered_schemes(), f"source scheme {scheme!r} is already registered"
+        sources.register_source(scheme)(factory)
+        self._added.append((sources._REGISTRY, scheme))
+
+    def estimator(self, name: str, factory) -> None:
+        from hhpe.pipeline.estimator import ESTIMATORS, register_estimator
+
+        assert name not in ESTIMATORS, f"estimator variant {name!r} is already registered"
+        register_estimator(name)(factory)
+        self._added.append((ESTIMATORS, name))
+
+    def undo(self) -> None:
+        for registry, key in reversed(self._added):
+            del registry[key]
+        self._added.clear()
+
+
+@pytest.fixture
+def registered():
+    """Register test sources (``registered.source(scheme, factory)``) and estimator variants
+    (``registered.estimator(name, factory)``) for one test only."""
+    registrations = _Registrations()
+    yield registrations
+    registrations.undo()
+
+
+def _test_registrations() -> set[str]:
+    """Source schemes and estimator variants registered now that hhpe itself does not provide."""
+    import sys
+
+    out: set[str] = set()
+    sources = sys.modules.get("hhpe.replay.sources")
+    if sources is not None:
+        out |= {f"source {s}" for s in set(sources._REGISTRY) - set(sources.BUILTIN_SCHEMES)}
+    estimator = sys.modules.get("hhpe.pipeline.estimator")   # not imported just to look
+    if estimator is not None:
+        out |= {f"variant {n}" for n, f in estimator.ESTIMATORS.items() if not f.__module__.startswith("hhpe.")}
+    return out
+
+
+@pytest.fixture(autouse=True)
+def _registrations_do_not_outlive_their_test():
+    """No test starts with, or leaves behind, a source or variant a test registered (module-level
+    registrations included): each goes through the ``registered`` fixture."""
+    assert not _test_registrations(), f"registered outside a test: {sorted(_test_registrations())}"
+    yield
+    assert not _test_registrations(), f"left registered by this test: {sorted(_test_registrations())}"

@@ -2,8 +2,9 @@
 
 Written by hand with numpy, OpenCV, scipy.io.savemat and struct, independently of the readers
 in hhpe.replay, so the tests check the readers against the formats rather than against
-themselves. Every writer takes the values exactly as they lie on disk (NYU's y up, MSRA's
-negative z) and leaves the conversions to the tests.
+themselves (hhpe's own recording format aside: its writer is part of the format). Every writer
+takes the values exactly as they lie on disk (NYU's y up, MSRA's negative z) and leaves the
+conversions to the tests.
 """
 
 from __future__ import annotations
@@ -163,3 +164,58 @@ def msra_stored_joints(n: int, seed: int) -> np.ndarray:
     j = np.round(rng.uniform(-120, 120, (n, 21, 3)), 3)
     j[..., 2] = -np.round(rng.uniform(250, 500, (n, 21)), 3)
     return j
+
+
+# -- one tiny dataset per replay reader (the reader contract and the fuzz tests) ---------------
+
+#: replay:png's camera, the SR305's (tests/test_png.py): the URI options of a tiny PNG folder.
+PNG_CAMERA = "unit_mm=1&fx=476.007&fy=476.007&cx=313.683&cy=242.755"
+
+
+def tiny_nyu(root: Path, n: int = 3) -> tuple[str, list[Path]]:
+    """An NYU test split of ``n`` frames: (URI, the frames' files in frame order)."""
+    split = write_nyu(root, "test", [np.stack([small_depth((480, 640), i) for i in range(n)])], nyu_xyz(1, n))
+    return f"replay:nyu:{root}", [split / f"depth_1_{i + 1:07d}.png" for i in range(n)]
+
+
+def tiny_icvl(root: Path, n: int = 3) -> tuple[str, list[Path]]:
+    """An ICVL test split of ``n`` frames in two label files (``n - 1`` and 1)."""
+    rows = [(f"test_seq_{1 + (k == n - 1)}/image_{k:04d}.png", small_depth((240, 320), k), icvl_uvd(k))
+            for k in range(n)]
+    write_icvl(root, "test", {"test_seq_1.txt": rows[:-1], "test_seq_2.txt": rows[-1:]})
+    return f"replay:icvl:{root}", [root / "Testing" / "Depth" / rel for rel, _, _ in rows]
+
+
+def tiny_msra(root: Path, n: int = 3) -> tuple[str, list[Path]]:
+    """One MSRA subject and gesture of ``n`` frames."""
+    rng = np.random.default_rng(0)
+    boxes = [(10, 20, rng.uniform(200, 600, (12, 17)).astype(np.float32)) for _ in range(n)]
+    folder = root / "P0" / "1"
+    write_msra_sequence(folder, boxes, msra_stored_joints(n, 0))
+    return f"replay:msra:{root}", [folder / f"{k:06d}_depth.bin" for k in range(n)]
+
+
+def tiny_recording(root: Path, n: int = 3) -> tuple[str, list[Path]]:
+    """An hhpe recording of ``n`` 160x120 labelled frames (written by hhpe's writer: the format's own)."""
+    from hhpe.models.camera import Intrinsics
+    from hhpe.replay.frame import Frame
+    from hhpe.replay.recording import RecordingWriter, depth_file
+
+    k = Intrinsics(fx=200.0, fy=200.0, cx=80.0, cy=60.0, width=160, height=120)
+    with RecordingWriter(root / "rec", intrinsics=k, fps=30.0, device={"name": "tiny"}) as w:
+        for i in range(n):
+            w.write(Frame(depth_mm=small_depth(k.shape, i), intrinsics=k, capture_ns=33_000_000 * i, source="tiny",
+                          index=i, joints_mm=np.full((21, 3), 100.0 + i, dtype=np.float32)))
+    return f"replay:{root / 'rec'}", [root / "rec" / depth_file(i) for i in range(n)]
+
+
+def tiny_png(root: Path, n: int = 3) -> tuple[str, list[Path]]:
+    """A replay:png folder of ``n`` 8x6 16-bit PNGs named 0.png, 1.png, ..."""
+    paths = [write_png(root / f"{k}.png", ((np.arange(48).reshape(6, 8) * 997 + 131 * k) % 65536).astype(np.uint16))
+             for k in range(n)]
+    return f"replay:png:{root}?{PNG_CAMERA}", paths
+
+
+#: Each replay reader's tiny dataset, by the name the tests parametrise with.
+TINY_DATASETS = {"nyu": tiny_nyu, "icvl": tiny_icvl, "msra": tiny_msra, "recording": tiny_recording,
+                 "png": tiny_png}

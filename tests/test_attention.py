@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from hhpe.models import torch_attention as TA
@@ -33,6 +34,7 @@ def test_phi_and_its_inverse_invert_each_other():
                                0, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_numba_and_torch_crops_agree():
     rng = np.random.default_rng(1)
     for C, H, h, pad in ((1, 64, 24, 1.0), (48, 16, 8, 0.0)):

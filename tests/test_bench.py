@@ -6,6 +6,7 @@ import json
 import shutil
 import subprocess
 import sys
+import time
 import tomllib
 from fnmatch import fnmatch
 from pathlib import Path
@@ -20,6 +21,7 @@ PEER_OUTPUTS = {"a2j": (1, 14, 3), "v2v": (1, 14, 44, 44, 44), "deepprior": (1, 
 PEER_INPUTS = {"a2j": (1, 1, 176, 176), "v2v": (1, 1, 88, 88, 88), "deepprior": (1, 1, 128, 128)}
 
 
+@pytest.mark.slow
 def test_peer_graphs_are_small_load_and_give_the_documented_shapes():
     meta = peer_manifest()
     assert set(meta["peers"]) == set(PEER_OUTPUTS)
@@ -62,6 +64,7 @@ def test_peer_graphs_are_package_data():
         assert any(fnmatch(f"peers/{f.name}", p) for p in patterns), f.name
 
 
+@pytest.mark.subprocess
 def test_short_bench_writes_the_documented_json_without_torch_or_onnx(tmp_path):
     out = tmp_path / "bench.json"
     # torch and onnx made unimportable: the benchmark must run on a plain install.
@@ -91,12 +94,34 @@ def test_short_bench_writes_the_documented_json_without_torch_or_onnx(tmp_path):
     isa = r["machine"]["isa"]   # what INT8 speed depends on, from /proc/cpuinfo (None where there is none)
     assert isa is None or set(isa) == {"avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8"}
     assert isa is None or any(ln.startswith("machine:") and "VNNI" in ln for ln in p.stdout.splitlines())
-    assert "SPEED comparison only" in p.stdout and ("faster" in p.stdout or "slower" in p.stdout)
+    assert "SPEED comparison only" in p.stdout
+    # "ours is F× faster" (or "1/F× slower") than the peer, F = the peer's p50 / ours end to end
+    ours, peer = e["p50_ms"], r["peers"]["deepprior"]
+    factor = peer["p50_ms"] / ours
+    line = next(ln for ln in p.stdout.splitlines() if ln.strip().startswith(peer["title"]))
+    assert line.rstrip().endswith(f"{factor:.1f}× faster" if factor >= 1 else f"{1 / factor:.1f}× slower"), line
+    assert peer["ratio_vs_ours_e2e_p50"] == round(factor, 1)
 
 
+def _peak_rss_mb(code: str) -> float:
+    """The peak RSS (VmHWM) of a fresh process that runs ``code``, as it reports it: a child's
+    ru_maxrss would also count this process's pages held between fork and exec."""
+    report = "print(next(ln.split()[1] for ln in open('/proc/self/status') if ln.startswith('VmHWM:')))"
+    out = subprocess.run([sys.executable, "-c", f"{code}\n{report}"], capture_output=True, text=True, timeout=120,
+                         check=True)
+    return int(out.stdout.split()[-1]) / 1024.0
+
+
+@pytest.mark.subprocess
 def test_a_fresh_stream_process_publishes_its_first_pose():
+    # What the stream must import before it can publish anything, in a process that does only that.
+    bare_mb = _peak_rss_mb("import cv2, numpy, onnxruntime, zmq")
+    t0 = time.perf_counter()
     seconds, rss_mb = first_pose_s("hier_sa", source="replay:nyu", frames=3, numba_cache=None)
-    assert seconds > 0 and rss_mb > 50
+    # timed from the process's start to the first message, both inside this call
+    assert 0 < seconds < time.perf_counter() - t0
+    # the stream holds those libraries and, besides them, its networks, frames and numba's code
+    assert rss_mb > bare_mb
 
 
 def test_bench_option_errors_are_one_line(tmp_path):
@@ -106,6 +131,7 @@ def test_bench_option_errors_are_one_line(tmp_path):
     assert bench_main(["--json", str(tmp_path / "no" / "such" / "x.json"), "--quiet"]) == 2
 
 
+@pytest.mark.slow
 def test_a_short_soak_accounts_for_every_frame(tmp_path, capsys):
     from hhpe.pipeline.bench import bench_main
 
@@ -118,6 +144,7 @@ def test_a_short_soak_accounts_for_every_frame(tmp_path, capsys):
     assert "unaccounted 0" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_bench_estimator_times_stages_back_to_back_or_with_a_cameras_gaps(tmp_path, capsys):
     from hhpe.pipeline.cli import bench_estimator_main
 

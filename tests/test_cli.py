@@ -6,6 +6,11 @@ import json
 import subprocess
 import sys
 
+import pytest
+
+#: Every test here runs hhpe-replay in a process of its own.
+pytestmark = pytest.mark.subprocess
+
 
 def run(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", "import sys; from hhpe.pipeline.cli import replay_main; "

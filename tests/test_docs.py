@@ -97,6 +97,7 @@ def _readme_client() -> str:
     return re.search(r"^```python\n(.*?)^```", section, re.M | re.S).group(1)
 
 
+@pytest.mark.subprocess
 def test_the_readme_client_reads_a_real_stream(tmp_path):
     """The README's ten-line client, as written (only the endpoint changed), subscribed to a real
     ``hhpe-stream`` of the bundled clip: it prints every frame's sequence number, status and

@@ -87,6 +87,7 @@ def test_classic_sources_render_bit_for_bit_as_before_the_domains():
 
 # -- shapes ----------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_drawn_hands_stay_in_their_ranges_and_the_labels_carry_them():
     """Each drawn parameter lies in its documented range, varies, and is in the frame's extras:
     a HandShape rebuilt from the extras gives the labels' joints from the frame's pose."""
@@ -123,6 +124,7 @@ def test_drawn_hands_stay_in_their_ranges_and_the_labels_carry_them():
                                 if k != "family"}, name=e["sensor"]["family"]) == s.sensor
 
 
+@pytest.mark.slow
 def test_the_shifted_set_draws_from_the_tails_and_a_sensor_training_never_sees():
     rng = np.random.default_rng(1)
     scales = np.array([D.sample_hand(rng, D.SHIFT.shape, "right").shape.scale for _ in range(300)])
@@ -180,6 +182,7 @@ def test_distractors_stand_at_the_hands_depth_beside_it_and_occluders_in_front()
 
 # -- the data option for training ---------------------------------------------------------------
 
+@pytest.mark.slow
 def test_training_data_asks_for_a_domain_by_name(tmp_path):
     classic, _ = data_specs(4000, 10)
     wide, val = data_specs(4000, 10, domain="wide")
@@ -203,6 +206,7 @@ def test_domain_options_are_checked():
             open_source(uri)
 
 
+@pytest.mark.slow
 def test_a_domain_sequence_keeps_its_hand_and_sensor_and_moves_smoothly():
     src = open_source("synthetic:nyu?domain=wide&seed=6&frames=40&keyframe_every=20")
     frames = [src.sample(i) for i in range(40)]

@@ -116,6 +116,7 @@ def test_occlusion_breakdown_separates_visible_and_hidden_joints():
     json.dumps(o, allow_nan=False)
 
 
+@pytest.mark.slow
 def test_eval_command_with_the_shipped_models(tmp_path):
     out, png = tmp_path / "r.json", tmp_path / "r.png"
     variants = available_variants()
@@ -168,6 +169,7 @@ def test_eval_records_its_results_in_the_model_folders_manifest(tmp_path, capsys
     assert "'a/b'" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_oracle_and_skip_variants_say_where_the_error_comes_from(tmp_path):
     """`hier_sa?oracle=L+…` passes the true joints of those layers on (they score 0, and with every
     layer so the pose is the truth); `?skip=` leaves a refinement stage out (its layer changes,

@@ -83,6 +83,7 @@ def test_a_hand_20mm_off_fits_measurably_worse(frames):
     assert abs(np.mean(dz) - 20.0) < 5.0, dz
 
 
+@pytest.mark.slow
 def test_the_wrong_hand_fits_worse_and_the_right_scale_better(frames):
     fm = FitMeasure()
     drops = []
@@ -167,6 +168,7 @@ def _png_folder(folder, n: int = 3) -> None:
     (folder / "camera.json").write_text(json.dumps(camera))
 
 
+@pytest.mark.slow
 def test_hhpe_eval_reports_the_fit_on_a_folder_without_labels(tmp_path, capsys):
     folder = tmp_path / "sr305-like"
     _png_folder(folder)
@@ -210,6 +212,7 @@ def test_hhpe_eval_reports_the_fit_beside_the_joint_errors_and_the_truths_fit(tm
     assert t["explained"] > m["fit"]["explained"]
 
 
+@pytest.mark.slow
 @needs_sr305
 def test_the_real_sr305_right_hand_is_explained_better_as_a_right_hand_than_as_a_left_one(tmp_path):
     """The real frames of a right hand (the data's annotations say so): every frame gets a fit, and

@@ -73,6 +73,7 @@ def test_chirality_survives_any_rotation_and_flips_in_a_mirror(side, sign):
     np.testing.assert_allclose(H.mirror_pose(H.mirror_pose(pose))[:, 4:], pose[:, 4:], atol=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("side,sign", SIDES)
 def test_the_renderers_labels_have_the_chirality_of_their_hand(side, sign):
     src = open_source(f"synthetic:nyu?seed=7&frames=120&mode=iid&hand={side}")

@@ -7,14 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 from dataset_fixtures import (
-    corrupt_file,
     expect_error,
     icvl_line,
     icvl_uvd,
     small_depth,
-    truncate_file,
     write_icvl,
-    write_png,
 )
 
 from hhpe.models.camera import ICVL_CAMERA
@@ -83,18 +80,14 @@ def test_uri_errors(tmp_path, monkeypatch, test_split):
         open_source("replay:icvl")
     monkeypatch.setenv("HHPE_ICVL_ROOT", str(root))
     assert len(open_source("replay:icvl")) == 5
-    with pytest.raises(SourceError, match="unknown option"):
-        open_source(f"replay:icvl:{root}?view=1")
     with pytest.raises(SourceError, match="split"):
         open_source(f"replay:icvl:{root}?split=val")
 
 
 # -- broken input --------------------------------------------------------------------------------
 
-def test_missing_directories_and_files(tmp_path, test_split):
+def test_missing_directories_and_files(test_split):
     root, _ = test_split
-    with expect_error(DatasetNotFoundError, tmp_path / "nope", "not found"):
-        IcvlSource(tmp_path / "nope")
     with expect_error(DatasetNotFoundError, root / "Training", "not found"):
         IcvlSource(root, "train")
     (root / "Testing" / "test_seq_2.txt").unlink()
@@ -122,37 +115,4 @@ def test_labelled_png_must_exist(test_split):
     (root / "Testing" / "Depth" / "test_seq_2" / "image_0001.png").unlink()
     with expect_error(DatasetFormatError, root / "Testing" / "test_seq_2.txt", "line 2",
                       "image_0001.png", "does not exist", "1 of 3"):
-        IcvlSource(root)
-
-
-@pytest.mark.parametrize("damage, words", [
-    ("corrupt", ("corrupt",)),
-    ("truncated", ("truncated",)),
-    ("8-bit", ("uint8 with 1 channel(s)", "expected uint16 with 1 channel(s), 320x240")),
-    ("3-channel", ("3 channel(s)",)),
-    ("size", ("640x480",)),
-])
-def test_bad_pngs_raise_at_read(test_split, damage, words):
-    root, rows = test_split
-    src = IcvlSource(root)
-    png = root / "Testing" / "Depth" / rows[3][0]
-    if damage == "corrupt":
-        corrupt_file(png)
-    elif damage == "truncated":
-        truncate_file(png)
-    elif damage == "8-bit":
-        write_png(png, rows[3][1].astype(np.uint8))
-    elif damage == "3-channel":
-        write_png(png, np.zeros((*SHAPE, 3), np.uint16))
-    else:
-        write_png(png, np.zeros((480, 640), np.uint16))
-    with expect_error(DatasetFormatError, png, *words):
-        src.read(3)
-
-
-def test_bad_first_frame_fails_at_open(test_split):
-    root, rows = test_split
-    png = root / "Testing" / "Depth" / rows[0][0]
-    corrupt_file(png)
-    with expect_error(DatasetFormatError, png, "corrupt"):
         IcvlSource(root)

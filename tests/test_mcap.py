@@ -53,6 +53,7 @@ def recorded(tmp_path_factory, synthetic_frames) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_round_trip_values_order_timing(recorded, synthetic_frames):
     check_mcap(recorded)
     assert mcap_message_count(recorded) == N_FRAMES
@@ -175,6 +176,7 @@ def test_writer_refuses_to_overwrite(recorded, tmp_path, synthetic_frames):
         w.write(synthetic_frames[0])
 
 
+@pytest.mark.slow
 def test_short_files_keep_their_last_frames(tmp_path, synthetic_frames):
     # ReplayMessage with setLoop(False) closes its queue right after the last message, dropping
     # what the reader has not taken yet; this failed for about 1 in 7 files before the fix.

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 
 import numpy as np
+import pytest
 
 from hhpe.models.hand import bone_lengths, reference_bone_lengths
 from hhpe.pipeline.estimator import ESTIMATORS, ModelSet, available_variants, create_estimator
@@ -33,6 +34,7 @@ def test_shipped_models_match_their_manifest():
     assert m["evaluation"], "the manifest records the evaluation the models reached"
 
 
+@pytest.mark.slow
 def test_shipped_models_give_a_sane_pose_on_rendered_frames():
     src = open_source("synthetic:nyu-test?frames=20")
     variants = available_variants()
@@ -60,8 +62,6 @@ def test_a_manifest_with_patch_levels_this_run_time_cannot_make_is_refused(tmp_p
     run time has no source for, or for level 0.5 without the fine crop, is a ModelError at load."""
     import json
     import shutil
-
-    import pytest
 
     from hhpe.pipeline.estimator import HierSA, ModelError
 
@@ -107,8 +107,6 @@ def test_a_model_folder_must_say_which_hand_it_knows(tmp_path):
     import json
     import shutil
 
-    import pytest
-
     from hhpe.pipeline.estimator import ModelError
 
     shipped = ModelSet()
@@ -126,6 +124,7 @@ def test_a_model_folder_must_say_which_hand_it_knows(tmp_path):
             ModelSet(folder)
 
 
+@pytest.mark.slow
 def test_a_hand_the_networks_do_not_know_is_mirrored_to_theirs_exactly():
     """A right hand through networks of left hands is the left hand's estimate, mirrored: the
     estimator mirrors the frame in (x → −x) and the joints, centre and pose back."""

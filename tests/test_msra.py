@@ -93,8 +93,6 @@ def test_option_errors(dataset, monkeypatch):
         open_source(f"replay:msra:{root}?subjects=P9")
     with pytest.raises(SourceError, match="unknown gesture X"):
         open_source(f"replay:msra:{root}?gestures=X")
-    with pytest.raises(SourceError, match="unknown option"):
-        open_source(f"replay:msra:{root}?split=test")
     monkeypatch.delenv("HHPE_MSRA_ROOT", raising=False)
     with pytest.raises(SourceError, match="HHPE_MSRA_ROOT"):
         open_source("replay:msra")
@@ -105,8 +103,6 @@ def test_option_errors(dataset, monkeypatch):
 # -- broken input --------------------------------------------------------------------------------
 
 def test_missing_root_and_subjects(tmp_path):
-    with expect_error(DatasetNotFoundError, tmp_path / "nope", "not found"):
-        MsraSource(tmp_path / "nope")
     with expect_error(DatasetNotFoundError, tmp_path, "no MSRA subject folder"):
         MsraSource(tmp_path)
     (tmp_path / "P3" / "1").mkdir(parents=True)
@@ -130,24 +126,13 @@ def test_bad_header(dataset, header_fix, words):
         src.read(1)
 
 
-@pytest.mark.parametrize("cut, words", [(10, ("shorter than the 24-byte header",)), (-4, ("truncated",)),
-                                        (None, ("trailing bytes",))])
-def test_truncated_or_long_bin(dataset, cut, words):
+def test_a_bin_with_trailing_bytes(dataset):   # truncated ones: test_reader_contract.py
     root, _ = dataset
     path = root / "P2" / "T" / "000002_depth.bin"
-    data = path.read_bytes()
-    path.write_bytes(data + struct.pack("<f", 1.0) if cut is None else data[:cut])
+    path.write_bytes(path.read_bytes() + struct.pack("<f", 1.0))
     src = MsraSource(root)
-    with expect_error(DatasetFormatError, path, *words):
+    with expect_error(DatasetFormatError, path, "trailing bytes"):
         src.read(6)
-
-
-def test_bad_first_frame_fails_at_open(dataset):
-    root, _ = dataset
-    path = root / "P0" / "1" / "000000_depth.bin"
-    path.write_bytes(path.read_bytes()[:-1])
-    with expect_error(DatasetFormatError, path, "truncated"):
-        MsraSource(root)
 
 
 def test_counts_must_match(dataset):

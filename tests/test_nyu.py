@@ -11,14 +11,11 @@ import numpy as np
 import pytest
 import scipy.io
 from dataset_fixtures import (
-    corrupt_file,
     expect_error,
-    nyu_png,
     nyu_xyz,
     small_depth,
     truncate_file,
     write_nyu,
-    write_png,
 )
 
 from hhpe.models.camera import NYU_KINECT
@@ -168,8 +165,6 @@ def test_uri_options_and_env(tmp_path, monkeypatch):
     assert src.notice is None
     monkeypatch.setenv("HHPE_NYU_ROOT", str(tmp_path))
     assert open_source("replay:nyu?split=train").root == tmp_path
-    with pytest.raises(SourceError, match="unknown option"):
-        open_source(f"replay:nyu:{tmp_path}?split=train&camera=2")
     with pytest.raises(SourceError, match="view"):
         open_source(f"replay:nyu:{tmp_path}?view=4")
     with pytest.raises(SourceError, match="split"):
@@ -192,10 +187,8 @@ def test_bundled_clip_when_no_dataset_is_given(clip, monkeypatch):
 
 # -- broken input --------------------------------------------------------------------------------
 
-def test_missing_directories_and_files(tmp_path, clip):
+def test_missing_directories_and_files(clip):
     root, _, _ = clip
-    with expect_error(DatasetNotFoundError, tmp_path / "nope", "not found"):
-        NyuSource(tmp_path / "nope")
     with expect_error(DatasetNotFoundError, root / "train", "not found"):
         NyuSource(root, "train")
     (root / "test" / "joint_data.mat").unlink()
@@ -253,48 +246,3 @@ def test_rows_and_pngs_must_match(clip):
     (root / "test" / "depth_1_0000002.png").rename(root / "test" / "depth_1_0000009.png")
     with expect_error(DatasetFormatError, mat, "depth_1_0000002.png"):
         NyuSource(root)
-
-
-@pytest.mark.parametrize("damage, words", [
-    ("corrupt", ("corrupt",)),
-    ("truncated", ("truncated",)),
-    ("not png", ("not a PNG",)),
-    ("16-bit", ("uint16 with 1 channel(s)", "expected uint8 with 3 channel(s), 640x480")),
-    ("small", ("320x240",)),
-    ("deleted", ("not found",)),
-])
-def test_bad_pngs_raise_at_read(clip, damage, words):
-    root, depth, _ = clip
-    src = NyuSource(root)
-    png = root / "test" / "depth_1_0000002.png"
-    if damage == "corrupt":
-        corrupt_file(png)
-    elif damage == "truncated":
-        truncate_file(png)
-    elif damage == "not png":
-        png.write_bytes(b"GIF89a" + bytes(100))
-    elif damage == "16-bit":
-        write_png(png, depth[1])
-    elif damage == "small":
-        nyu_png(png, depth[1][:240, :320])
-    else:
-        png.unlink()
-    error = DatasetNotFoundError if damage == "deleted" else DatasetFormatError
-    with expect_error(error, png, *words):
-        src.read(1)
-    src.read(0)  # the other frames are fine
-
-
-def test_bad_first_frame_fails_at_open(clip):
-    root, _, _ = clip
-    png = root / "test" / "depth_1_0000001.png"
-    truncate_file(png)
-    with expect_error(DatasetFormatError, png, "truncated"):
-        NyuSource(root)
-
-
-def test_index_out_of_range(clip):
-    src = NyuSource(clip[0])
-    with pytest.raises(IndexError):
-        src.read(3)
-    assert src[-1].index == 2

@@ -115,6 +115,7 @@ def test_slug_names_a_folder():
     assert slug("../..") == "_"
 
 
+@pytest.mark.slow
 def test_eval_overlay_writes_one_picture_per_frame(tmp_path, capsys):
     out = tmp_path / "overlays"
     assert eval_main(["--source", "synthetic:nyu-test?frames=3", "--variants", "hier_sa", "--overlay", str(out)]) == 0

@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -16,6 +18,8 @@ def test_subpackages_import_under_hhpe():
         assert importlib.import_module(name).__name__ == name
 
 
+@pytest.mark.packaging
+@pytest.mark.subprocess
 def test_plain_install_puts_only_hhpe_in_site_packages(tmp_path):
     target = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps",
@@ -33,6 +37,7 @@ def test_plain_install_puts_only_hhpe_in_site_packages(tmp_path):
     assert p.stdout.splitlines()[0].startswith(str(target))
 
 
+@pytest.mark.subprocess
 def test_run_time_never_imports_torch():
     code = ("import sys; import hhpe.pipeline.estimator, hhpe.pipeline.eval, hhpe.pipeline.segment, "
             "hhpe.pipeline.attention, hhpe.replay.synthetic; e = hhpe.pipeline.estimator.create_estimator('hier_sa'); "

@@ -11,7 +11,7 @@ import pytest
 from test_realdata import SR305, needs_sr305
 
 from hhpe.replay.errors import DatasetFormatError, DatasetNotFoundError, SourceError
-from hhpe.replay.png import PngFolderSource, to_mm
+from hhpe.replay.png import to_mm
 from hhpe.replay.sources import IndexedSource, open_source
 
 CAMERA = "fx=476.007&fy=476.007&cx=313.683&cy=242.755"
@@ -79,7 +79,6 @@ def test_the_sidecar_gives_the_camera_and_options_override_it(tmp_path):
     ("unit_mm=1&fx=abc&fy=1&cx=1&cy=1", ["fx='abc'", "not a number"]),
     ("unit_mm=nan&fx=1&fy=1&cx=1&cy=1", ["unit_mm", "finite"]),
     (f"unit_mm=1&{CAMERA}&hand=both", ["hand", "right, left, unknown", "'both'"]),
-    (f"unit_mm=1&{CAMERA}&focal=1", ["unknown option", "focal"]),
 ])
 def test_bad_options_are_source_errors_naming_the_value(tmp_path, query, words):
     _write(tmp_path, ["0.png"])
@@ -108,8 +107,6 @@ def test_a_bad_sidecar_is_a_format_error_naming_it(tmp_path, sidecar, words):
 
 
 def test_missing_or_empty_folder(tmp_path):
-    with pytest.raises(DatasetNotFoundError, match="PNG folder not found"):
-        open_source(f"replay:png:{tmp_path / 'nope'}?unit_mm=1&{CAMERA}")
     (tmp_path / "a-file").write_text("")
     with pytest.raises(DatasetNotFoundError, match="it is a file"):
         open_source(f"replay:png:{tmp_path / 'a-file'}?unit_mm=1&{CAMERA}")
@@ -120,40 +117,6 @@ def test_missing_or_empty_folder(tmp_path):
     assert e.value.path == tmp_path / "empty"
     with pytest.raises(SourceError, match="give the folder"):
         open_source(f"replay:png:?unit_mm=1&{CAMERA}")
-
-
-def _source(folder: Path) -> PngFolderSource:
-    return open_source(f"replay:png:{folder}?unit_mm=1&{CAMERA}")
-
-
-def test_bad_files_are_typed_errors_naming_the_file(tmp_path):
-    _write(tmp_path, ["0.png", "1.png", "2.png", "3.png", "4.png", "5.png"])
-    src = _source(tmp_path)
-    bad = {
-        "1.png": (DatasetFormatError, "truncated"),
-        "2.png": (DatasetFormatError, "8-bit"),
-        "3.png": (DatasetFormatError, "3-channel (colour)"),
-        "4.png": (DatasetFormatError, "is 9x6, but the folder's first frame 0.png is 8x6"),
-        "5.png": (DatasetNotFoundError, "not found"),
-    }
-    data = (tmp_path / "1.png").read_bytes()
-    (tmp_path / "1.png").write_bytes(data[: len(data) // 2])
-    assert cv2.imwrite(str(tmp_path / "2.png"), np.full((6, 8), 200, np.uint8))
-    assert cv2.imwrite(str(tmp_path / "3.png"), np.full((6, 8, 3), 2000, np.uint16))
-    assert cv2.imwrite(str(tmp_path / "4.png"), np.full((6, 9), 2000, np.uint16))
-    (tmp_path / "5.png").unlink()
-    for i, name in enumerate(sorted(bad), start=1):
-        kind, words = bad[name]
-        with pytest.raises(kind) as e:
-            src.read(i)
-        assert e.value.path == tmp_path / name and str(tmp_path / name) in str(e.value) and words in str(e.value)
-    assert src.read(0).depth_mm.shape == (6, 8)
-    (tmp_path / "0.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\0" * 40 + b"\x00\x00\x00\x00IEND\xaeB`\x82")
-    with pytest.raises(DatasetFormatError, match="corrupt"):   # the first file is read at open
-        _source(tmp_path)
-    (tmp_path / "0.png").write_bytes(b"GIF89a")
-    with pytest.raises(DatasetFormatError, match="not a PNG"):
-        _source(tmp_path)
 
 
 @needs_sr305

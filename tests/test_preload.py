@@ -18,7 +18,7 @@ from hhpe.models.camera import Intrinsics
 from hhpe.pipeline.stream import Arrival, LatestFrameSlot, Stream, StreamError, run_stream
 from hhpe.replay.errors import DatasetFormatError, SourceError
 from hhpe.replay.frame import Frame
-from hhpe.replay.sources import IndexedSource, PreloadedSource, Source, open_source, register_source
+from hhpe.replay.sources import IndexedSource, PreloadedSource, Source, open_source
 
 
 @pytest.fixture(scope="module")
@@ -99,10 +99,8 @@ class _Live(Source):
         yield from ()
 
 
-register_source("live-test")(lambda spec: _Live())
-
-
-def test_preloading_a_live_source_is_a_clear_error(endpoint):
+def test_preloading_a_live_source_is_a_clear_error(endpoint, registered):
+    registered.source("live-test", lambda spec: _Live())
     with pytest.raises(StreamError, match=r"live-test.*cannot be preloaded"):
         Stream(_config("live-test", endpoint, preload=True))
 
@@ -141,10 +139,8 @@ class _Tiny(IndexedSource):
                      source=self.name, index=index)
 
 
-register_source("tiny-test")(lambda spec: _Tiny())
-
-
-def test_a_long_preload_reports_its_progress_and_streams(endpoint):
+def test_a_long_preload_reports_its_progress_and_streams(endpoint, registered):
+    registered.source("tiny-test", lambda spec: _Tiny())
     notices: list[str] = []
     s = run_stream(Stream(_config("tiny-test", endpoint, fast=True, frames=3, preload=True), notify=notices.append))
     steps = [n for n in notices if n.startswith("preloading tiny-test:")]

@@ -54,6 +54,7 @@ def run_all(pso: PartialPSO, joints: np.ndarray, generations: int | None = None)
         pso.layer(layer, joints[LAYERS[layer]], generations=generations)
 
 
+@pytest.mark.slow
 def test_kabsch_and_palm_model_recover_a_rendered_palm_pose(clean_samples):
     pso = PartialPSO()
     rng = np.random.default_rng(0)
@@ -91,6 +92,7 @@ def test_pso_started_at_the_true_pose_stays_there(clean_samples):
     assert np.percentile(moved, 99) < 5.0, np.percentile(moved, 99)
 
 
+@pytest.mark.slow
 def test_energy_prefers_the_true_pose_to_perturbed_ones(clean_samples):
     pso = PartialPSO()
     rng = np.random.default_rng(1)
@@ -155,6 +157,7 @@ finite = st.floats(-3000, 3000, allow_nan=False, allow_infinity=False)
 joint_value = st.one_of(finite, st.just(np.nan), st.just(np.inf), st.just(-np.inf), st.just(1e12))
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None)
 @given(st.lists(joint_value, min_size=63, max_size=63), st.integers(0, 3))
 def test_any_cnn_output_gives_a_valid_hand_or_no_valid_pose(clean_samples, values, which):
@@ -292,6 +295,7 @@ def test_hier_sa_deadline_keeps_the_last_bone_vectors(nyu_frames):
     np.testing.assert_allclose(j[6:] - j[1:16], ref[6:] - ref[1:16], atol=1e-3)
 
 
+@pytest.mark.slow
 def test_auto_hand_scale_follows_the_hand():
     frames = open_source("synthetic:nyu?seed=77&frames=30&hand_scale=0.8")
     est = create_estimator("hybr_hier_sa?hand_scale=auto")

@@ -4,6 +4,7 @@ errors (hhpe.replay.errors) may come out, never anything else.
 
 A valid tiny dataset is written once per reader (in each dataset's exact format, by the writers
 in dataset_fixtures); each example copies it, damages one of its files and plays it to the end.
+Every error must be about a file of the dataset and name it.
 """
 
 from __future__ import annotations
@@ -16,66 +17,23 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dataset_fixtures import (
-    icvl_uvd,
-    msra_stored_joints,
-    nyu_xyz,
-    small_depth,
-    write_icvl,
-    write_msra_sequence,
-    write_nyu,
-)
+from dataset_fixtures import TINY_DATASETS
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hhpe.models.camera import Intrinsics
 from hhpe.replay.errors import DatasetFormatError, DatasetNotFoundError, SourceError
-from hhpe.replay.frame import Frame
-from hhpe.replay.recording import RecordingWriter
 from hhpe.replay.sources import open_source
 
 DOCUMENTED = (DatasetFormatError, DatasetNotFoundError, SourceError)
 EXAMPLES = 60
 
 
-def _nyu(root: Path) -> str:
-    depth = np.stack([small_depth((480, 640), i) for i in range(2)])
-    write_nyu(root, "test", [depth], nyu_xyz(1, 2))
-    return f"replay:nyu:{root}"
-
-
-def _icvl(root: Path) -> str:
-    rows = [(f"test_seq_1/image_{k:04d}.png", small_depth((240, 320), k), icvl_uvd(k)) for k in range(2)]
-    write_icvl(root, "test", {"test_seq_1.txt": rows, "test_seq_2.txt": rows[:1]})
-    return f"replay:icvl:{root}"
-
-
-def _msra(root: Path) -> str:
-    rng = np.random.default_rng(0)
-    boxes = [(10, 20, rng.uniform(200, 600, (12, 17)).astype(np.float32)) for _ in range(2)]
-    write_msra_sequence(root / "P0" / "1", boxes, msra_stored_joints(2, 0))
-    return f"replay:msra:{root}"
-
-
-def _recording(root: Path) -> str:
-    k = Intrinsics(fx=200.0, fy=200.0, cx=80.0, cy=60.0, width=160, height=120)
-    with RecordingWriter(root / "rec", intrinsics=k, fps=30.0, device={"name": "fuzz"}) as w:
-        for i in range(2):
-            joints = np.full((21, 3), 100.0 + i, dtype=np.float32)
-            w.write(Frame(depth_mm=small_depth(k.shape, i), intrinsics=k, capture_ns=33_000_000 * i, source="fuzz",
-                          index=i, joints_mm=joints))
-    return f"replay:{root / 'rec'}"
-
-
-READERS = {"nyu": _nyu, "icvl": _icvl, "msra": _msra, "recording": _recording}
-
-
 @pytest.fixture(scope="module")
 def golden(tmp_path_factory) -> dict[str, tuple[Path, str, list[str]]]:
     out = {}
-    for name, make in READERS.items():
+    for name, make in TINY_DATASETS.items():
         root = tmp_path_factory.mktemp(name)
-        uri = make(root)
+        uri, _ = make(root, 2)
         files = sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
         _play(open_source(uri))   # the undamaged dataset plays
         out[name] = (root, uri, files)
@@ -134,7 +92,8 @@ def _damage(path: Path, damage: tuple) -> None:
     path.write_bytes(data)
 
 
-@pytest.mark.parametrize("reader", sorted(READERS))
+@pytest.mark.slow
+@pytest.mark.parametrize("reader", sorted(TINY_DATASETS))
 @settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_damaged_files_raise_only_documented_errors(golden, reader, data):
@@ -148,7 +107,10 @@ def test_damaged_files_raise_only_documented_errors(golden, reader, data):
         try:
             _play(open_source(uri.replace(str(root), str(copy))))
         except DOCUMENTED as e:
-            assert str(copy) in str(e) or isinstance(e, SourceError), f"the error names no file: {e}"
+            # The damage is to a file, so the error is about a file of the dataset and names it.
+            assert isinstance(e, DatasetFormatError | DatasetNotFoundError), f"{type(e).__name__} names no file: {e}"
+            assert e.path == copy or copy in e.path.parents, f"the error names {e.path}, not a file of {copy}: {e}"
+            assert str(e.path) in str(e), e
 
 
 # -- depthai .mcap: damaged files played in a child process, so a crash inside depthai shows ------
@@ -192,6 +154,7 @@ def _mcap_damages(data: bytes, sidecar: bytes, rng: np.random.Generator) -> list
     return out
 
 
+@pytest.mark.subprocess
 def test_damaged_mcap_files_raise_only_documented_errors_and_never_crash(tmp_path):
     import os
     import subprocess

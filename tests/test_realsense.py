@@ -263,6 +263,7 @@ def test_an_sdk_that_cannot_load_says_why(monkeypatch):
         import_realsense()
 
 
+@pytest.mark.subprocess
 def test_importing_the_registry_does_not_import_the_sdk():
     code = ("import sys; from hhpe.replay.sources import registered_schemes; "
             "assert 'realsense' in registered_schemes() and 'replay:bag' in registered_schemes(); "
@@ -270,6 +271,7 @@ def test_importing_the_registry_does_not_import_the_sdk():
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 
 
+@pytest.mark.subprocess
 def test_cli_without_a_camera_says_so_in_one_line_with_exit_code_2():
     if rs.context().query_devices().size():
         pytest.skip("a RealSense camera is connected")
@@ -556,6 +558,7 @@ def test_sdk_recording_suffix_is_what_the_installed_sdk_records(tmp_path):
 SR305_URI = "?unit_mm=0.125&fx=476.007&fy=476.007&cx=313.683&cy=242.755"
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(SR305 is None, reason=f"no shared/realdata/realsense_sr305 above {REPO}")
 def test_sr305_frames_through_the_sdk_match_replay_png(tmp_path):
     """The SR305's PNGs (0.125 mm counts) injected at their unit, live and recorded, give the mm of replay:png."""

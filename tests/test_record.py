@@ -122,6 +122,7 @@ def test_existing_mcap_is_not_overwritten(tmp_path, capsys):
     assert mcap_path_for(tmp_path / "r").read_bytes() == b"old"
 
 
+@pytest.mark.subprocess
 def test_sigterm_stops_cleanly(tmp_path):
     """SIGTERM mid-recording: exit 130, and both files are complete (the .mcap has its footer)."""
     out = tmp_path / "long"
@@ -157,6 +158,7 @@ def test_usage_errors(argv):
     assert e.value.code == 2
 
 
+@pytest.mark.subprocess
 def test_the_oak_scheme_needs_no_depthai_import():
     code = ("import sys, hhpe.device.oak, hhpe.device.mcap, hhpe.pipeline.record_cli, hhpe.pipeline.client; "
             "print('depthai' in sys.modules)")

@@ -7,14 +7,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dataset_fixtures import corrupt_file, expect_error, small_depth, truncate_file, write_png
+from dataset_fixtures import expect_error, small_depth, write_png
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from hhpe.models.camera import Intrinsics
 from hhpe.models.hand import JOINT_NAMES
-from hhpe.replay import DatasetFormatError, DatasetNotFoundError, Frame, HhpeError, SourceError, open_source
+from hhpe.replay import DatasetFormatError, DatasetNotFoundError, Frame, HhpeError, open_source
 from hhpe.replay.recording import (
     RecordingExistsError,
     RecordingSource,
@@ -147,16 +147,12 @@ def test_writer_refuses(tmp_path, recording):
 def test_uri(recording):
     directory, _ = recording
     assert len(open_source(f"replay:{directory}")) == 3
-    with pytest.raises(SourceError, match="unknown option"):
-        open_source(f"replay:{directory}?fps=10")
 
 
 # -- broken input --------------------------------------------------------------------------------
 
-def test_missing_files(tmp_path, recording):
+def test_missing_files(recording):
     directory, _ = recording
-    with expect_error(DatasetNotFoundError, tmp_path / "nope", "not found"):
-        RecordingSource(tmp_path / "nope")
     (directory / "frames.jsonl").unlink()
     with expect_error(DatasetNotFoundError, directory / "frames.jsonl", "not found"):
         RecordingSource(directory)
@@ -231,22 +227,3 @@ def test_a_recording_cut_short_plays_its_complete_frames(recording):
     src = RecordingSource(directory)
     assert len(src) == 3 and "incomplete" in src.notice
     np.testing.assert_array_equal(src[2].depth_mm, frames[2].depth_mm)
-
-
-@pytest.mark.parametrize("damage, words", [
-    ("corrupt", ("corrupt",)),
-    ("truncated", ("truncated",)),
-    ("8-bit", ("uint8", "expected uint16 with 1 channel(s), 160x120")),
-])
-def test_bad_pngs(recording, damage, words):
-    directory, frames = recording
-    src = RecordingSource(directory)
-    png = directory / "depth" / "000002.png"
-    if damage == "corrupt":
-        corrupt_file(png)
-    elif damage == "truncated":
-        truncate_file(png)
-    else:
-        write_png(png, frames[2].depth_mm.astype(np.uint8))
-    with expect_error(DatasetFormatError, png, *words):
-        src.read(2)

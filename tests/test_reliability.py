@@ -66,6 +66,7 @@ def _accounted(s: dict) -> None:
     assert sum(s["statuses"].values()) == s["published"]
 
 
+@pytest.mark.subprocess
 @pytest.mark.parametrize("remove", ["some_pngs", "the_directory"])
 def test_replay_files_removed_mid_stream_are_dropped_and_counted(tmp_path, clip_frames, remove):
     n = 60
@@ -93,6 +94,7 @@ def test_replay_files_removed_mid_stream_are_dropped_and_counted(tmp_path, clip_
     assert "dropped unreadable frame" in err
 
 
+@pytest.mark.subprocess
 def test_subscribers_that_come_and_go_see_ordered_messages_and_the_stream_goes_on(tmp_path, clip_frames):
     endpoint = f"tcp://127.0.0.1:{_port()}"
     summary = tmp_path / "summary.json"
@@ -117,6 +119,7 @@ def test_subscribers_that_come_and_go_see_ordered_messages_and_the_stream_goes_o
     assert all(a[-1] < b[0] for a, b in pairwise(sessions))   # each later session: later messages
 
 
+@pytest.mark.subprocess
 def test_bad_frames_in_a_replay_are_published_and_the_stream_goes_on(tmp_path, clip_frames):
     real = clip_frames[0].depth_mm
     W = real.shape[1]

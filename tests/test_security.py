@@ -69,6 +69,7 @@ def test_bad_keys_are_typed_errors(key, tmp_path):
     assert issubclass(CurveKeyError, HhpeError)
 
 
+@pytest.mark.subprocess
 def test_a_subscriber_process_receives_over_curve_on_a_network_bind(keys, tmp_path):
     secret, public = keys
     with warnings.catch_warnings():

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from hhpe.models.camera import NYU_KINECT
 from hhpe.pipeline.segment import HandLocator, LocateConfig, camera_to_crop, crop_to_camera
 from hhpe.replay.sources import open_source
 
 
+@pytest.mark.slow
 def test_locator_finds_the_hand_and_the_crop_holds_it():
     src = open_source("synthetic:nyu?seed=31&frames=60&mode=iid")
     loc = HandLocator()

@@ -27,7 +27,7 @@ from test_oak import DEV, FakeDevices
 from hhpe.device import oak
 from hhpe.models.hand import mirror_x
 from hhpe.pipeline.client import subscribe
-from hhpe.pipeline.estimator import Estimate, HierSA, register_estimator
+from hhpe.pipeline.estimator import Estimate, HierSA
 from hhpe.pipeline.mirror import HandMirror
 from hhpe.pipeline.smooth import OneEuroParams
 from hhpe.pipeline.stream import (
@@ -109,6 +109,7 @@ def e2e(tmp_path_factory):
             "stderr": s_err, "rrd": tmp / "run.rrd"}
 
 
+@pytest.mark.subprocess
 def test_subscriber_receives_every_frame_with_seq_status_shapes_and_errors(e2e):
     records = e2e["records"]
     assert len(records) == E2E_FRAMES
@@ -132,6 +133,7 @@ def test_subscriber_receives_every_frame_with_seq_status_shapes_and_errors(e2e):
         assert h["latency_ms"]["total"] >= h["latency_ms"]["estimate"]
 
 
+@pytest.mark.subprocess
 def test_summary_accounts_for_every_frame(e2e):
     s, headers = e2e["summary"], [r["header"] for r in e2e["records"]]
     assert s["frames_in"] == s["published"] == E2E_FRAMES
@@ -150,6 +152,7 @@ def test_summary_accounts_for_every_frame(e2e):
     assert "mean joint error" in e2e["stdout"]
 
 
+@pytest.mark.subprocess
 def test_rrd_holds_what_the_stream_logged(e2e):
     import pyarrow as pa
     import rerun.chunk as rc
@@ -193,6 +196,7 @@ def test_rrd_holds_what_the_stream_logged(e2e):
 
 # -- the README's first command ----------------------------------------------------------------
 
+@pytest.mark.subprocess
 def test_first_command_default_variant_no_display_ends_with_a_summary(tmp_path, endpoint):
     """`hhpe-stream --source replay:nyu` (here cut to 12 frames): paced, the default variant (or the
     notice of its fallback), an .rrd in the working directory without a display, a summary."""
@@ -227,6 +231,7 @@ def _children(pid: int) -> list[int]:
     return out
 
 
+@pytest.mark.subprocess
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_sigterm_mid_stream_exits_cleanly_with_the_summary(tmp_path, endpoint, sig):
     summary = tmp_path / "s.json"
@@ -256,6 +261,7 @@ def test_sigterm_mid_stream_exits_cleanly_with_the_summary(tmp_path, endpoint, s
     assert any(c.entity_path == "/latency/total" for c in rc_.RrdReader(tmp_path / "x.rrd").stream().to_chunks())
 
 
+@pytest.mark.subprocess
 def test_missing_camera_is_one_line_and_nonzero(endpoint):
     proc = subprocess.Popen([sys.executable, "-c", STREAM, "--source", "oak", "--rerun", "off", "--zmq-bind",
                              endpoint], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
@@ -372,6 +378,7 @@ def _slowed(stream: Stream, extra_s: float = 0.004) -> Stream:
     return stream
 
 
+@pytest.mark.slow
 def test_overload_drops_frames_instead_of_queueing(tmp_path, clip, endpoint):
     """A replay recorded at 2000 fps, paced: far faster than the estimator. Frames are dropped,
     never queued: the hand-off never holds more than one, and every frame is accounted for."""
@@ -396,12 +403,13 @@ def test_over_budget_frames_are_marked_degraded(clip, endpoint):
     _accounted(s)
     assert s["published"] == 8 and s["budget_misses"]["total"] == 8
     assert s["degraded"]["over_budget"] == 8
-    for m in got:
-        assert "over_budget" in m.header["degraded"]
-        assert m.status in ("degraded", "no_hand")
-    assert s["statuses"]["ok"] == 0
+    # Every frame of the clip shows a hand (Hier_SA finds it in each): found, but late.
+    assert [m.status for m in got] == ["degraded"] * 8
+    assert all("over_budget" in m.header["degraded"] for m in got)
+    assert s["statuses"]["degraded"] == 8 and s["statuses"]["ok"] == 0
 
 
+@pytest.mark.subprocess
 def test_a_stalled_subscriber_never_blocks(endpoint):
     stalled = subprocess.Popen([sys.executable, "-c", (
         "import sys, time, zmq; s = zmq.Context().socket(zmq.SUB); s.setsockopt(zmq.RCVHWM, 1); "
@@ -450,6 +458,7 @@ def test_mirroring_a_rendered_frame_is_the_mirrored_scene(clip):
     np.testing.assert_array_equal(m.points_out(f.joints_mm), mirror_x(f.joints_mm).astype(np.float32))
 
 
+@pytest.mark.slow
 def test_each_hand_is_mirrored_to_the_networks_hand_and_its_joints_back_out(tmp_path, clip, endpoint):
     # The clip shows a right hand; its mirror image is a left hand. Each recording says which.
     left = _write_recording(tmp_path / "left", clip[:8], fps=30.0, mirror=True, hand="left")
@@ -491,7 +500,6 @@ class _EstimateWithEnergy(Estimate):
     pso_energy: tuple[float, ...] = ()
 
 
-@register_estimator("test_hier_sa_deadline")
 class _DeadlineHierSA(HierSA):
     """Hier_SA with the coming ``deadline=`` interface: reports a degradation when the deadline has
     passed by the time it is done, and per-layer energies (to test what the stream does with them)."""
@@ -509,7 +517,8 @@ class _DeadlineHierSA(HierSA):
                                       "pso_energy": (1.5, 2.5)})
 
 
-def test_the_estimator_gets_a_deadline_and_its_degradation_is_published(endpoint):
+def test_the_estimator_gets_a_deadline_and_its_degradation_is_published(endpoint, registered):
+    registered.estimator("test_hier_sa_deadline", _DeadlineHierSA)
     _DeadlineHierSA.deadlines.clear()
     stream = Stream(_config("replay:nyu", endpoint, variant="test_hier_sa_deadline", fast=True, frames=6,
                             budget_ms=0.01, wait_subscriber_s=TIMEOUT_S))
@@ -519,10 +528,10 @@ def test_the_estimator_gets_a_deadline_and_its_degradation_is_published(endpoint
         got = [next(messages) for _ in range(6)]
     assert len(_DeadlineHierSA.deadlines) == 6
     assert all(-5.0 < d < 0.0 for d in _DeadlineHierSA.deadlines)   # a perf_counter time, already passed
-    for m in got:
-        if m.status != "no_hand":
-            assert m.header["degraded"] == ["pso_generations", "over_budget"]
-            assert m.header["pso_energy"] == {"layer0": 1.5, "layer1": 2.5}
+    for m in got:   # every frame of the clip shows a hand, and every deadline has passed
+        assert m.status == "degraded"
+        assert m.header["degraded"] == ["pso_generations", "over_budget"]
+        assert m.header["pso_energy"] == {"layer0": 1.5, "layer1": 2.5}
     assert s["degraded"]["over_budget"] == 6
 
 
@@ -561,6 +570,7 @@ def test_latest_frame_slot_replaces_and_never_queues(clip):
     assert lossless.take(0.0).frame is b.frame and lossless.max_waiting == 1
 
 
+@pytest.mark.subprocess
 def test_the_stream_never_imports_torch(endpoint):
     code = ("import sys; from hhpe.pipeline.stream import Stream, StreamConfig, run_stream; "
             "import hhpe.pipeline.stream_cli; "

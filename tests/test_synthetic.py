@@ -30,6 +30,7 @@ def test_registry_knows_every_source_uri():
         open_source("synthetic?frames=many")
 
 
+@pytest.mark.subprocess
 def test_each_builtin_module_registers_the_schemes_the_table_gives_it():
     """Modules are imported when their scheme is first opened: the table must be right. In a fresh
     interpreter, parsing URIs imports no source module; importing each registers its schemes."""
@@ -61,6 +62,7 @@ def test_synthetic_frames_are_deterministic_and_random_access(mode):
         a[40]
 
 
+@pytest.mark.slow
 def test_sequences_are_smooth():
     src = open_source("synthetic:nyu?seed=1&frames=90")
     joints = np.stack([src[i].joints_mm for i in range(90)])
@@ -113,6 +115,7 @@ def test_every_preset_renders_a_hand(preset):
     assert s.frame.depth_mm.shape == src.intrinsics.shape
 
 
+@pytest.mark.slow
 def test_emitter_and_hand_options():
     fixed = open_source("synthetic:nyu?mode=iid&frames=12&seed=4")
     other = open_source("synthetic:nyu?mode=iid&frames=12&seed=4&emitter=other")

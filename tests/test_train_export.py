@@ -36,6 +36,7 @@ def tiny(tmp_path_factory):
     return work, c, val, out, manifest
 
 
+@pytest.mark.slow
 def test_tiny_training_exports_int8_models_that_load(tiny):
     work, _, _, out, manifest = tiny
     assert set(manifest["models"]) == {"hier_sa.init", "hier_sa.ref0", "hier_sa.l1", "hier_sa.l1.ref1",
@@ -62,6 +63,7 @@ def test_tiny_training_exports_int8_models_that_load(tiny):
     np.load(work / "ckpt" / "hier_sa.init.npz", allow_pickle=False).close()
 
 
+@pytest.mark.slow
 def test_onnx_run_time_reproduces_the_torch_cascade(tiny, tmp_path):
     _, c, val, out, manifest = tiny
     fp32 = tmp_path / "fp32"
@@ -84,6 +86,7 @@ def test_onnx_run_time_reproduces_the_torch_cascade(tiny, tmp_path):
         np.testing.assert_allclose(got, ref[i], atol=2e-3)
 
 
+@pytest.mark.slow
 def test_stages_without_the_kinematic_context_train_export_and_run_as_in_the_paper(tiny, tmp_path):
     """`--no-context` (and every model folder from before the context): the finger layers' networks
     take their patches alone, their ONNX files one input, and the run time feeds them so."""
@@ -109,6 +112,7 @@ def test_stages_without_the_kinematic_context_train_export_and_run_as_in_the_pap
         "models"]["hier_sa.l2"]["inputs"]] == ["input", "context"]
 
 
+@pytest.mark.slow
 def test_tampered_model_is_refused(tiny, tmp_path):
     _, _, _, out, manifest = tiny
     bad = tmp_path / "bad"
@@ -123,6 +127,7 @@ def test_tampered_model_is_refused(tiny, tmp_path):
         ModelSet(tmp_path / "nowhere")
 
 
+@pytest.mark.slow
 def test_a_finished_stage_asked_for_more_epochs_continues(tiny, tmp_path):
     work, _, val, _, _ = tiny
     from hhpe.models import nets
@@ -147,6 +152,7 @@ def test_a_finished_stage_asked_for_more_epochs_continues(tiny, tmp_path):
         assert (len([c for c in calls if c == 8]) == 2) == trains
 
 
+@pytest.mark.slow
 def test_restart_lr_gives_the_new_epochs_a_schedule_of_their_own_and_a_resume_keeps_it(tiny, tmp_path, capsys):
     """``hhpe-train --restart-lr``: a finished stage asked for more epochs starts a cosine schedule
     of its own at that rate (recorded in each epoch and the checkpoint); interrupted, a resumed run
@@ -191,6 +197,7 @@ def test_restart_lr_gives_the_new_epochs_a_schedule_of_their_own_and_a_resume_ke
     assert e.value.code == 2 and "--restart-lr 0.0: a learning rate in (0, 1]" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_checkpoint_from_fewer_input_channels_continues_with_the_new_ones_at_zero(tmp_path):
     """A layer network saved with the paper's three patch levels loads into one with the fine
     level added: the new channel's weights (and Adam moments) start at zero, so it computes what it
@@ -222,6 +229,7 @@ def test_a_checkpoint_from_fewer_input_channels_continues_with_the_new_ones_at_z
         load_state(tmp_path / "l1", nets.HeadsNet(3, nets.PATCH, 6), None)
 
 
+@pytest.mark.slow
 def test_a_stage_loaded_as_trained_keeps_its_b_and_one_trained_on_measures_it_again(tiny, tmp_path):
     """Resuming, a trained stage keeps the Φ scale it was trained with (its checkpoint's, or for an
     older checkpoint without one the previous run's cascade.json's) whatever changed before it; a
@@ -250,6 +258,7 @@ def test_a_stage_loaded_as_trained_keeps_its_b_and_one_trained_on_measures_it_ag
     assert l3["epoch"] == 1 and l3["done"] and 0 < again.b["hier_sa.l3"] == l3["b"] != 0.555
 
 
+@pytest.mark.slow
 def test_the_checkpoints_rebuild_with_their_widths(tiny):
     """load_cascade (re-exporting a work folder) builds each stage with the width it was trained
     with, from cascade.json; the same checkpoint in a network of another width is refused by name."""
@@ -315,6 +324,7 @@ def test_a_bad_refine_spec_is_a_usage_error_naming_it(spec, tmp_path, capsys):
     assert not (tmp_path / "data").exists()   # refused before rendering anything
 
 
+@pytest.mark.slow
 def test_the_distance_loss_is_the_mean_euclidean_distance_and_moves_to_the_median():
     """`--loss distance` is the evaluation's metric: its value is the mean distance of the points,
     and where the targets disagree (an uncertain finger: three bent, one straight) it settles at
@@ -362,6 +372,7 @@ def test_the_worst_loss_weighs_each_frames_worst_joint_as_much_as_the_rest():
     assert g[2] > 5 * g[[0, 1, 3, 4]].max()
 
 
+@pytest.mark.slow
 def test_a_stage_continued_with_another_loss_records_each_epochs_loss(tiny, tmp_path):
     work, _, val, _, _ = tiny
     from hhpe.models.export import _stage_history
@@ -387,6 +398,7 @@ def test_an_unknown_loss_is_a_usage_error(tmp_path, capsys):
     assert not (tmp_path / "data").exists()
 
 
+@pytest.mark.slow
 def test_a_resumed_run_loads_the_predictions_of_the_stages_it_does_not_train(tiny, tmp_path, capsys):
     """Each stage's predictions are cached beside its checkpoint under a digest of the data and of
     every stage up to it: resuming, the stages before the first one that trains load theirs (the
@@ -422,6 +434,7 @@ def test_a_resumed_run_loads_the_predictions_of_the_stages_it_does_not_train(tin
         assert str(np.load(tmp_path / "ckpt" / f"{n}.pred.npz")["key"]) != str(cache[n]["key"]), n
 
 
+@pytest.mark.slow
 def test_no_predictions_are_made_after_the_last_stage_that_trains(tiny, tmp_path, capsys):
     """Only the initialiser trains: no stage's predictions are needed, none are made or read."""
     work, _, val, _, _ = tiny
@@ -445,6 +458,7 @@ def _tolerance(w: torch.Tensor) -> float:
     return 0.5 * float(w.abs().max()) / 64 + 1e-6
 
 
+@pytest.mark.slow
 def test_checkpoints_from_exported_models_give_back_the_networks(tiny, tmp_path, capsys):
     """`--from-models`: the fp32 export's networks come back exactly, the INT8 ones within half a
     quantisation step; b, the sized stages' widths and the epochs come from the manifest, and a
@@ -486,6 +500,7 @@ def test_checkpoints_from_exported_models_give_back_the_networks(tiny, tmp_path,
     assert len(meta["history"]) == 2 and meta["history"][0]["imported"] and "imported" not in meta["history"][1]
 
 
+@pytest.mark.slow
 def test_hhpe_train_from_models_takes_the_folders_stages(tiny, tmp_path, capsys):
     """`hhpe-train --from-models`: the refinement stages (and their widths) of the folder, without
     --refine; nothing trains when every stage has its epochs. A folder without a manifest is a
@@ -524,6 +539,7 @@ def test_hhpe_train_from_models_takes_the_folders_stages(tiny, tmp_path, capsys)
     assert e.value.code == 2 and str(tmp_path / "nowhere") in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_hhpe_train_frames_0_exports_a_model_folder_again(tiny, tmp_path, capsys):
     """`--frames 0 --from-models DIR --export OUT`: no training data, the networks of DIR exported
     and quantised again (the same INT8 weights: the grid of DIR's weights is found again), the

@@ -199,6 +199,7 @@ def test_decode_random_bytes_raises_only_wire_format_error(frames):
             pass
 
 
+@pytest.mark.slow
 @settings(max_examples=200, deadline=None)
 @given(st.dictionaries(st.sampled_from(sorted({*FIELDS, "v", "dtype", "shape", "joint_names", "units",
                                                "raw_joints", "error_mm"})),

@@ -81,6 +81,7 @@ def _check_received(records: list[dict], n: int) -> None:
         np.testing.assert_array_equal(np.array(rec["joints_mm"], dtype=np.float32), _joints(i))
 
 
+@pytest.mark.subprocess
 @pytest.mark.parametrize("transport", ["tcp", "ipc"])
 def test_subscriber_in_another_process(transport, tmp_path, ipc_endpoint):
     bind = "tcp://127.0.0.1:*" if transport == "tcp" else ipc_endpoint
@@ -100,6 +101,7 @@ def test_subscriber_in_another_process(transport, tmp_path, ipc_endpoint):
     assert f"{n} messages" in err
 
 
+@pytest.mark.subprocess
 def test_stalled_subscriber_never_blocks_the_publisher(tmp_path):
     """A subscriber that connects and never reads: 20k publishes still complete, all counted."""
     code = ("import sys, zmq; s = zmq.Context().socket(zmq.SUB); s.setsockopt(zmq.RCVHWM, 1); "
@@ -127,6 +129,7 @@ def test_stalled_subscriber_never_blocks_the_publisher(tmp_path):
                     proc.wait()
 
 
+@pytest.mark.subprocess
 def test_late_joiner_gets_the_next_frame(tmp_path):
     with ZmqPublisher("tcp://127.0.0.1:*") as pub:
         for i in range(5):                     # nobody listens yet: these go nowhere

@@ -660,7 +660,11 @@ def test_fast_frames_from_memory_go_through_one_thread(tmp_path, clip, endpoint)
     assert stream._producer.ident is None and s["handoff_max_waiting"] == 0
     _accounted(s)
     assert s["frames_in"] == s["published"] == len(clip) and s["spin"]["waits"] == 0
-    assert not Stream(_config(uri, endpoint, fast=True)).one_thread   # decoding: the producer reads ahead
+    decoding = Stream(_config(uri, endpoint, fast=True))
+    try:
+        assert not decoding.one_thread   # decoding: the producer reads ahead
+    finally:
+        decoding.close()   # its publisher's socket: a ZeroMQ context collected with it open never ends
 
 
 def test_real_time_frames_are_waited_for_awake_and_the_cost_is_reported(tmp_path, clip, endpoint):

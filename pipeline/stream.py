@@ -685,6 +685,8 @@ class Stream:
         """``replay:nyu`` without a dataset plays hhpe's bundled clip, rendered on first use: a
         child process renders it while this one compiles the estimator's kernels (two cores, half
         the wait; docs/benchmarks.md, "Cold start")."""
+        if spec.scheme != "replay:nyu":
+            return   # (importing the NYU reader costs a camera's one-line error a quarter second)
         from hhpe.replay.nyu import plays_bundled_clip
 
         if not plays_bundled_clip(spec):

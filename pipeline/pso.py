@@ -549,7 +549,12 @@ def run_layer(layer, cnn_in, mode, generations, hand, chain, seen, swarm, fit, o
     ``cnn_in`` (camera mm in mode 0, crop coordinates of ``seen`` in mode 2) or held at
     ``swarm.vec[0]`` (mode 1), searched for ``generations`` (0: none), committed to the
     ``chain``; the layer's joints also go to ``out_crop`` in crop coordinates. Returns a status
-    code (OK, or why layer 0 admits no palm)."""
+    code (OK, or why layer 0 admits no palm).
+
+    ``hand``, ``chain``, ``seen``, ``swarm`` and ``fit`` may come as plain tuples of their fields
+    (what :class:`PartialPSO` passes: numba types a tuple of arrays in C, a namedtuple in Python,
+    some µs a call) and are named here."""
+    hand, chain, seen, swarm, fit = Hand(*hand), Chain(*chain), Seen(*seen), Swarm(*swarm), Fit(*fit)
     o = seen.obs[0]
     n_in = cnn_in.shape[0]
     cnn = np.empty((n_in, 3))
@@ -714,21 +719,22 @@ def observe(img, dt, seen, pts):
     -inf off the hand); the depth range (``z_lo``, ``z_hi`` of ``seen.obs``): 2nd and 98th
     percentile depth (mm) of the crop's in-cube pixels (a 256-bin histogram) widened by the margin
     ``depth_margin_mm``; and the data points ``pts`` (``n_pts`` of them). Returns the number of
-    in-cube pixels."""
+    in-cube pixels. ``seen`` may be a plain tuple of its fields (see :func:`run_layer`)."""
+    seen = Seen(*seen)
     o = seen.obs[0]
     bmap, front = seen.bmap, seen.front
     S = img.shape[0]
     hist = np.zeros(256, dtype=np.int64)
     n = 0
-    zc, r = o.zc, o.r
+    zc, r, inv_tau, margin = o.zc, o.r, o.inv_tau_px, o.front_margin_mm   # read once, not per pixel
     for i in range(S):
         for j in range(S):
-            bmap[i * S + j] = _soft(dt[i, j] * o.inv_tau_px)
+            bmap[i * S + j] = _soft(dt[i, j] * inv_tau)
             t = img[i, j]
             if t < 1.0:
                 hist[min(int((t + 1.0) * 128.0), 255)] += 1
                 n += 1
-                front[i * S + j] = zc + r * t - o.front_margin_mm
+                front[i * S + j] = zc + r * t - margin
             else:
                 front[i * S + j] = -np.inf
     if n == 0:
@@ -750,6 +756,7 @@ def observe(img, dt, seen, pts):
     o.z_hi = o.zc + o.r * ((hi_b + 1) / 128.0 - 1.0) + o.depth_margin_mm
     # The data points: every k-th in-cube pixel in raster order, back-projected (camera mm).
     M = pts.shape[0]
+    ax, bx, ay, by = o.ax, o.bx, o.ay, o.by
     step = max(n // M, 1)
     counted = m = 0
     first = step // 2
@@ -759,8 +766,8 @@ def observe(img, dt, seen, pts):
             if t < 1.0:
                 if counted >= first and (counted - first) % step == 0 and m < M:
                     z = zc + r * t
-                    pts[m, 0] = (j - o.bx) * z / o.ax
-                    pts[m, 1] = (i - o.by) * z / o.ay
+                    pts[m, 0] = (j - bx) * z / ax
+                    pts[m, 1] = (i - by) * z / ay
                     pts[m, 2] = z
                     m += 1
                 counted += 1
@@ -864,25 +871,24 @@ class PartialPSO:
         su, sv = K.fx * r / zc, K.fy * r / zc
         pixel_mm = 2.0 * r / S
         c = self.config
-        o = self._seen.obs[0]
-        o["ax"] = K.fx * S / (2 * su)
-        o["bx"] = ((K.cx - cu) / su + 1.0) * S / 2.0 - 0.5
-        o["ay"] = K.fy * S / (2 * sv)
-        o["by"] = ((K.cy - cv) / sv + 1.0) * S / 2.0 - 0.5
-        o["zc"], o["r"] = zc, r
-        o["inv_tau_px"] = pixel_mm / c.silhouette_tau_mm  # inverse scales: the kernels multiply
-        o["depth_margin_mm"], o["inv_depth_sigma"] = c.depth_margin_mm, 1 / c.depth_sigma_mm
-        o["front_margin_mm"], o["inv_front_sigma"] = c.front_margin_mm, 1 / c.front_sigma_mm
-        o["fx"], o["fy"], o["cx"], o["cy"] = K.fx, K.fy, K.cx, K.cy
-        o["cu"], o["cv"], o["su"], o["sv"] = cu, cv, su, sv
-        n = int(observe(img, self._dt, self._seen, self._fit.pts))
-        self._fit.terms[_T_NPTS] = o["n_pts"]
+        ax, bx = K.fx * S / (2 * su), ((K.cx - cu) / su + 1.0) * S / 2.0 - 0.5
+        ay, by = K.fy * S / (2 * sv), ((K.cy - cv) / sv + 1.0) * S / 2.0 - 0.5
+        # The whole record in one assignment, in OBS_DTYPE's order (field by field costs a numpy
+        # call each), the inverse scales as the kernels multiply; the kernel fills in z_lo, z_hi
+        # and n_pts.
+        self._seen.obs[0] = (ax, bx, ay, by, zc, r, 0.0, 0.0, pixel_mm / c.silhouette_tau_mm, c.depth_margin_mm,
+                             1 / c.depth_sigma_mm, c.front_margin_mm, 1 / c.front_sigma_mm,
+                             K.fx, K.fy, K.cx, K.cy, cu, cv, su, sv, 0)
+        n = int(observe(img, self._dt, tuple(self._seen), self._fit.pts))
+        self._fit.terms[_T_NPTS] = self._seen.obs[0]["n_pts"]
         return n
 
     def _call(self, layer: int, cnn: np.ndarray, mode: int, generations: int | None) -> int:
         g = self.config.generations if generations is None else generations
         out = self._out_crop[0] if layer == 0 else self._out_crop[1, :5]
-        return run_layer(layer, cnn, mode, g, self._hand, self._chain, self._seen, self._swarm, self._fit, out)
+        # Plain tuples: numba types them in C (the kernel names them again).
+        return run_layer(layer, cnn, mode, g, tuple(self._hand), tuple(self._chain), tuple(self._seen),
+                         tuple(self._swarm), tuple(self._fit), out)
 
     def layer(self, layer: int, joints_mm: np.ndarray, generations: int | None = None) -> np.ndarray:
         """φ_layer from the CNN's joints of ``layer`` (camera mm; six for layer 0, five after),
@@ -926,14 +932,15 @@ class PartialPSO:
         X[:, 0] = x
         m = X[:, 0].copy() if mu is None else np.ascontiguousarray(mu, dtype=np.float64)
         work = np.empty((2, 1))
-        _energy_kernel(layer, X, m, np.ascontiguousarray(self._bounds[layer, 3, :D]), self._chain, self._hand,
-                       self._seen, self._fit, work)
+        _energy_kernel(layer, X, m, np.ascontiguousarray(self._bounds[layer, 3, :D]), tuple(self._chain),
+                       tuple(self._hand), tuple(self._seen), tuple(self._fit), work)
         return math.exp(work[0, 0])
 
 
 @kernel
 def _energy_kernel(layer, X, mu, inv_sigma, chain, hand, seen, fit, work):
-    _evaluate(layer, X, X.shape[1], mu, inv_sigma, chain, hand, seen, fit, work[1], work[0])
+    _evaluate(layer, X, X.shape[1], mu, inv_sigma, Chain(*chain), Hand(*hand), Seen(*seen), Fit(*fit), work[1],
+              work[0])
 
 
 def palm_distance_grid(shape: HandShape, tau_mm: float, voxel_mm: float = 2.0) -> tuple[np.ndarray, np.ndarray]:

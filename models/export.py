@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import sys
+import logging
 from collections import Counter
 from pathlib import Path
 
@@ -21,6 +21,8 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 from hhpe.models import nets
 from hhpe.models.data import Dataset, decode_image
 from hhpe.models.train import Cascade, in_plane_angle, kinematic_context, lambda_crops, load_state, patches
+
+log = logging.getLogger(__name__)
 
 OPSET = 17
 MANIFEST = "manifest.json"
@@ -197,8 +199,7 @@ def export_cascade(c: Cascade, val: Dataset, out_dir: Path, *, workdir: Path, ke
             "int8_vs_fp32_mean_abs_output": float(np.abs(ya - yb).mean()),
             "training": _stage_history(workdir, name),
         }
-        print(f"export {name}: int8 vs fp32 mean |Δoutput| {models[name]['int8_vs_fp32_mean_abs_output']:.5f}",
-              file=sys.stderr)
+        log.info(f"export {name}: int8 vs fp32 mean |Δoutput| {models[name]['int8_vs_fp32_mean_abs_output']:.5f}")
     manifest = {
         "format": "hhpe-models", "version": 1, "opset": OPSET,
         # The hand the renderer drew in training: the run time mirrors the other one to it. A work

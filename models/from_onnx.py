@@ -17,7 +17,7 @@ the manifest's b and the widths of the sized stages' hidden layers, read from th
 from __future__ import annotations
 
 import json
-import sys
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +25,8 @@ import numpy as np
 from hhpe.models import nets
 from hhpe.models.train import _files, save_state
 from hhpe.pipeline.estimator import ModelError, ModelSet
+
+log = logging.getLogger(__name__)
 
 
 def onnx_weights(path: Path) -> dict[str, np.ndarray]:
@@ -112,8 +114,8 @@ def checkpoints_from_models(models_dir: Path, workdir: Path, widths: dict[int, i
             continue
         lk = nets.refinement_of(name)
         if lk is not None and widths and lk[0] in widths and widths[lk[0]] != width:
-            print(f"{name}: not imported ({path} has hidden width {width}, this run builds "
-                  f"{widths[lk[0]]}): it trains from scratch", file=sys.stderr)
+            log.info(f"{name}: not imported ({path} has hidden width {width}, this run builds "
+                     f"{widths[lk[0]]}): it trains from scratch")
             continue
         model = nets.build(name, hidden=width, context=with_context)
         state = {}
@@ -133,7 +135,7 @@ def checkpoints_from_models(models_dir: Path, workdir: Path, widths: dict[int, i
             meta["b"] = float(ms.b[name])
         save_state(ckpt / name, model, None, meta)
         written.append(name)
-        print(f"{name}: checkpoint from {path} ({len(hist)} epochs)", file=sys.stderr)
+        log.info(f"{name}: checkpoint from {path} ({len(hist)} epochs)")
     cascade = workdir / "cascade.json"
     if not cascade.is_file():
         meta = {"b": dict(ms.b), "hidden": hidden, "context": context, "from_models": str(ms.directory)}

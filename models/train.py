@@ -25,8 +25,8 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import logging
 import math
-import sys
 import time
 import zipfile
 import zlib
@@ -50,12 +50,14 @@ TRAIN_SEEDS = {"nyu": 100, "full": 200}
 #: The domains training data can be drawn from (``hhpe.replay.domain``; ``shift`` is the test set's).
 TRAIN_DOMAINS = ("classic", "wide")
 VAL_SEEDS = {"nyu": 900, "full": 901}
+#: Progress goes here (hhpe-train shows it on stderr: hhpe.pipeline.cli.configure_logging).
+log = logging.getLogger(__name__)
 
 
 # -- progress and checkpoints ---------------------------------------------------------------------
 
 class Progress:
-    """A one-line progress bar on stderr."""
+    """A one-line progress bar, logged (``\r`` lines ended by ``end``; hhpe-train shows them on stderr)."""
 
     def __init__(self, label: str, total: int) -> None:
         self.label, self.total, self.t0, self.last = label, max(total, 1), time.time(), 0.0
@@ -69,8 +71,8 @@ class Progress:
         bar = "#" * int(frac * 30)
         eta = (now - self.t0) / max(frac, 1e-9) * (1 - frac)
         extra = " ".join(f"{k} {v:.4g}" for k, v in info.items())
-        print(f"\r{self.label:<16} [{bar:<30}] {frac * 100:5.1f}% eta {eta:5.0f}s {extra}   ",
-              end="" if done < self.total else "\n", file=sys.stderr, flush=True)
+        log.info(f"\r{self.label:<16} [{bar:<30}] {frac * 100:5.1f}% eta {eta:5.0f}s {extra}   ",
+                 extra={"end": "" if done < self.total else "\n"})
 
 
 def _files(path: Path) -> tuple[Path, Path]:
@@ -289,10 +291,10 @@ class Trainer:
             try:
                 with np.load(path, allow_pickle=False) as z:
                     if str(z["key"]) == key:
-                        print(f"{name}: predictions loaded", file=sys.stderr)
+                        log.info(f"{name}: predictions loaded")
                         return {"train": torch.from_numpy(z["train"]), "val": torch.from_numpy(z["val"])}
             except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
-                print(f"{name}: {path} is unreadable; predicting again", file=sys.stderr)
+                log.info(f"{name}: {path} is unreadable; predicting again")
         out = compute()
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(f"{path}.tmp.npz")
@@ -323,7 +325,7 @@ class Trainer:
             meta = load_state(ckpt, model, opt)
             start, history = meta["epoch"] + 1, meta["history"]
             if self._complete(name, meta):
-                print(f"{name}: trained ({start} epochs), loaded", file=sys.stderr)
+                log.info(f"{name}: trained ({start} epochs), loaded")
                 model.eval()
                 return model
             held = meta.get("schedule")
@@ -337,9 +339,8 @@ class Trainer:
             # Otherwise, more epochs of a finished stage continue its cosine schedule stretched to
             # the new total (a warm restart at that point of the curve).
             if meta.get("done"):
-                print(f"{name}: trained {start} epochs, continuing to {epochs}"
-                      + (f", the schedule restarted at lr {schedule.peak:g}" if schedule.first else ""),
-                      file=sys.stderr)
+                log.info(f"{name}: trained {start} epochs, continuing to {epochs}"
+                         + (f", the schedule restarted at lr {schedule.peak:g}" if schedule.first else ""))
         for epoch in range(start, epochs):
             model.train()
             rng = np.random.default_rng([self.seed, epoch, zlib.crc32(name.encode())])
@@ -362,7 +363,7 @@ class Trainer:
                         for i in range(0, min(len(self.val), 2048), 256)]
             history.append({"epoch": epoch, "loss": self.loss, "train_loss": running,
                             "val_loss": float(np.mean(vals)), "peak_lr": schedule.peak})
-            print(f"{name}: epoch {epoch + 1} val loss {history[-1]['val_loss']:.5f}", file=sys.stderr)
+            log.info(f"{name}: epoch {epoch + 1} val loss {history[-1]['val_loss']:.5f}")
             save_state(ckpt, model, opt, {**(record or {}), "epoch": epoch, "history": history,
                                           "done": epoch == epochs - 1, "schedule": asdict(schedule)})
         model.eval()
@@ -797,8 +798,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from hhpe.pipeline.cli import configure_logging
+
     p = build_parser()
     args = parse_command_line(p, argv)
+    configure_logging()
     torch.manual_seed(0)
     torch.set_num_threads(args.threads)
     epochs = {k: int(v) for k, v in (item.split("=") for item in args.epochs.split(","))}
@@ -849,8 +853,7 @@ def main(argv: list[str] | None = None) -> int:
     val = Dataset.load([q for q in paths if q.name in names])
     # --frames 0: nothing trains (checked above); the stages' predictions are keyed on val alone.
     train = Dataset.load([q for q in paths if q.name not in names]) if train_specs else val
-    print(f"data: {len(train)} training and {len(val)} validation frames with a located hand",
-          file=sys.stderr)
+    log.info(f"data: {len(train)} training and {len(val)} validation frames with a located hand")
     t = Trainer(args.workdir, train, val, batch=args.batch, epochs=epochs,
                 samples_per_epoch=args.samples_per_epoch, previous_b=earlier.get("b", {}),
                 loss=args.loss, restart_lr=args.restart_lr)

@@ -507,63 +507,67 @@ def run_bench(*, variants: Sequence[str] = DEFAULT_VARIANTS, source: str = DEFAU
     return out
 
 
-def print_table(r: dict[str, Any], out=sys.stdout) -> None:
-    print(f"machine: {machine_line(r['machine'])}", file=out)
+def table_text(r: dict[str, Any]) -> str:
+    """The results of :func:`run_bench` as the command prints them."""
+    lines: list[str] = []
+    lines.append(f"machine: {machine_line(r['machine'])}")
     for v, res in r["variants"].items():
-        print(f"\n{v}: per-stage latency, ms ({r['source']}, one thread)", file=out)
-        print(f"  {'stage':<16}{'p50':>8}{'p90':>8}{'p99':>8}", file=out)
+        lines.append(f"\n{v}: per-stage latency, ms ({r['source']}, one thread)")
+        lines.append(f"  {'stage':<16}{'p50':>8}{'p90':>8}{'p99':>8}")
         for k, p in res["stages"].items():
-            print(f"  {k:<16}{p['p50_ms']:8.3f}{p['p90_ms']:8.3f}{p['p99_ms']:8.3f}", file=out)
+            lines.append(f"  {k:<16}{p['p50_ms']:8.3f}{p['p90_ms']:8.3f}{p['p99_ms']:8.3f}")
         for run in ("end_to_end", "end_to_end_decoding"):
             e = res.get(run)
             if not e:
                 continue
             how = "--fast --preload" if e.get("preload") else "--fast, decoding each frame as it is read"
-            print(f"  end to end (hhpe-stream {how}, {e['published']} frames): p50 {e['p50_ms']:.2f}  "
-                  f"p90 {e['p90_ms']:.2f}  p99 {e['p99_ms']:.2f} ms, {e['fps']} fps sustained", file=out)
+            lines.append(f"  end to end (hhpe-stream {how}, {e['published']} frames): p50 {e['p50_ms']:.2f}  "
+                         f"p90 {e['p90_ms']:.2f}  p99 {e['p99_ms']:.2f} ms, {e['fps']} fps sustained")
             for key, what in (("estimate", "the estimator inside the stream"), ("read", "reading a frame (producer)"),
                               ("publish", "publish (encode + ZeroMQ send)")):
                 if e.get(key):
-                    print(f"    {what}: p50 {e[key]['p50_ms']:.3f}  p99 {e[key]['p99_ms']:.3f} ms", file=out)
+                    lines.append(f"    {what}: p50 {e[key]['p50_ms']:.3f}  p99 {e[key]['p99_ms']:.3f} ms")
     paced = {v: res["paced"] for v, res in r["variants"].items() if res.get("paced")}
     if paced:
         g = next(iter(paced.values()))
-        print(f"\nat a camera's pace ({g['gap_ms']:.1f} ms before each frame), the estimator's total, ms; the three "
-              f"take turns frame by frame ({g['frames'] // 3} frames each):", file=out)
-        print(f"  {'variant':<14}{'back to back p50/p99':>22}{'asleep p50/p99 (x)':>30}"
-              f"{'awake last ' + format(g['spin_ms'], 'g') + ' ms p50/p99 (x)':>38}", file=out)
+        lines.append(f"\nat a camera's pace ({g['gap_ms']:.1f} ms before each frame), the estimator's total, ms; the "
+                     f"three take turns frame by frame ({g['frames'] // 3} frames each):")
+        lines.append(f"  {'variant':<14}{'back to back p50/p99':>22}{'asleep p50/p99 (x)':>30}"
+                     f"{'awake last ' + format(g['spin_ms'], 'g') + ' ms p50/p99 (x)':>38}")
         for v, g in paced.items():
             b, a, w = (g[m]["total"] for m in PACED_MODES)
             ra, rw = g.get("asleep_ratio", {}), g.get("awake_ratio", {})
-            print(f"  {v:<14}{b['p50_ms']:>12.2f} /{b['p99_ms']:>7.2f}"
-                  f"{a['p50_ms']:>12.2f} /{a['p99_ms']:>7.2f} ({ra.get('p50', 0):.2f}/{ra.get('p99', 0):.2f})"
-                  f"{w['p50_ms']:>14.2f} /{w['p99_ms']:>7.2f} ({rw.get('p50', 0):.2f}/{rw.get('p99', 0):.2f})",
-                  file=out)
-        print(f"  awake costs {g['awake_ms_per_frame']:.2f} ms of one core per frame "
-              f"({100 * g['awake_ms_per_frame'] / g['gap_ms']:.1f} % at 30 fps)", file=out)
+            lines.append(f"  {v:<14}{b['p50_ms']:>12.2f} /{b['p99_ms']:>7.2f}"
+                         f"{a['p50_ms']:>12.2f} /{a['p99_ms']:>7.2f} "
+                         f"({ra.get('p50', 0):.2f}/{ra.get('p99', 0):.2f})"
+                         f"{w['p50_ms']:>14.2f} /{w['p99_ms']:>7.2f} "
+                         f"({rw.get('p50', 0):.2f}/{rw.get('p99', 0):.2f})")
+        lines.append(f"  awake costs {g['awake_ms_per_frame']:.2f} ms of one core per frame "
+                     f"({100 * g['awake_ms_per_frame'] / g['gap_ms']:.1f} % at 30 fps)")
     c = r.get("cold_start_s") or {}
     if c:
-        print(f"\ncold start to the first published pose: {c['cold_s']:.2f} s for a fresh install (empty numba and "
-              f"hhpe caches; {c['cold_cpu_s']:.1f} CPU s), {c['warm_s']:.2f} s warm ({c['warm_cpu_s']:.1f} CPU s)",
-              file=out)
+        lines.append(f"\ncold start to the first published pose: {c['cold_s']:.2f} s for a fresh install (empty "
+                     f"numba and hhpe caches; {c['cold_cpu_s']:.1f} CPU s), {c['warm_s']:.2f} s warm "
+                     f"({c['warm_cpu_s']:.1f} CPU s)")
         if c.get("cold_first_run_line"):
-            print(f"  it said: {c['cold_first_run_line']}", file=out)
+            lines.append(f"  it said: {c['cold_first_run_line']}")
         ks = c.get("kernels_compiled") or []
         if ks:
-            print(f"  {len(ks)} kernels compiled, {sum(k['cpu_s'] for k in ks):.1f} CPU s in all:", file=out)
+            lines.append(f"  {len(ks)} kernels compiled, {sum(k['cpu_s'] for k in ks):.1f} CPU s in all:")
             for k in ks:
-                print(f"    {k['kernel']:<48}{k['process']:>10}{k['wall_s']:8.2f} s{k['cpu_s']:8.2f} CPU s", file=out)
-    print(f"peak RSS: {r['peak_rss_mb']:.1f} MB ({r['peak_rss_of']})", file=out)
+                lines.append(f"    {k['kernel']:<48}{k['process']:>10}{k['wall_s']:8.2f} s{k['cpu_s']:8.2f} CPU s")
+    lines.append(f"peak RSS: {r['peak_rss_mb']:.1f} MB ({r['peak_rss_of']})")
     if r["peers"]:
         ours = r["end_to_end"]["p50_ms"]
-        print(f"\npeers — {r['peers_note']}", file=out)
-        print(f"  {'architecture':<46}{'threads':>8}{'p50 ms':>10}{'p90 ms':>10}   ours ({r['variant']}, end to end "
-              f"p50 {ours:.2f} ms) is", file=out)
+        lines.append(f"\npeers — {r['peers_note']}")
+        lines.append(f"  {'architecture':<46}{'threads':>8}{'p50 ms':>10}{'p90 ms':>10}   ours ({r['variant']}, "
+                     f"end to end p50 {ours:.2f} ms) is")
         for p in r["peers"].values():
             # From the p50s themselves: the rounded ratio is 0.0 for a peer over 20x faster than ours.
             factor = p["p50_ms"] / ours if ours > 0 else None   # how many times ours is faster
             than = "n/a" if not factor else f"{factor:.1f}× faster" if factor >= 1 else f"{1 / factor:.1f}× slower"
-            print(f"  {p['title']:<46}{p['threads']:>8}{p['p50_ms']:10.2f}{p['p90_ms']:10.2f}   {than}", file=out)
+            lines.append(f"  {p['title']:<46}{p['threads']:>8}{p['p50_ms']:10.2f}{p['p90_ms']:10.2f}   {than}")
+    return "\n".join(lines)
 
 
 # -- command line -----------------------------------------------------------------------------------
@@ -648,7 +652,7 @@ def bench_main(argv: Sequence[str] | None = None) -> int:
                                peers=peers, peer_repeats=args.peer_repeats, threads=args.threads,
                                cold_start=not args.no_cold_start, cold_frames=args.cold_frames, models=args.models,
                                gap_frames=args.gap_frames, spin_ms=args.spin_ms, log=log)
-            print_table(result)
+            print(table_text(result))
             code = 0
         if args.json:
             Path(args.json).write_text(json.dumps(result, indent=2) + "\n")

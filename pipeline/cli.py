@@ -1,26 +1,66 @@
-"""Command-line entry points. Each reports hhpe's typed errors once, in one line, exit code 2."""
+"""Command-line entry points. Each reports hhpe's typed errors once, in one line, exit code 2,
+and shows the library's progress (the ``hhpe`` logger) on stderr."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import time
 from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from hhpe.replay.errors import HhpeError
+from hhpe.replay.errors import HhpeError, SettingError
+
+
+class _StderrHandler(logging.Handler):
+    """Each record's message, as it is, on the current ``sys.stderr`` (looked up at each record),
+    ended by the record's ``end`` (default a newline: ``""`` for a progress bar's ``\r`` line)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            sys.stderr.write(record.getMessage() + getattr(record, "end", "\n"))
+            sys.stderr.flush()
+        except Exception:   # a closed stderr: logging's own way to report it
+            self.handleError(record)
+
+
+def configure_logging() -> None:
+    """Show what the library logs (``logging.getLogger("hhpe")``, INFO and above) on stderr,
+    one message per line as the commands always printed it. Idempotent."""
+    log = logging.getLogger("hhpe")
+    if not any(isinstance(h, _StderrHandler) for h in log.handlers):
+        log.addHandler(_StderrHandler())
+    log.setLevel(logging.INFO)
+
+
+#: Unit suffixes a flag may leave out of the setting it sets (``--wait-subscriber``: ``wait_subscriber_s``).
+_UNITS = ("_s", "_ms", "_mm")
+
+
+def error_text(e: HhpeError, parser: argparse.ArgumentParser) -> str:
+    """``e`` for a user of ``parser``'s command: a :class:`SettingError` names the flag that sets it."""
+    if isinstance(e, SettingError):
+        names = {e.setting} | {e.setting[: -len(u)] for u in _UNITS if e.setting.endswith(u)}
+        for action in parser._actions:
+            longs = [o for o in action.option_strings if o.startswith("--")]
+            if action.dest in names and longs:
+                return e.with_name(longs[0])
+    return str(e)
 
 
 def run_cli(main: Callable[[argparse.Namespace], int], parser: argparse.ArgumentParser,
             argv: Sequence[str] | None) -> int:
-    """Parse ``argv``, run ``main``; an HhpeError is reported once, in one line (exit code 2)."""
+    """Parse ``argv``, run ``main`` with the library's progress shown; an HhpeError is reported
+    once, in one line (exit code 2)."""
     args = parser.parse_args(argv)
+    configure_logging()
     try:
         return main(args)
     except HhpeError as e:
-        print(f"{parser.prog}: error: {e}", file=sys.stderr)
+        print(f"{parser.prog}: error: {error_text(e, parser)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
@@ -48,7 +88,7 @@ def _replay(args: argparse.Namespace) -> int:
     from hhpe.replay.sources import open_source
 
     if args.overlay_every < 1:
-        raise HhpeError(f"--overlay-every {args.overlay_every}: must be at least 1")
+        raise SettingError("overlay_every", f"{{setting}} {args.overlay_every}: must be at least 1")
     variant, directory = _replay_overlays(args)
     estimator = None
     overlays = 0

@@ -99,7 +99,12 @@ SCALE_FRAMES = 30
 
 
 class VariantOptionError(HhpeError, ValueError):
-    """A variant option out of its range (``hier_sa?cube_scale=3``)."""
+    """A variant option out of its range (``hier_sa?cube_scale=3``), or a hand that is neither
+    right nor left."""
+
+
+class UnknownVariantError(HhpeError):
+    """A variant name the registry does not hold."""
 
 
 class ModelError(HhpeError):
@@ -252,7 +257,7 @@ class Estimator:
                  hand: str = "right", cube_scale: float | str = 1.0) -> None:
         self.models = models or ModelSet()
         if hand not in HAND_SIDES:
-            raise HhpeError(f"hand must be right or left, got {hand!r}")
+            raise VariantOptionError(f"hand must be right or left, got {hand!r}")
         self.hand = hand
         #: the hand model of the networks' side (the PSO fits it)
         self.shape = DEFAULT_SHAPE.with_side(self.models.hand)
@@ -657,7 +662,7 @@ class HybrHierSA(HierSA):
                  hand: str = "right", cube_scale: float | str = 1.0) -> None:
         super().__init__(models, locate, hand=hand, cube_scale=cube_scale)
         if not (hand_scale == "auto" or (isinstance(hand_scale, (int, float)) and 0.5 <= hand_scale <= 2.0)):
-            raise HhpeError(f"hand_scale must be 'auto' or a number in [0.5, 2], got {hand_scale!r}")
+            raise VariantOptionError(f"hand_scale must be 'auto' or a number in [0.5, 2], got {hand_scale!r}")
         self.pso = PartialPSO(pso, self.shape)
         self._auto_scale = hand_scale == "auto"
         self._scale_frames = int(scale_frames)
@@ -758,10 +763,10 @@ def available_variants(models: ModelSet | None = None) -> list[str]:
 def parse_variant(spec: str) -> tuple[str, dict]:
     """``name?key=value&...`` → (name, keyword arguments of its class), from the options the
     variant's class declares (``options``, then ``configure``). Raises VariantOptionError, naming
-    the option, or HhpeError for an unknown variant."""
+    the option, or UnknownVariantError."""
     name, _, query = spec.partition("?")
     if name not in ESTIMATORS:
-        raise HhpeError(f"unknown variant {name!r}; known: {', '.join(sorted(ESTIMATORS))}")
+        raise UnknownVariantError(f"unknown variant {name!r}; known: {', '.join(sorted(ESTIMATORS))}")
     cls = ESTIMATORS[name]
     parsed: dict = {}
     for item in filter(None, query.split("&")):

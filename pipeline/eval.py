@@ -21,7 +21,7 @@ import json
 import shlex
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +39,12 @@ from hhpe.models.hand import (
     reference_bone_lengths,
 )
 from hhpe.pipeline.recipe import add_config_option, parse_command_line
-from hhpe.replay.errors import HhpeError
+from hhpe.replay.errors import HhpeError, SettingError
+
+
+class EvalError(HhpeError):
+    """An evaluation that cannot run or be kept: a camera for a source, a source labelled in some
+    frames only, no labelled source to plot, a plot or manifest that cannot be written."""
 
 THRESHOLDS_MM = tuple(range(10, 81, 10))
 #: A frame fails when its worst joint is further off than this (the issue's 30 mm target).
@@ -228,7 +233,8 @@ def wrong_hand_frames(centres: np.ndarray, truth: np.ndarray) -> int:
 
 
 def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = None,
-             models_dir: str | None = None, progress: bool = True, overlay: str | Path | None = None,
+             models_dir: str | None = None, progress: Callable[[int, int, float], None] | None = None,
+             overlay: str | Path | None = None,
              overlay_every: int = 1, hand: str | None = None, fit_scale: str = "model") -> dict:
     """Each variant's :func:`metrics` on the first ``frames`` frames of ``source_uri``.
 
@@ -243,7 +249,8 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
     ``overlay_every``-th frame, ``overlay/<source slug>/<variant slug>/<frame:06d>.png``, and of
     its fit, ``<frame:06d>.fit.png`` (for frames with a fit); the result then also holds
     ``overlay_dir``, ``overlays`` and ``fit_overlays`` (pictures written). ``hand``: the hand in
-    view (default: the source's, else right; the result's ``hand``). Raises HhpeError (an
+    view (default: the source's, else right; the result's ``hand``). ``progress(done, n,
+    seconds)``, if given, is called every 50 frames and after the last. Raises HhpeError (an
     OverlayError when the folder cannot be written, before any frame is estimated; an error when
     a labelled source has a frame without labels).
     """
@@ -256,7 +263,7 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
     from hhpe.replay.sources import IndexedSource, open_source
 
     if overlay_every < 1:
-        raise HhpeError(f"overlay_every must be at least 1, got {overlay_every}")
+        raise SettingError("overlay_every", f"{{setting}} must be at least 1, got {overlay_every}")
 
     src = open_source(source_uri)
     hand = hand_in_view(src, hand)
@@ -266,7 +273,7 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
         in_order = src
         try:
             if in_order.live:
-                raise HhpeError(f"{source_uri}: a camera; hhpe-eval takes recorded frames (record them with "
+                raise EvalError(f"{source_uri}: a camera; hhpe-eval takes recorded frames (record them with "
                                 "hhpe-record, then evaluate the recording)")
             src = list(itertools.islice(in_order, frames))
         finally:
@@ -296,7 +303,7 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
     for i in range(n):
         f = src[i]
         if (f.joints_mm is not None) != labelled:
-            raise HhpeError(f"{source_uri}: frame {i} has {'no ' if labelled else ''}ground truth and frame 0 "
+            raise EvalError(f"{source_uri}: frame {i} has {'no ' if labelled else ''}ground truth and frame 0 "
                             f"{'has' if labelled else 'has none'}; hhpe-eval takes a source labelled throughout, "
                             "or one without labels")
         if labelled:
@@ -329,11 +336,8 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
                                                  title=f"frame {i}  {v}")
                     write_overlay(overlay_dirs[v] / f"{i:06d}.fit.png", picture)
                     fit_overlays += 1
-        if progress and (i % 50 == 0 or i == n - 1):
-            print(f"\rhhpe-eval {source_uri}: {i + 1}/{n} frames, {time.time() - t0:.0f} s", end="",
-                  file=sys.stderr, flush=True)
-    if progress:
-        print(file=sys.stderr)
+        if progress is not None and (i % 50 == 0 or i == n - 1):
+            progress(i + 1, n, time.time() - t0)
     out = {"source": source_uri, "frames": n, "labelled": labelled, "models": str(models.directory), "hand": hand,
            "models_hand": models.hand, "fit_scale": fit_scale, "variants": {}}
     if overlay is not None:
@@ -364,12 +368,12 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
 def plot(results: list[dict], path: str | Path) -> None:
     """Frames-within-D curves of every variant (the paper's Fig. 5), one panel per labelled source.
 
-    Raises HhpeError when none of ``results`` is labelled, or the file cannot be written."""
+    Raises EvalError when none of ``results`` is labelled, or the file cannot be written."""
     import cv2
 
     results = [r for r in results if r.get("labelled", True)]
     if not results:
-        raise HhpeError(f"{path}: no labelled source to plot joint errors of (the fit has no curves)")
+        raise EvalError(f"{path}: no labelled source to plot joint errors of (the fit has no curves)")
 
     colours = [(200, 80, 30), (40, 160, 40), (30, 30, 200), (160, 40, 160), (0, 150, 200), (90, 90, 90)]
     W, H, m = 560, 420, 60
@@ -402,7 +406,7 @@ def plot(results: list[dict], path: str | Path) -> None:
             cv2.putText(img, v, (x0 + 10, y0 + 20 + 18 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.5, c, 1, cv2.LINE_AA)
         panels.append(img)
     if not cv2.imwrite(str(path), np.hstack(panels)):
-        raise HhpeError(f"{path}: cannot write the plot")
+        raise EvalError(f"{path}: cannot write the plot")
 
 
 def _rounded(x: float | None, digits: int) -> float | None:
@@ -447,7 +451,7 @@ def record_in_manifest(models, key: str, command: str, results: list[dict]) -> P
             tmp.write_text(json.dumps(manifest, indent=2) + "\n")
             os.replace(tmp, path)
     except OSError as e:
-        raise HhpeError(f"{path}: cannot record the evaluation ({e.strerror or e})") from None
+        raise EvalError(f"{path}: cannot record the evaluation ({e.strerror or e})") from None
     return path
 
 
@@ -463,19 +467,21 @@ def _occlusion_line(o: dict) -> str:
             f"failing, worst hidden {pc(o['failing_worst_hidden'])}")
 
 
-def _print_joint_tables(r: dict) -> None:
-    """The joint-error tables of one labelled source's results."""
-    print(f"  {'variant':<12} {'mean mm':>8} {'≤20mm':>6} {'≤30mm':>6} {'≤40mm':>6} {'bones mm':>8} "
-          f"{'ms':>6} {'no hand':>7} {'other':>5}  layers 0/1/2/3 mm")
+def _joint_tables(r: dict) -> str:
+    """The joint-error tables of one labelled source's results, as printed."""
+    lines = []
+    lines.append(f"  {'variant':<12} {'mean mm':>8} {'≤20mm':>6} {'≤30mm':>6} {'≤40mm':>6} {'bones mm':>8} "
+                 f"{'ms':>6} {'no hand':>7} {'other':>5}  layers 0/1/2/3 mm")
     for v, m in r["variants"].items():
         fw = m["frames_within_mm"]
         mean = f"{m['mean_error_mm']:.2f}" if m["mean_error_mm"] is not None else "-"
         bones = f"{m['bone_length_error_mm']:.2f}" if m["bone_length_error_mm"] is not None else "-"
-        print(f"  {v:<12} {mean:>8} {fw['20'] * 100:5.1f}% {fw['30'] * 100:5.1f}% {fw['40'] * 100:5.1f}% "
-              f"{bones:>8} {m['ms_per_frame']:6.2f} {m['no_hand_frames']:7d} {m.get('wrong_hand_frames', 0):5d}  "
-              + "/".join("-" if x is None else f"{x:.1f}" for x in m["per_layer_error_mm"]))
-    print(f"  frames with a joint beyond {FAIL_MM:.0f} mm: their worst joints, and the reach error of the "
-          f"finger that holds it (predicted - true root-to-tip distance, mm; - = estimated more curled):")
+        lines.append(f"  {v:<12} {mean:>8} {fw['20'] * 100:5.1f}% {fw['30'] * 100:5.1f}% {fw['40'] * 100:5.1f}% "
+                     f"{bones:>8} {m['ms_per_frame']:6.2f} {m['no_hand_frames']:7d} "
+                     f"{m.get('wrong_hand_frames', 0):5d}  "
+                     + "/".join("-" if x is None else f"{x:.1f}" for x in m["per_layer_error_mm"]))
+    lines.append(f"  frames with a joint beyond {FAIL_MM:.0f} mm: their worst joints, and the reach error of the "
+                 f"finger that holds it (predicted - true root-to-tip distance, mm; - = estimated more curled):")
     for v, m in r["variants"].items():
         fl = m["failures"]
         top = sorted(fl["worst_joint"].items(), key=lambda kv: -kv[1])[:4]
@@ -485,14 +491,15 @@ def _print_joint_tables(r: dict) -> None:
         away = fl["away_from_camera"]
         aw = "-" if away["failing"] is None else f"{100 * away['failing']:.0f}%"
         aa = "-" if away["all"] is None else f"{100 * away['all']:.0f}%"
-        print(f"  {v:<12} {fl['frames']:5d} frames: " + ", ".join(f"{j} {100 * x:.0f}%" for j, x in top)
-              + f"; reach {reach}; that finger's error root/l1/l2/tip {chain} mm; "
-              f"pointing away from the camera {aw} (of all fingers {aa})")
-    print(f"  hidden joints (the depth at the true joint's pixel more than {HIDDEN_MM:.0f} mm in front of it): "
-          "their share, error visible / hidden; frames with every joint visible, of them within "
-          f"{FAIL_MM:.0f} mm; failing frames whose worst joint is hidden:")
+        lines.append(f"  {v:<12} {fl['frames']:5d} frames: " + ", ".join(f"{j} {100 * x:.0f}%" for j, x in top)
+                     + f"; reach {reach}; that finger's error root/l1/l2/tip {chain} mm; "
+                     f"pointing away from the camera {aw} (of all fingers {aa})")
+    lines.append(f"  hidden joints (the depth at the true joint's pixel more than {HIDDEN_MM:.0f} mm in front of it): "
+                 "their share, error visible / hidden; frames with every joint visible, of them within "
+                 f"{FAIL_MM:.0f} mm; failing frames whose worst joint is hidden:")
     for v, m in r["variants"].items():
-        print(f"  {v:<12} {_occlusion_line(m['occlusion'])}")
+        lines.append(f"  {v:<12} {_occlusion_line(m['occlusion'])}")
+    return "\n".join(lines)
 
 
 def _ranks(x: np.ndarray) -> np.ndarray:
@@ -539,31 +546,35 @@ def pooled_fit(results: list[dict]) -> dict[str, dict]:
     return out
 
 
-def _print_fit_table(rows: list[tuple[str, dict]]) -> None:
-    """A fit table: one (name, :func:`hhpe.pipeline.fit.summarise`) row each."""
+def _fit_table(rows: list[tuple[str, dict]]) -> str:
+    """A fit table, as printed: one (name, :func:`hhpe.pipeline.fit.summarise`) row each."""
     from hhpe.pipeline.fit import EXPLAINED_MM, RESIDUAL_CAP_MM
+
+    lines = []
 
     def num(x, fmt, k=1.0):
         return "-" if x is None else format(k * x, fmt)
 
-    print(f"  fit to the observed depth in the hand's cube, means over the frames fitted (residual: median over "
-          f"the union, a pixel one side leaves empty counting {RESIDUAL_CAP_MM:.0f} mm; both: over the "
-          f"intersection; explained: observed pixels within {EXPLAINED_MM:.0f} mm of the model; scale: the "
-          "model hand's):")
+    lines.append(f"  fit to the observed depth in the hand's cube, means over the frames fitted (residual: median over "
+                 f"the union, a pixel one side leaves empty counting {RESIDUAL_CAP_MM:.0f} mm; both: over the "
+                 f"intersection; explained: observed pixels within {EXPLAINED_MM:.0f} mm of the model; scale: the "
+                 "model hand's):")
     corr = any("error_correlation" in f for _, f in rows)
     if corr:
-        print("  rank correlation with the frame's mean joint error (Spearman, per frame): of the IoU, the residual, "
-              "the share explained")
-    print(f"  {'variant':<12} {'IoU':>6} {'resid mm':>8} {'both mm':>7} {'explained':>9} {'scale':>5} {'fitted':>6}  "
-          + ("correlation        " if corr else "") + "no fit")
+        lines.append("  rank correlation with the frame's mean joint error (Spearman, per frame): of the IoU, the "
+                     "residual, the share explained")
+    lines.append(f"  {'variant':<12} {'IoU':>6} {'resid mm':>8} {'both mm':>7} {'explained':>9} {'scale':>5} "
+                 f"{'fitted':>6}  " + ("correlation        " if corr else "") + "no fit")
     for v, f in rows:
         no_fit = ", ".join(f"{k} {c}" for k, c in f["no_fit"].items() if c) or "-"
         c = f.get("error_correlation")
         rho = (" ".join(num(c[k], "+.2f") for k in ("iou", "depth_residual_mm", "explained")) if c
                else "-" if corr else "")
-        print(f"  {v:<12} {num(f['iou'], '.3f'):>6} {num(f['depth_residual_mm'], '.2f'):>8} "
-              f"{num(f['depth_residual_both_mm'], '.2f'):>7} {num(f['explained'], '.1f', 100):>8}% "
-              f"{num(f['hand_scale'], '.2f'):>5} {f['frames_fitted']:6d}  " + (f"{rho:<19}" if corr else "") + no_fit)
+        lines.append(f"  {v:<12} {num(f['iou'], '.3f'):>6} {num(f['depth_residual_mm'], '.2f'):>8} "
+                     f"{num(f['depth_residual_both_mm'], '.2f'):>7} {num(f['explained'], '.1f', 100):>8}% "
+                     f"{num(f['hand_scale'], '.2f'):>5} {f['frames_fitted']:6d}  "
+                     + (f"{rho:<19}" if corr else "") + no_fit)
+    return "\n".join(lines)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -607,24 +618,35 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     args = parse_command_line(p, argv)
     if args.record is not None and not args.record.replace("_", "").isalnum():
         p.error(f"--record {args.record!r}: a key of letters, digits and _")
+    from hhpe.pipeline.cli import configure_logging, error_text
+
+    configure_logging()
+
+    def progress_of(source: str) -> Callable[[int, int, float], None]:
+        def show(done: int, n: int, seconds: float) -> None:
+            print(f"\rhhpe-eval {source}: {done}/{n} frames, {seconds:.0f} s", end="" if done < n else "\n",
+                  file=sys.stderr, flush=True)
+        return show
+
     try:
         from hhpe.pipeline.estimator import ModelSet, available_variants
 
         variants = args.variants.split(",") if args.variants else available_variants(ModelSet(args.models))
-        results = [evaluate(s, variants, frames=args.frames, models_dir=args.models, overlay=args.overlay,
-                            overlay_every=args.overlay_every, hand=args.hand, fit_scale=args.fit_scale)
+        results = [evaluate(s, variants, frames=args.frames, models_dir=args.models, progress=progress_of(s),
+                            overlay=args.overlay, overlay_every=args.overlay_every, hand=args.hand,
+                            fit_scale=args.fit_scale)
                    for s in args.source]
         for r in results:
             print(f"{r['source']} ({r['frames']} frames{'' if r['labelled'] else ', no labels'})")
             if "overlays" in r:
                 print(f"  {r['overlays']} overlay and {r['fit_overlays']} fit pictures in {r['overlay_dir']}")
             if r["labelled"]:
-                _print_joint_tables(r)
-            _print_fit_table([(v, m["fit"]) for v, m in r["variants"].items()]
-                             + ([("(truth)", r["truth_fit"])] if "truth_fit" in r else []))
+                print(_joint_tables(r))
+            print(_fit_table([(v, m["fit"]) for v, m in r["variants"].items()]
+                             + ([("(truth)", r["truth_fit"])] if "truth_fit" in r else [])))
         if len(results) > 1:
             print(f"all {len(results)} sources ({sum(r['frames'] for r in results)} frames)")
-            _print_fit_table(list(pooled_fit(results).items()))
+            print(_fit_table(list(pooled_fit(results).items())))
         if args.json:
             Path(args.json).write_text(json.dumps(results[0] if len(results) == 1 else results, indent=2) + "\n")
         if args.plot:
@@ -634,6 +656,6 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
             path = record_in_manifest(ModelSet(args.models), args.record, command, results)
             print(f"recorded as evaluation.{args.record} in {path}")
     except HhpeError as e:
-        print(f"hhpe-eval: error: {e}", file=sys.stderr)
+        print(f"hhpe-eval: error: {error_text(e, p)}", file=sys.stderr)
         return 2
     return 0

@@ -15,7 +15,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from hhpe.replay.errors import HhpeError
+from hhpe.replay.errors import HhpeError, SettingError
 
 Z85_KEY_LENGTH = 40
 SECRET_SUFFIX = ".key"
@@ -26,11 +26,19 @@ class CurveKeyError(HhpeError):
     """A key file that cannot be written or read, or does not hold a Z85 CURVE key."""
 
 
+class KeyExistsError(CurveKeyError, SettingError):
+    """A key file that exists, which only ``force`` overwrites."""
+
+    def __init__(self, path: Path) -> None:
+        SettingError.__init__(self, "force", f"{path}: exists; refusing to overwrite a key without {{setting}}")
+
+
 def write_keypair(stem: str | Path, *, force: bool = False) -> tuple[Path, Path]:
     """Make a CURVE key pair and write ``STEM.key`` (secret, mode 0600) and ``STEM.pub``.
 
     Raises:
-        CurveKeyError: a file exists (without ``force``), or cannot be written.
+        KeyExistsError: a file exists (without ``force``).
+        CurveKeyError: a file cannot be written.
     """
     import zmq
 
@@ -39,7 +47,7 @@ def write_keypair(stem: str | Path, *, force: bool = False) -> tuple[Path, Path]
     if not force:
         for path in (secret, public):
             if path.exists():
-                raise CurveKeyError(f"{path}: exists; refusing to overwrite a key (use --force)")
+                raise KeyExistsError(path)
     if not stem.parent.is_dir():
         raise CurveKeyError(f"{stem.parent}: no such directory")
     pub, sec = zmq.curve_keypair()

@@ -84,7 +84,7 @@ import numpy as np
 from hhpe.models.camera import Intrinsics
 from hhpe.models.hand import BONES, JOINT_FINGER, JOINT_NAMES, N_LAYERS
 from hhpe.pipeline.overlay import DEPTH_RANGE_MM, FINGER_BGR, TRUTH_BGR, joint_pixels
-from hhpe.replay.errors import HhpeError
+from hhpe.replay.errors import SettingError
 
 DEFAULT_GRPC_PORT = 9876
 DEFAULT_CONNECT_URL = f"rerun+http://127.0.0.1:{DEFAULT_GRPC_PORT}/proxy"
@@ -171,8 +171,11 @@ CUBE_RGB = (75, 75, 75)          # dim: its near edges cross the 3D view
 DEPTH_COLORMAP = "Grayscale"
 
 
-class RerunSinkError(HhpeError):
-    """A malformed ``--rerun`` value, or a Rerun target that cannot be opened."""
+class RerunSinkError(SettingError):
+    """A malformed Rerun target (the ``rerun`` setting), or one that cannot be opened."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__("rerun", message)
 
 
 @dataclass(frozen=True)
@@ -208,21 +211,21 @@ def parse_rerun_spec(spec: str) -> RerunTarget:
         return RerunTarget(kind)
     if kind == "save":
         if not arg:
-            raise RerunSinkError(f"--rerun {spec}: give the file as save:PATH")
+            raise RerunSinkError(f"{{setting}} {spec}: give the file as save:PATH")
         return RerunTarget("save", path=Path(arg))
     if kind in ("serve", "spawn"):
         if not sep:
             return RerunTarget(kind, port=DEFAULT_GRPC_PORT)
         if not arg.isdigit() or not 0 < int(arg) < 65536:
-            raise RerunSinkError(f"--rerun {spec}: the port must be 1..65535")
+            raise RerunSinkError(f"{{setting}} {spec}: the port must be 1..65535")
         return RerunTarget(kind, port=int(arg))
     if kind == "connect":
         url = arg or DEFAULT_CONNECT_URL
         parsed = urlparse(url)
         if parsed.scheme not in ("rerun", "rerun+http", "rerun+https", "http", "https") or not parsed.hostname:
-            raise RerunSinkError(f"--rerun {spec}: expected connect:rerun+http://HOST:PORT/proxy")
+            raise RerunSinkError(f"{{setting}} {spec}: expected connect:rerun+http://HOST:PORT/proxy")
         return RerunTarget("connect", url=url)
-    raise RerunSinkError(f"--rerun {spec!r}: expected spawn[:PORT], serve[:PORT], save:PATH, connect[:URL] or off")
+    raise RerunSinkError(f"{{setting}} {spec!r}: expected spawn[:PORT], serve[:PORT], save:PATH, connect[:URL] or off")
 
 
 def has_display(env: Mapping[str, str] | None = None) -> bool:
@@ -531,7 +534,7 @@ def open_rerun(spec: str, *, app_id: str = "hhpe", recording_id: str | None = No
     try:
         if target.kind == "save":
             if not target.path.parent.is_dir():
-                raise RerunSinkError(f"--rerun {spec}: directory {target.path.parent} does not exist")
+                raise RerunSinkError(f"{{setting}} {spec}: directory {target.path.parent} does not exist")
             rec.save(target.path, default_blueprint=blueprint)
         elif target.kind == "serve":
             _check_port_free(target.port, spec)
@@ -541,7 +544,7 @@ def open_rerun(spec: str, *, app_id: str = "hhpe", recording_id: str | None = No
         else:
             _spawn_viewer(rec, blueprint, spec, target.port)
     except (RuntimeError, OSError) as e:
-        raise RerunSinkError(f"--rerun {spec}: {e}") from None
+        raise RerunSinkError(f"{{setting}} {spec}: {e}") from None
     return RerunSink(rec, target=target, depth_every=depth_every)
 
 
@@ -553,14 +556,14 @@ def _spawn_viewer(rec: Any, blueprint: Any, spec: str, port: int) -> None:
     url = f"rerun+http://127.0.0.1:{port}/proxy"
     if not _reachable(url, CONNECT_PROBE_S):
         if not has_display():
-            raise RerunSinkError(f"--rerun {spec}: no display ($DISPLAY / $WAYLAND_DISPLAY) for a viewer; "
-                                 f"use --rerun save:PATH or serve")
+            raise RerunSinkError(f"{{setting}} {spec}: no display ($DISPLAY / $WAYLAND_DISPLAY) for a viewer; "
+                                 f"use the target save:PATH or serve")
         _check_port_free(port, spec)
         try:
             viewer = subprocess.Popen([sys.executable, "-m", "rerun_cli", "--bind", "127.0.0.1", "--port", str(port)],
                                       stdin=subprocess.DEVNULL, start_new_session=True)
         except OSError as e:
-            raise RerunSinkError(f"--rerun {spec}: cannot start the Rerun viewer ({e})") from None
+            raise RerunSinkError(f"{{setting}} {spec}: cannot start the Rerun viewer ({e})") from None
         deadline = time.monotonic() + SPAWN_WAIT_S
         while not _reachable(url, CONNECT_PROBE_S):
             if viewer.poll() is not None or time.monotonic() > deadline:
@@ -569,8 +572,8 @@ def _spawn_viewer(rec: Any, blueprint: Any, spec: str, port: int) -> None:
         # The viewer listens before it opens its window: one that cannot open it exits right after.
         time.sleep(SPAWN_GRACE_S)
         if viewer.poll() is not None or not _reachable(url, CONNECT_PROBE_S):
-            raise RerunSinkError(f"--rerun {spec}: the Rerun viewer did not start (can it open a window?); "
-                                 f"use --rerun save:PATH instead")
+            raise RerunSinkError(f"{{setting}} {spec}: the Rerun viewer did not start (can it open a window?); "
+                                 f"use the target save:PATH instead")
     rec.connect_grpc(url, default_blueprint=blueprint)
 
 
@@ -579,4 +582,4 @@ def _check_port_free(port: int, spec: str) -> None:
         try:
             s.bind(("127.0.0.1", port))
         except OSError as e:
-            raise RerunSinkError(f"--rerun {spec}: port {port} on 127.0.0.1 is taken ({e.strerror})") from None
+            raise RerunSinkError(f"{{setting}} {spec}: port {port} on 127.0.0.1 is taken ({e.strerror})") from None

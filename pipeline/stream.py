@@ -67,7 +67,7 @@ from hhpe.models.camera import Intrinsics
 from hhpe.models.hand import HAND_SIDES
 from hhpe.pipeline.measure import percentiles_ms
 from hhpe.pipeline.smooth import OneEuroFilter, OneEuroParams
-from hhpe.replay.errors import DatasetFormatError, DatasetNotFoundError, HhpeError
+from hhpe.replay.errors import DatasetFormatError, DatasetNotFoundError, HhpeError, SettingError
 from hhpe.replay.frame import Frame
 
 #: The default variant: the better one on measured data (README, "Results"): Hier_SA, the
@@ -119,7 +119,11 @@ def choose_variant(requested: str | None, models: str | None = None) -> tuple[st
 
 
 class StreamError(HhpeError):
-    """A stream option that cannot work (bad budget, hand, frame count)."""
+    """A stream that cannot work (bad settings, an unwritable summary)."""
+
+
+class StreamConfigError(StreamError, SettingError):
+    """A :class:`StreamConfig` field with a value it cannot take (``setting``: the field's name)."""
 
 
 # -- budgets ----------------------------------------------------------------------------------
@@ -536,17 +540,17 @@ class StreamConfig:
 
     def __post_init__(self) -> None:
         if self.hand is not None and self.hand not in HANDS:
-            raise StreamError(f"--hand must be right or left, got {self.hand!r}")
+            raise StreamConfigError("hand", f"{{setting}} must be right or left, got {self.hand!r}")
         if self.frames is not None and self.frames < 1:
-            raise StreamError(f"--frames must be >= 1, got {self.frames}")
+            raise StreamConfigError("frames", f"{{setting}} must be >= 1, got {self.frames}")
         if self.budget_ms is not None and not (math.isfinite(self.budget_ms) and self.budget_ms > 0):
-            raise StreamError(f"--budget-ms must be > 0, got {self.budget_ms}")
+            raise StreamConfigError("budget_ms", f"{{setting}} must be > 0, got {self.budget_ms}")
         if not (math.isfinite(self.wait_subscriber_s) and self.wait_subscriber_s >= 0):
-            raise StreamError(f"--wait-subscriber must be >= 0 s, got {self.wait_subscriber_s}")
+            raise StreamConfigError("wait_subscriber_s", f"{{setting}} must be >= 0 s, got {self.wait_subscriber_s}")
         if self.rerun_depth_every < 1:
-            raise StreamError(f"--rerun-depth-every must be >= 1, got {self.rerun_depth_every}")
+            raise StreamConfigError("rerun_depth_every", f"{{setting}} must be >= 1, got {self.rerun_depth_every}")
         if not (math.isfinite(self.spin_ms) and self.spin_ms >= 0):
-            raise StreamError(f"--spin-ms must be >= 0, got {self.spin_ms}")
+            raise StreamConfigError("spin_ms", f"{{setting}} must be >= 0, got {self.spin_ms}")
 
 
 @dataclass
@@ -600,8 +604,8 @@ class Stream:
             self.indexed = isinstance(self.source, IndexedSource)
             if config.preload:
                 if not self.indexed:
-                    raise StreamError(f"--preload: {config.source} is not a replay with random access "
-                                      "(datasets, recordings, the bundled clip); it cannot be preloaded")
+                    raise StreamConfigError("preload", f"{{setting}}: {config.source} is not a replay with random "
+                                            "access (datasets, recordings, the bundled clip); it cannot be preloaded")
                 t = time.perf_counter()
                 shown = [0]
 

@@ -118,7 +118,7 @@ class ZmqPublisher:
                 raise InsecureBindError(
                     f"{bind}: refusing to publish on a non-loopback address without authentication; "
                     f"use tcp://127.0.0.1:PORT or ipc://PATH, a CURVE key (hhpe-keys; curve_secret_key=), "
-                    f"or pass insecure=True (--zmq-insecure)")
+                    "or pass insecure=True")
             warnings.warn(f"publishing hand poses on {bind} without authentication or encryption: "
                           f"anyone who can reach it can read them", InsecureBindWarning, stacklevel=2)
         if sndhwm < 1:

@@ -1,6 +1,6 @@
 """hhpe.replay: recorded and synthetic sources of depth frames (datasets, recordings, renderer)."""
 
-from hhpe.replay.errors import DatasetFormatError, DatasetNotFoundError, HhpeError, SourceError
+from hhpe.replay.errors import DatasetFormatError, DatasetNotFoundError, HhpeError, SettingError, SourceError
 from hhpe.replay.frame import Frame
 from hhpe.replay.sources import IndexedSource, Source, SourceSpec, open_source, register_source
 
@@ -10,6 +10,7 @@ __all__ = [
     "Frame",
     "HhpeError",
     "IndexedSource",
+    "SettingError",
     "Source",
     "SourceError",
     "SourceSpec",

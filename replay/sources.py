@@ -145,7 +145,7 @@ class PreloadedSource(IndexedSource):
                 need = self.nbytes / readable * n
                 if need > max_bytes:
                     raise SourceError(f"{source.name}: preloading its {n} frames needs about {need / 2**20:.0f} MB, "
-                                      f"more than the {max_bytes / 2**20:.0f} MB {why}; play it without --preload")
+                                      f"more than the {max_bytes / 2**20:.0f} MB {why}; play it without preloading")
                 self._items.append(frame)
                 if progress is not None and (i % 64 == 63 or i == n - 1):
                     progress(i + 1, n)

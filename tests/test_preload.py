@@ -74,7 +74,7 @@ def test_preloaded_frames_are_the_sources_and_unreadable_ones_stay_errors(tmp_pa
 
 def test_preloading_more_than_allowed_is_refused_before_reading_everything(clip, tmp_path):
     src = _Counting(open_source(_write_recording(tmp_path / "r", clip, fps=30.0)))
-    with pytest.raises(SourceError, match=r"needs about .* MB, more than .* allowed.*without --preload"):
+    with pytest.raises(SourceError, match=r"needs about .* MB, more than .* allowed.*without preloading"):
         PreloadedSource(src, max_bytes=clip[0].depth_mm.nbytes * 3)
     assert src.reads == 1 and src.closed
 

@@ -18,10 +18,9 @@ from hhpe.models.hand import (
     within_limits,
 )
 from hhpe.models.rotation import quat_to_matrix
-from hhpe.pipeline.estimator import HybrHierSA, create_estimator
+from hhpe.pipeline.estimator import HybrHierSA, UnknownVariantError, VariantOptionError, create_estimator
 from hhpe.pipeline.pso import NoValidPose, PartialPSO, PSOConfig
 from hhpe.pipeline.segment import HandLocator
-from hhpe.replay.errors import HhpeError
 from hhpe.replay.sources import open_source
 
 LAYERS = [list(j) for j in LAYER_JOINTS]
@@ -310,10 +309,12 @@ def test_auto_hand_scale_follows_the_hand():
 
 
 @pytest.mark.parametrize("spec", ["hybr_hier_sa?hand_scale=9", "hybr_hier_sa?bogus=1", "hier_sa?hand_scale=auto",
-                                  "hybr_hier_sa?generations=0", "nope"])
+                                  "hybr_hier_sa?generations=0"])
 def test_bad_variant_specs_are_typed_errors(spec):
-    with pytest.raises(HhpeError):
+    with pytest.raises(VariantOptionError):
         create_estimator(spec)
+    with pytest.raises(UnknownVariantError, match="unknown variant 'nope'"):
+        create_estimator("nope")
 
 
 def _palm_error(pso: PartialPSO, truth: np.ndarray) -> float:

@@ -46,7 +46,8 @@ def test_hhpe_keys_writes_a_z85_pair_with_a_private_secret_and_refuses_to_overwr
     sec, pub = read_key(secret), read_key(public)
     assert len(sec) == len(pub) == 40 and zmq.curve_public(sec) == pub    # a matching pair
     assert keys_main(["--out", str(stem)]) == 2
-    assert "exists" in capsys.readouterr().err and read_key(secret) == sec  # untouched
+    err = capsys.readouterr().err   # the library's KeyExistsError, with the command's own flag in it
+    assert "exists" in err and "without --force" in err and read_key(secret) == sec  # untouched
     assert keys_main(["--out", str(stem), "--force"]) == 0
     assert read_key(secret) != sec and stat.S_IMODE(secret.stat().st_mode) == 0o600
     assert keys_main(["--out", str(tmp_path / "missing" / "k")]) == 2

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import shutil
 
 import numpy as np
@@ -399,7 +400,7 @@ def test_an_unknown_loss_is_a_usage_error(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_a_resumed_run_loads_the_predictions_of_the_stages_it_does_not_train(tiny, tmp_path, capsys):
+def test_a_resumed_run_loads_the_predictions_of_the_stages_it_does_not_train(tiny, tmp_path, caplog):
     """Each stage's predictions are cached beside its checkpoint under a digest of the data and of
     every stage up to it: resuming, the stages before the first one that trains load theirs (the
     same numbers the cascade computes); from that stage on they are predicted again; an unreadable
@@ -417,12 +418,12 @@ def test_a_resumed_run_loads_the_predictions_of_the_stages_it_does_not_train(tin
 
     shutil.copytree(work / "ckpt", tmp_path / "ckpt")
     (tmp_path / "ckpt" / "hier_sa.l1.pred.npz").write_bytes(b"not an npz")
-    capsys.readouterr()
+    caplog.set_level(logging.INFO, logger="hhpe")
     train = D.Dataset.load([D.render_chunk(D.ChunkSpec("nyu", 7, 0, 48), work / "data")])   # already there
     t = Trainer(tmp_path, train, val, batch=8, samples_per_epoch=8,
                 epochs={"default": 1, "hier_sa.l2": 2, "hier_sa.l3.ref1": 2})
     train_hier_sa(t, True, Cascade(), refine={1: 1, 3: 1}, hidden={1: 16})
-    err = capsys.readouterr().err
+    err = "\n".join(caplog.messages)   # the library logs its progress (hhpe-train shows it on stderr)
     loaded = {n for n in cache if f"{n}: predictions loaded" in err}
     assert loaded == {"hier_sa.ref0", "hier_sa.l1.ref1"}, err
     assert "hier_sa.l1.pred.npz is unreadable" in err
@@ -435,17 +436,17 @@ def test_a_resumed_run_loads_the_predictions_of_the_stages_it_does_not_train(tin
 
 
 @pytest.mark.slow
-def test_no_predictions_are_made_after_the_last_stage_that_trains(tiny, tmp_path, capsys):
+def test_no_predictions_are_made_after_the_last_stage_that_trains(tiny, tmp_path, caplog):
     """Only the initialiser trains: no stage's predictions are needed, none are made or read."""
     work, _, val, _, _ = tiny
     shutil.copytree(work / "ckpt", tmp_path / "ckpt")
     for f in (tmp_path / "ckpt").glob("*.pred.npz"):
         f.unlink()
-    capsys.readouterr()
+    caplog.set_level(logging.INFO, logger="hhpe")
     t = Trainer(tmp_path, val, val, batch=8, samples_per_epoch=8, epochs={"default": 1, "hier_sa.init": 2})
     c = Cascade()
     train_hier_sa(t, True, c, refine={1: 1, 3: 1}, hidden={1: 16})
-    err = capsys.readouterr().err
+    err = "\n".join(caplog.messages)
     assert "hier_sa.init: epoch 2" in err and "predictions" not in err
     assert not list((tmp_path / "ckpt").glob("*.pred.npz"))
     assert len(c.nets) == 7   # every stage is still in the cascade (loaded), for the export
@@ -459,7 +460,7 @@ def _tolerance(w: torch.Tensor) -> float:
 
 
 @pytest.mark.slow
-def test_checkpoints_from_exported_models_give_back_the_networks(tiny, tmp_path, capsys):
+def test_checkpoints_from_exported_models_give_back_the_networks(tiny, tmp_path, caplog):
     """`--from-models`: the fp32 export's networks come back exactly, the INT8 ones within half a
     quantisation step; b, the sized stages' widths and the epochs come from the manifest, and a
     stage asked for more epochs continues from the imported weights."""
@@ -491,10 +492,10 @@ def test_checkpoints_from_exported_models_give_back_the_networks(tiny, tmp_path,
                     assert float((got - w).abs().max()) <= _tolerance(w), (name, k)
     # An existing checkpoint is kept; more epochs of one stage train from the imported weights.
     assert checkpoints_from_models(out, tmp_path / "export") == []
-    capsys.readouterr()
+    caplog.set_level(logging.INFO, logger="hhpe")
     t = Trainer(tmp_path / "export", val, val, batch=8, samples_per_epoch=8, epochs={"default": 1, "hier_sa.l3": 2})
     train_hier_sa(t, True, Cascade(), refine={1: 1, 3: 1}, hidden={1: 16})
-    err = capsys.readouterr().err
+    err = "\n".join(caplog.messages)
     assert "hier_sa.l3: trained 1 epochs, continuing to 2" in err and "hier_sa.l2: trained (1 epochs), loaded" in err
     meta = json.loads((tmp_path / "export" / "ckpt" / "hier_sa.l3.json").read_text())
     assert len(meta["history"]) == 2 and meta["history"][0]["imported"] and "imported" not in meta["history"][1]

@@ -246,6 +246,6 @@ def test_a_replay_read_in_order_is_evaluated_on_its_first_frames():
     from hhpe.pipeline.eval import evaluate
 
     bag = Path(__file__).parent / "data" / "realsense_sw.bag"
-    r = evaluate(f"replay:bag:{bag}", ["hier_sa"], frames=2, progress=False)
+    r = evaluate(f"replay:bag:{bag}", ["hier_sa"], frames=2)   # no progress callback: silent
     assert r["frames"] == 2 and not r["labelled"]
     assert r["variants"]["hier_sa"]["no_hand_frames"] + r["variants"]["hier_sa"]["fit"]["frames_fitted"] == 2

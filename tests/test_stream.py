@@ -676,8 +676,9 @@ def test_real_time_frames_are_waited_for_awake_and_the_cost_is_reported(tmp_path
     assert 0 < spin["core_share"] < 1
     s = run_stream(Stream(_config(uri, endpoint, spin_ms=0.0)))
     assert s["spin"] == {"waits": 0, "caught": 0, "ms_per_wait": 0.0, "core_share": 0.0}
-    with pytest.raises(StreamError, match="spin-ms"):
+    with pytest.raises(StreamError, match="spin_ms must be >= 0") as e:   # the setting; hhpe-stream says --spin-ms
         StreamConfig(spin_ms=-1.0)
+    assert e.value.setting == "spin_ms"
 
 
 def test_stay_awake_sleeps_until_the_window_then_polls_until_ready():

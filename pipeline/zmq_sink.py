@@ -17,16 +17,19 @@ may subscribe (anyone given the public key can).
 Inbound sizes are bounded: the only messages a publisher receives are subscriptions, and ZeroMQ
 disconnects a peer that sends a frame over ``MAX_INBOUND_BYTES`` before allocating it.
 
-A publisher belongs to one thread (ZeroMQ sockets are not thread-safe).
+A publisher belongs to one thread (ZeroMQ sockets are not thread-safe). :class:`ZmqSink` is the
+stream's sink around one: it turns each :class:`~hhpe.pipeline.sinks.PoseMessage` into a v1 header
+(:func:`pose_header`) and publishes it from the estimator thread.
 """
 
 from __future__ import annotations
 
 import ipaddress
 import math
+import threading
 import time
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +37,7 @@ import numpy as np
 import zmq
 
 from hhpe.pipeline.keys import read_key
+from hhpe.pipeline.sinks import PoseMessage, Sink
 from hhpe.pipeline.wire import TOPIC_JOINTS, encode, encode_status
 from hhpe.replay.errors import HhpeError
 
@@ -238,3 +242,70 @@ class ZmqPublisher:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def pose_header(msg: PoseMessage) -> dict[str, Any]:
+    """The v1 header fields of ``msg`` (without ``seq``, which the publisher assigns), in the
+    order the wire has always had them: optional keys only where they have a value."""
+    header: dict[str, Any] = {
+        "frame_index": msg.frame_index, "capture_ns": msg.capture_ns, "status": msg.status,
+        "source": msg.source, "variant": msg.variant, "hand": msg.hand, "latency_ms": dict(msg.latency_ms),
+    }
+    if msg.error_mm is not None:
+        header["error_mm"] = round(msg.error_mm, 3)
+    if msg.degraded:
+        header["degraded"] = list(msg.degraded)
+    if msg.reason is not None:
+        header["reason"] = msg.reason
+    if msg.pso_energy is not None:
+        header["pso_energy"] = dict(msg.pso_energy)
+    return header
+
+
+class ZmqSink(Sink):
+    """The stream's ZeroMQ sink: every message on ``publisher`` (wire format v1), device statuses
+    and the end as status messages. Never blocks: a full queue is a refused message.
+
+    Args:
+        publisher: an open publisher; the sink owns it from now on.
+        wait_subscriber_s: :meth:`start` waits up to this long for a subscriber, s (0: no wait).
+        notify: one-line notices (nobody subscribed in time).
+    """
+
+    name = "ZeroMQ"
+    stage = "publish"
+
+    def __init__(self, publisher: ZmqPublisher, *, wait_subscriber_s: float = 0.0,
+                 notify: Callable[[str], None] = lambda s: None) -> None:
+        self.publisher = publisher
+        self.wait_subscriber_s = wait_subscriber_s
+        self.notify = notify
+
+    def start(self, stop: threading.Event) -> None:
+        if self.wait_subscriber_s <= 0:
+            return
+        end = time.monotonic() + self.wait_subscriber_s
+        while not self.publisher.wait_for_subscriber(min(0.25, max(end - time.monotonic(), 0.0))):
+            if stop.is_set():
+                break
+            if time.monotonic() >= end:
+                self.notify(f"no subscriber within {self.wait_subscriber_s:g} s; streaming anyway")
+                break
+
+    def publish(self, msg: PoseMessage) -> bool:
+        return self.publisher.publish(pose_header(msg), msg.joints_mm, raw_joints_mm=msg.raw_joints_mm)
+
+    def status(self, state: str, message: str) -> None:
+        self.publisher.publish_status(state=state, message=message)
+
+    def finish(self, message: str, timeout_s: float) -> bool:
+        if not self.publisher.closed:
+            self.publisher.publish_status(state="ended", message=message)
+        self.publisher.close()
+        return True
+
+    def close(self) -> None:
+        self.publisher.close()
+
+    def summary(self) -> dict[str, Any]:
+        return {"zmq_endpoint": self.publisher.endpoint}

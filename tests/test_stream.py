@@ -43,6 +43,7 @@ from hhpe.pipeline.stream import (
     stay_awake,
 )
 from hhpe.pipeline.wire import STATUSES, StatusMessage
+from hhpe.pipeline.zmq_sink import ZmqSink
 from hhpe.replay.frame import Frame
 from hhpe.replay.recording import RecordingWriter
 from hhpe.replay.sources import open_source
@@ -634,8 +635,9 @@ def test_curve_encrypted_stream_reaches_a_subscriber_with_the_server_key(tmp_pat
     secret, public = write_keypair(tmp_path / "server")
     stream = Stream(dataclasses.replace(_config("replay:nyu", "tcp://127.0.0.1:*", fast=True, frames=3,
                                                 wait_subscriber_s=TIMEOUT_S), zmq_curve_key=str(secret)))
-    assert stream.publisher.curve
-    with subscribe(stream.publisher.endpoint, timeout_s=TIMEOUT_S, server_key=public) as messages:
+    publisher = next(sink.publisher for sink in stream.sinks if isinstance(sink, ZmqSink))
+    assert publisher.curve
+    with subscribe(publisher.endpoint, timeout_s=TIMEOUT_S, server_key=public) as messages:
         s = run_stream(stream)
         got = [next(messages) for _ in range(3)]
     assert [m.frame_index for m in got] == [0, 1, 2] and s["published"] == 3

@@ -134,6 +134,8 @@ class Stream:
         self.notify = notify
         self._closers: list[Callable[[], None]] = []
         self.sinks: list[Sink] = []
+        # Sinks (ids) that finish() has dealt with: closed, or left open for a thread still in them.
+        self._finished: set[int] = set()
         self.stop_event = threading.Event()
         self._status_lock = threading.Lock()
         self._status_messages: list[tuple[str, str]] = []
@@ -197,7 +199,6 @@ class Stream:
         # (the eval sink) fills in the message's error_mm.
         self._publish_to = [(sink, sink.stage) for sink in self.sinks]
         self._scorer = next((sink for sink in self.sinks if isinstance(sink, Scorer)), None)
-        self._left_open: set[int] = set()   # sinks that did not finish in time (ids): never closed under a thread
         self.slot = LatestFrameSlot(lossless=not self.realtime)
         self.smoother = OneEuroFilter(config.smooth) if config.smooth is not None else None
         # --fast on frames held in memory: one thread reads (a lookup) and estimates, with no hand-off
@@ -212,11 +213,11 @@ class Stream:
 
     # -- lifecycle ------------------------------------------------------------------------------
     def close(self) -> None:
-        """Close the sinks (last first; not one left open by :meth:`finish`) and the source (ZeroMQ
-        lingers at most 200 ms, Rerun flushes at most 2 s). Idempotent."""
+        """Close the sinks (last first; not those :meth:`finish` closed or left open) and the
+        source (ZeroMQ lingers at most 200 ms, Rerun flushes at most 2 s). Idempotent."""
         while self.sinks:
             sink = self.sinks.pop()
-            if id(sink) not in self._left_open:
+            if id(sink) not in self._finished:
                 sink.close()
         while self._closers:
             self._closers.pop()()
@@ -266,13 +267,13 @@ class Stream:
             # The sinks belong to the estimator thread: never closed under its feet. It is a
             # daemon thread, so the process still exits.
             self.notify(f"the estimator thread did not stop within {timeout_s:g} s; leaving its sinks open")
-            self._left_open.update(id(sink) for sink in self.sinks)
+            self._finished.update(id(sink) for sink in self.sinks)
         else:
             end = f"hhpe-stream: {self.end_reason.replace('_', ' ')}"
             for sink in self.sinks:
+                self._finished.add(id(sink))
                 if not sink.finish(end, timeout_s):
                     self.notify(f"{sink.name} did not finish within {timeout_s:g} s; leaving it open")
-                    self._left_open.add(id(sink))
         self.close()
 
     def summary(self) -> dict[str, Any]:

@@ -14,8 +14,8 @@ signals):
 - **estimator** thread: takes the newest frame, estimates, smooths, builds one
   :class:`~hhpe.pipeline.sinks.PoseMessage` and hands it to every sink in order
   (:func:`~hhpe.pipeline.sinks.build_sinks`: the eval sink, ZeroMQ, whose socket belongs to this
-  thread, and Rerun, which logs from a **rerun** thread of its own, :class:`RerunWorker`), then
-  to the sinks given to :class:`Stream`.
+  thread, and Rerun, which logs from a **rerun** thread of its own,
+  :class:`~hhpe.pipeline.rerun_worker.RerunWorker`), then to the sinks given to :class:`Stream`.
 
 The pieces live in their own modules: :mod:`~hhpe.pipeline.config` (``StreamConfig``),
 :mod:`~hhpe.pipeline.budgets`, :mod:`~hhpe.pipeline.slot` (the hand-off),
@@ -79,9 +79,7 @@ from hhpe.pipeline.config import (
     StreamError,
     choose_variant,
 )
-from hhpe.pipeline.eval_sink import mean_joint_error
 from hhpe.pipeline.first_run import FirstRun
-from hhpe.pipeline.rerun_worker import RerunWorker, hand_points
 from hhpe.pipeline.sinks import SUMMARY_KEYS, PoseMessage, Scorer, Sink, SinkContext, build_sinks
 from hhpe.pipeline.slot import DEFAULT_SPIN_MS, Arrival, LatestFrameSlot, stay_awake
 from hhpe.pipeline.smooth import OneEuroFilter
@@ -92,8 +90,8 @@ from hhpe.replay.frame import Frame
 #: Names other modules and tests import from here (they live in the modules above).
 __all__ = ["DEFAULT_SPIN_MS", "DEFAULT_VARIANT", "DROP_REASONS", "FALLBACK_FPS", "FALLBACK_VARIANT", "HANDS",
            "LIVE_SCHEMES", "STAGE_SHARES", "STATUS_NAMES", "Arrival", "Budgets", "LatestFrameSlot", "PoseMessage",
-           "RerunWorker", "Sink", "Stream", "StreamConfig", "StreamConfigError", "StreamError", "StreamStats",
-           "choose_variant", "hand_points", "mean_joint_error", "run_stream", "stay_awake"]
+           "Sink", "Stream", "StreamConfig", "StreamConfigError", "StreamError", "StreamStats", "choose_variant",
+           "run_stream", "stay_awake"]
 
 
 @dataclass
@@ -133,7 +131,7 @@ class Stream:
         self.config = config
         self.notify = notify
         self._closers: list[Callable[[], None]] = []
-        self.sinks: list[Sink] = []
+        self.sinks: list[Sink] = list(sinks)   # the caller's: closed with the stream's, also if it cannot open
         # Sinks (ids) that finish() has dealt with: closed, or left open for a thread still in them.
         self._finished: set[int] = set()
         self.stop_event = threading.Event()
@@ -191,7 +189,7 @@ class Stream:
             self.stats = StreamStats(self.budgets)
             context = SinkContext(realtime=self.realtime, budget_ms=self.budgets.total_ms,
                                   cube_mm=self.estimator.locator.config.cube_mm, stats=self.stats, notify=notify)
-            self.sinks = [*build_sinks(config, context), *sinks]
+            self.sinks = [*build_sinks(config, context), *self.sinks]
         except BaseException:
             self.close()
             raise

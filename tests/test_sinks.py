@@ -21,6 +21,7 @@ from hhpe.pipeline.sinks import PoseMessage, Sink
 from hhpe.pipeline.stream import Stream, StreamConfig, run_stream
 from hhpe.pipeline.wire import STATUSES, decode, encode
 from hhpe.pipeline.zmq_sink import ZmqSink, pose_header
+from hhpe.replay.errors import DatasetNotFoundError
 from hhpe.replay.frame import Frame
 
 TIMEOUT_S = 120.0   # generous: only reached when something is broken
@@ -61,8 +62,8 @@ class Recorder(Sink):
         return {"recorder_frames": len(self.messages)}
 
 
-def _config(**kw) -> StreamConfig:
-    return StreamConfig(source="replay:nyu", variant="hier_sa", zmq_bind="tcp://127.0.0.1:*", rerun="off",
+def _config(source: str = "replay:nyu", **kw) -> StreamConfig:
+    return StreamConfig(source=source, variant="hier_sa", zmq_bind="tcp://127.0.0.1:*", rerun="off",
                         fast=True, frames=FRAMES, **kw)
 
 
@@ -157,3 +158,10 @@ def test_pose_header_is_wire_format_v1_with_optional_keys_only_when_set():
     assert h["error_mm"] == 7.123 and h["degraded"] == ["over_budget"]
     got = decode(encode({"seq": 0, **h}, full.joints_mm))
     assert got.status == "no_pose" and got.header["reason"] == "no valid pose" and np.isnan(got.joints).all()
+
+
+def test_a_stream_that_cannot_open_closes_the_sinks_it_was_given(tmp_path):
+    mine = Recorder()
+    with pytest.raises(DatasetNotFoundError):
+        Stream(_config(source=f"replay:png:{tmp_path / 'absent'}"), sinks=[mine])
+    assert mine.closed == 1 and mine.started == 0 and not mine.messages

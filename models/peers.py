@@ -36,7 +36,6 @@ set) for all three.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 from pathlib import Path
@@ -298,18 +297,7 @@ def _without_external_data(model):
     return m
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m hhpe.models.peers", description=(
-        "Write the ONNX graphs (weights external, never written) of the peer architectures that "
-        "hhpe-bench times."))
-    p.add_argument("--out", default=str(Path(__file__).parent / "peers"))
-    args = p.parse_args(argv)
-    meta = write_peers(Path(args.out))
-    for name, m in meta["peers"].items():
-        print(f"{name}: {m['title']}, {m['parameters'] / 1e6:.2f} M parameters, "
-              f"{(Path(args.out) / m['file']).stat().st_size / 1024:.0f} KB")
-    return 0
+if __name__ == "__main__":   # the command lives in hhpe.models.cli.peers
+    from hhpe.models.cli.peers import main
 
-
-if __name__ == "__main__":
     raise SystemExit(main())

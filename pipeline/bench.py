@@ -1,4 +1,4 @@
-"""``hhpe-bench``: what the estimator and the stream cost on this machine, measured.
+"""What ``hhpe-bench`` (:mod:`hhpe.pipeline.cli.bench`) measures: the estimator and the stream on this machine.
 
 - **stages**: per-stage latency (p50, p90, p99 ms) of each variant on a replay, one thread, after
   a warm-up; the stages are those of ``Estimate.latency_ms`` (``segment``, ``crops``,
@@ -192,7 +192,7 @@ def _peak():
         return
     sys.stderr.write(f"HHPE_BENCH_PEAK_RSS_KB {kb}\\n")
 atexit.register(_peak)
-from hhpe.pipeline.stream_cli import stream_main
+from hhpe.pipeline.cli.stream import stream_main
 raise SystemExit(stream_main())
 """
 _PEAK_LINE = "HHPE_BENCH_PEAK_RSS_KB "
@@ -569,93 +569,3 @@ def table_text(r: dict[str, Any]) -> str:
             lines.append(f"  {p['title']:<46}{p['threads']:>8}{p['p50_ms']:10.2f}{p['p90_ms']:10.2f}   {than}")
     return "\n".join(lines)
 
-
-# -- command line -----------------------------------------------------------------------------------
-
-def _ints(text: str) -> list[int]:
-    try:
-        values = [int(t) for t in text.split(",") if t]
-    except ValueError:
-        values = []
-    if not values or min(values) < 1:
-        import argparse
-
-        raise argparse.ArgumentTypeError(f"expected positive integers separated by commas, got {text!r}")
-    return values
-
-
-def bench_main(argv: Sequence[str] | None = None) -> int:
-    """``hhpe-bench``: stages, end to end, cold start, RSS and the peers' inference, measured."""
-    import argparse
-
-    from hhpe.pipeline.cli import run_cli
-
-    p = argparse.ArgumentParser(prog="hhpe-bench", description=(
-        "Measure the estimator (per-stage p50/p90/p99), the stream end to end (hhpe-stream --fast on a "
-        "replay: latency, sustained fps, publish), cold start with an empty and a warm numba cache, peak "
-        "RSS, and - a SPEED comparison only, random weights - the inference of the A2J, V2V-PoseNet and "
-        "DeepPrior++ architectures through onnxruntime on this CPU. One thread unless --threads."))
-    p.add_argument("--variants", default=",".join(DEFAULT_VARIANTS),
-                   help=f"comma-separated; the first is the headline (default {','.join(DEFAULT_VARIANTS)})")
-    p.add_argument("--source", default=DEFAULT_SOURCE, help=f"replay to run on (default {DEFAULT_SOURCE})")
-    p.add_argument("--models", default=None, help="model folder (default: the shipped models)")
-    p.add_argument("--frames", type=int, default=300, help="frames for the per-stage latencies (default 300)")
-    p.add_argument("--e2e-frames", type=int, default=1000, help="frames through the stream (default 1000)")
-    p.add_argument("--peers", default=None, help="comma-separated peers (default: a2j,v2v,deepprior); '' for none")
-    p.add_argument("--peer-repeats", type=int, default=10, help="timed runs per peer (default 10)")
-    p.add_argument("--threads", type=_ints, default=[1], help="intra-op threads for the peers, e.g. 1,2 (default 1)")
-    p.add_argument("--gap-frames", type=int, default=150,
-                   help="frames timed at a 30 fps camera's pace, of each of back to back, asleep and awake for "
-                        "--spin-ms (default 150; 0: skip)")
-    p.add_argument("--spin-ms", type=float, default=None,
-                   help="the paced frames' awake window, ms (default: the stream's default --spin-ms)")
-    p.add_argument("--no-cold-start", action="store_true", help="skip the cold/warm start processes")
-    p.add_argument("--cold-frames", type=int, default=240, help="frames the cold-start processes stream (default 240)")
-    p.add_argument("--soak", type=int, default=None, metavar="N",
-                   help="instead: N frames through the stream, RSS growth after warm-up and unaccounted frames")
-    p.add_argument("--soak-warmup", type=int, default=2000, metavar="N", help="soak warm-up frames (default 2000)")
-    p.add_argument("--json", metavar="PATH", help="also write the results as JSON")
-    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
-
-    def main(args: argparse.Namespace) -> int:
-        for name in ("frames", "e2e_frames", "peer_repeats", "cold_frames"):
-            if getattr(args, name) < 1:
-                raise BenchError(f"--{name.replace('_', '-')} must be >= 1")
-        if args.gap_frames < 0:
-            raise BenchError("--gap-frames must be >= 0")
-        if args.json and not Path(args.json).resolve().parent.is_dir():
-            raise BenchError(f"--json {args.json}: directory {Path(args.json).resolve().parent} does not exist")
-        variants = [v for v in args.variants.split(",") if v]
-        if not variants:
-            raise BenchError("--variants: none given")
-
-        def log(text: str) -> None:
-            if not args.quiet:
-                print(f"hhpe-bench: {text}", file=sys.stderr, flush=True)
-
-        if args.soak is not None:
-            if args.soak < 1:
-                raise BenchError("--soak must be >= 1")
-            log(f"soak: {args.soak} frames of {args.source} with {variants[0]} (hhpe-stream --fast --loop)")
-            result = {"soak": soak(args.soak, variant=variants[0], source=args.source, warmup_frames=args.soak_warmup,
-                                   models=args.models), "variant": variants[0], "source": args.source,
-                      "machine": machine()}
-            s = result["soak"]
-            print(f"soak: {s['frames']} frames in {s['seconds']} s ({s['fps']} fps): published {s['published']}, "
-                  f"dropped {sum(s['dropped'].values())}, unaccounted {s['unaccounted']}; RSS "
-                  f"{s['rss_after_warmup_mb']} MB after {s['warmup_frames']} frames -> {s['rss_end_mb']} MB at the end "
-                  f"({s['rss_growth_pct']:+.2f} %)")
-            code = 0 if s["unaccounted"] == 0 else 1
-        else:
-            peers = None if args.peers is None else [n for n in args.peers.split(",") if n]
-            result = run_bench(variants=variants, source=args.source, frames=args.frames, e2e_frames=args.e2e_frames,
-                               peers=peers, peer_repeats=args.peer_repeats, threads=args.threads,
-                               cold_start=not args.no_cold_start, cold_frames=args.cold_frames, models=args.models,
-                               gap_frames=args.gap_frames, spin_ms=args.spin_ms, log=log)
-            print(table_text(result))
-            code = 0
-        if args.json:
-            Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
-        return code
-
-    return run_cli(main, p, argv)

@@ -1,4 +1,4 @@
-"""CURVE key pairs for the ZeroMQ stream: ``hhpe-keys``.
+"""CURVE key pairs for the ZeroMQ stream (the command: ``hhpe-keys``, :mod:`hhpe.pipeline.cli.keys`).
 
     hhpe-keys --out keys/server        # keys/server.key (secret, mode 0600) and keys/server.pub
 
@@ -11,8 +11,6 @@ pair of their own.
 from __future__ import annotations
 
 import os
-import sys
-from collections.abc import Sequence
 from pathlib import Path
 
 from hhpe.replay.errors import HhpeError, SettingError
@@ -92,28 +90,3 @@ def read_key(key: str | bytes | Path) -> bytes:
     except (ValueError, KeyError, UnicodeEncodeError):
         raise CurveKeyError(f"{where}: not a Z85 CURVE key (characters outside Z85)") from None
     return text.encode("ascii")
-
-
-def keys_main(argv: Sequence[str] | None = None) -> int:
-    """``hhpe-keys --out STEM``: write a CURVE key pair for the ZeroMQ stream."""
-    import argparse
-
-    from hhpe.pipeline.cli import run_cli
-
-    p = argparse.ArgumentParser(prog="hhpe-keys", description=(
-        "Write a ZeroMQ CURVE key pair: STEM.key (the publisher's secret key, mode 0600) and STEM.pub "
-        "(its public key, for clients). Each file is one Z85 line."))
-    p.add_argument("--out", default="hhpe-server", metavar="STEM", help="file name stem (default hhpe-server)")
-    p.add_argument("--force", action="store_true", help="overwrite existing key files")
-
-    def main(args: argparse.Namespace) -> int:
-        secret, public = write_keypair(args.out, force=args.force)
-        print(f"secret key: {secret} (mode 0600; give it to the publisher only)")
-        print(f"public key: {public} (give it to clients): {public.read_text().strip()}")
-        return 0
-
-    return run_cli(main, p, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(keys_main())

@@ -69,7 +69,7 @@ def test_short_bench_writes_the_documented_json_without_torch_or_onnx(tmp_path):
     out = tmp_path / "bench.json"
     # torch and onnx made unimportable: the benchmark must run on a plain install.
     code = ("import sys; sys.modules['torch'] = None; sys.modules['onnx'] = None; "
-            "from hhpe.pipeline.bench import bench_main; raise SystemExit(bench_main(sys.argv[1:]))")
+            "from hhpe.pipeline.cli.bench import bench_main; raise SystemExit(bench_main(sys.argv[1:]))")
     p = subprocess.run([sys.executable, "-c", code, "--frames", "3", "--e2e-frames", "12", "--peers", "deepprior",
                         "--peer-repeats", "1", "--gap-frames", "3", "--no-cold-start", "--quiet", "--json", str(out)],
                        capture_output=True, text=True, timeout=240, cwd=tmp_path)
@@ -151,7 +151,7 @@ def test_a_first_run_says_once_that_it_compiles_and_a_warm_one_says_nothing(tmp_
 
 
 def test_bench_option_errors_are_one_line(tmp_path):
-    from hhpe.pipeline.bench import bench_main
+    from hhpe.pipeline.cli.bench import bench_main
 
     assert bench_main(["--frames", "0", "--quiet"]) == 2
     assert bench_main(["--json", str(tmp_path / "no" / "such" / "x.json"), "--quiet"]) == 2
@@ -159,7 +159,7 @@ def test_bench_option_errors_are_one_line(tmp_path):
 
 @pytest.mark.slow
 def test_a_short_soak_accounts_for_every_frame(tmp_path, capsys):
-    from hhpe.pipeline.bench import bench_main
+    from hhpe.pipeline.cli.bench import bench_main
 
     out = tmp_path / "soak.json"
     assert bench_main(["--soak", "60", "--soak-warmup", "20", "--variants", "hier_sa", "--quiet",
@@ -172,7 +172,7 @@ def test_a_short_soak_accounts_for_every_frame(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_bench_estimator_times_stages_back_to_back_or_with_a_cameras_gaps(tmp_path, capsys):
-    from hhpe.pipeline.cli import bench_estimator_main
+    from hhpe.pipeline.cli.bench import estimator_main as bench_estimator_main
 
     out = tmp_path / "est.json"
     assert bench_estimator_main(["--source", "replay:nyu", "--variants", "hier_sa", "--gap-ms", "2",

@@ -13,7 +13,7 @@ pytestmark = pytest.mark.subprocess
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", "import sys; from hhpe.pipeline.cli import replay_main; "
+    return subprocess.run([sys.executable, "-c", "import sys; from hhpe.pipeline.cli.replay import replay_main; "
                            "sys.exit(replay_main(sys.argv[1:]))", *args],
                           capture_output=True, text=True, timeout=120)
 

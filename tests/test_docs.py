@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
 DOCS = sorted((REPO / "docs").glob("*.md"))
 MAX_README_LINES = 250
-STREAM = "import sys; from hhpe.pipeline.stream_cli import stream_main; sys.exit(stream_main(sys.argv[1:]))"
+STREAM = "import sys; from hhpe.pipeline.cli.stream import stream_main; sys.exit(stream_main(sys.argv[1:]))"
 FENCE = re.compile(r"^```.*?^```[ \t]*$", re.M | re.S)
 LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)")
 

@@ -9,8 +9,9 @@ import pytest
 
 from hhpe.models.camera import Intrinsics
 from hhpe.models.hand import DEFAULT_SHAPE, forward_kinematics
+from hhpe.pipeline.cli.eval import eval_main
 from hhpe.pipeline.estimator import available_variants
-from hhpe.pipeline.eval import eval_main, hidden_joints, metrics
+from hhpe.pipeline.eval import hidden_joints, metrics
 
 
 def _hands(n: int) -> np.ndarray:

@@ -13,8 +13,8 @@ from test_realdata import SR305, SR305_INTRINSICS, needs_sr305
 
 from hhpe.models import hand as H
 from hhpe.models.camera import NYU_KINECT
+from hhpe.pipeline.cli.eval import eval_main
 from hhpe.pipeline.estimator import NO_JOINTS, Estimate
-from hhpe.pipeline.eval import eval_main
 from hhpe.pipeline.fit import EXPLAINED_MM, RESIDUAL_CAP_MM, FitError, FitMeasure, summarise
 from hhpe.pipeline.overlay import slug
 from hhpe.pipeline.segment import DepthFrameError, HandLocator

@@ -1,9 +1,11 @@
 """Library code speaks through return values, typed errors and the ``hhpe`` logger: it never
 prints, never names a command's flags in an error, and raises specific HhpeError subclasses.
+Command code lives in the cli modules: each package's ``cli.py`` or ``cli/`` package
+(``hhpe.pipeline.cli``, ``hhpe.models.cli``, ``hhpe.replay.cli``), where the console scripts point;
+no library module imports argparse or defines a ``main``.
 
-The command-line parts are exempt: the ``cli`` modules (``cli.py``, ``*_cli.py``), the functions
-pyproject.toml names as console scripts, and what a module's ``if __name__ == "__main__":``
-block runs. Read from the source (an AST walk), so a new module is covered as soon as it exists.
+The cli modules are exempt, and so is a module's ``if __name__ == "__main__":`` block (what
+``python -m`` runs). Read from the source (an AST walk), so a new module is covered as soon as it exists.
 """
 
 from __future__ import annotations
@@ -21,47 +23,51 @@ PACKAGES = {"device": "hhpe.device", "pipeline": "hhpe.pipeline", "models": "hhp
 FLAG = re.compile(r"(?<![\w-])--[a-z][a-z-]*")
 
 
-def _entry_points(root: Path) -> dict[str, set[str]]:
-    """Module → the functions pyproject.toml makes console scripts of."""
-    out: dict[str, set[str]] = {}
-    for target in tomllib.loads((root / "pyproject.toml").read_text())["project"]["scripts"].values():
-        module, _, function = target.partition(":")
-        out.setdefault(module, set()).add(function)
-    return out
+def is_cli_module(relative: Path) -> bool:
+    """Whether the module at ``relative`` (to its package's folder) is command code: ``cli.py``, or
+    anything in a ``cli/`` package."""
+    return relative.parts[0] in ("cli", "cli.py")
 
 
 def _is_main_block(node: ast.stmt) -> bool:
     return isinstance(node, ast.If) and "__main__" in ast.unparse(node.test) and "__name__" in ast.unparse(node.test)
 
 
+def _library_modules(root: Path):
+    """(folder/relative path, syntax tree) of every library module of ``root``: not a cli module."""
+    for folder in PACKAGES:
+        for path in sorted((root / folder).rglob("*.py")):
+            relative = path.relative_to(root / folder)
+            if not is_cli_module(relative):
+                yield f"{folder}/{relative}", ast.parse(path.read_text(), filename=str(path))
+
+
 def _offences(root: Path) -> list[str]:
-    """Every print call, flag-naming raise and bare ``raise HhpeError`` in the library of ``root``."""
-    entries = _entry_points(root)
+    """Every print call, flag-naming raise, bare ``raise HhpeError``, argparse import and ``main``
+    function in the library of ``root``."""
     found = []
-    for folder, package in PACKAGES.items():
-        for path in sorted((root / folder).glob("*.py")):
-            if path.stem == "cli" or path.stem.endswith("_cli"):
-                continue
-            tree = ast.parse(path.read_text(), filename=str(path))
-            exempt = set(entries.get(f"{package}.{path.stem}", ()))
-            for block in filter(_is_main_block, tree.body):   # what ``python -m`` runs
-                exempt |= {n.func.id for n in ast.walk(block)
-                           if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)}
-            library = [n for n in tree.body if not _is_main_block(n)
-                       and not (isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef) and n.name in exempt)]
-            for top in library:
-                for node in ast.walk(top):
-                    where = f"{folder}/{path.name}:{getattr(node, 'lineno', '?')}"
-                    if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "print":
-                        found.append(f"{where}: print(")
-                    if isinstance(node, ast.Raise) and node.exc is not None:
-                        exc = node.exc.func if isinstance(node.exc, ast.Call) else node.exc
-                        if isinstance(exc, ast.Name) and exc.id == "HhpeError":
-                            found.append(f"{where}: raise HhpeError (the base class; raise a specific one)")
-                        text = " ".join(c.value for c in ast.walk(node.exc)
-                                        if isinstance(c, ast.Constant) and isinstance(c.value, str))
-                        if m := FLAG.search(text):
-                            found.append(f"{where}: an error naming the flag {m.group()}")
+    for name, tree in _library_modules(root):
+        library = [n for n in tree.body if not _is_main_block(n)]
+        for top in library:
+            if isinstance(top, ast.FunctionDef | ast.AsyncFunctionDef) and (top.name == "main"
+                                                                             or top.name.endswith("_main")):
+                found.append(f"{name}:{top.lineno}: def {top.name} (a command: it belongs in a cli module)")
+            for node in ast.walk(top):
+                where = f"{name}:{getattr(node, 'lineno', '?')}"
+                if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "print":
+                    found.append(f"{where}: print(")
+                modules = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                           else [node.module] if isinstance(node, ast.ImportFrom) else [])
+                if "argparse" in modules:
+                    found.append(f"{where}: imports argparse (command code belongs in a cli module)")
+                if isinstance(node, ast.Raise) and node.exc is not None:
+                    exc = node.exc.func if isinstance(node.exc, ast.Call) else node.exc
+                    if isinstance(exc, ast.Name) and exc.id == "HhpeError":
+                        found.append(f"{where}: raise HhpeError (the base class; raise a specific one)")
+                    text = " ".join(c.value for c in ast.walk(node.exc)
+                                    if isinstance(c, ast.Constant) and isinstance(c.value, str))
+                    if m := FLAG.search(text):
+                        found.append(f"{where}: an error naming the flag {m.group()}")
     return found
 
 
@@ -69,26 +75,49 @@ def test_library_modules_never_print_name_flags_or_raise_the_bare_base_error():
     assert _offences(ROOT) == []
 
 
+def test_every_console_script_is_a_function_of_a_cli_module():
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    folders = {package: folder for folder, package in PACKAGES.items()}
+    for command, target in scripts.items():
+        module, _, function = target.partition(":")
+        package = ".".join(module.split(".")[:2])
+        relative = Path(*module.split(".")[2:])
+        assert package in folders and is_cli_module(relative), f"{command} = {target}: not in a cli module"
+        path = ROOT / folders[package] / relative
+        path = path / "__init__.py" if path.is_dir() else path.with_suffix(".py")
+        defined = {n.name for n in ast.parse(path.read_text()).body if isinstance(n, ast.FunctionDef)}
+        assert function in defined, f"{command} = {target}: no function {function} in {path}"
+
+
 def test_the_scan_finds_what_it_looks_for(tmp_path):
-    """A library module that prints, names a flag and raises the base class is caught on each;
-    the same in a cli module, an entry point or a ``__main__`` block is not."""
-    (tmp_path / "pyproject.toml").write_text('[project.scripts]\nhhpe-x = "hhpe.pipeline.x:x_main"\n')
+    """A library module that prints, names a flag, raises the base class, parses a command line
+    or defines a main is caught on each, in a subpackage too; the same in a cli module or a
+    ``__main__`` block is not."""
     for folder in PACKAGES:
         (tmp_path / folder).mkdir()
     (tmp_path / "pipeline" / "x.py").write_text(
+        "import argparse\n"
         "def f(n):\n"
         "    print('working')\n"
         "    raise HhpeError(f'--frames {n}: bad')\n"
         "def x_main():\n"
-        "    print('ok'); raise SystemExit(tool())\n"
-        "def tool():\n"
-        "    print('fine'); raise ValueError('--frames')\n"
+        "    return 0\n"
         "if __name__ == '__main__':\n"
-        "    print(tool())\n")
-    (tmp_path / "pipeline" / "x_cli.py").write_text("def main():\n    print('a command may print')\n")
+        "    import argparse\n"
+        "    print(f(1)); raise HhpeError('--frames')\n")
+    (tmp_path / "models" / "sub").mkdir()
+    (tmp_path / "models" / "sub" / "y.py").write_text("def main():\n    print('no')\n")
+    command = "import argparse\ndef main():\n    print('a command may print'); raise HhpeError('--frames')\n"
+    (tmp_path / "pipeline" / "cli").mkdir()
+    (tmp_path / "pipeline" / "cli" / "x.py").write_text(command)
+    (tmp_path / "replay" / "cli.py").write_text(command)
     got = sorted(_offences(tmp_path))
-    assert got == ["pipeline/x.py:2: print(", "pipeline/x.py:3: an error naming the flag --frames",
-                   "pipeline/x.py:3: raise HhpeError (the base class; raise a specific one)"], got
+    assert got == ["models/sub/y.py:1: def main (a command: it belongs in a cli module)",
+                   "models/sub/y.py:2: print(",
+                   "pipeline/x.py:1: imports argparse (command code belongs in a cli module)",
+                   "pipeline/x.py:3: print(", "pipeline/x.py:4: an error naming the flag --frames",
+                   "pipeline/x.py:4: raise HhpeError (the base class; raise a specific one)",
+                   "pipeline/x.py:5: def x_main (a command: it belongs in a cli module)"], got
 
 
 def test_a_setting_error_names_the_setting_and_a_command_its_flag():

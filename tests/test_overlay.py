@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from hhpe.models.hand import FINGER_NAMES, JOINT_FINGER, Joint
-from hhpe.pipeline.cli import replay_main
-from hhpe.pipeline.eval import eval_main
+from hhpe.pipeline.cli.eval import eval_main
+from hhpe.pipeline.cli.replay import replay_main
 from hhpe.pipeline.overlay import (
     BAND_PX,
     FINGER_BGR,

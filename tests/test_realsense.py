@@ -275,7 +275,7 @@ def test_importing_the_registry_does_not_import_the_sdk():
 def test_cli_without_a_camera_says_so_in_one_line_with_exit_code_2():
     if rs.context().query_devices().size():
         pytest.skip("a RealSense camera is connected")
-    proc = subprocess.run([sys.executable, "-c", "import sys; from hhpe.pipeline.stream_cli import stream_main; "
+    proc = subprocess.run([sys.executable, "-c", "import sys; from hhpe.pipeline.cli.stream import stream_main; "
                            "sys.exit(stream_main(['--source', 'realsense']))"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr
@@ -480,7 +480,7 @@ def test_record_keeps_the_sdk_recording_beside_ours(tmp_path, monkeypatch, capsy
     again): the SDK's two files, played by replay:bag, give the mm of our recording, frame for frame,
     and meta.json names them."""
     from hhpe.device import realsense
-    from hhpe.pipeline.record_cli import record_main
+    from hhpe.pipeline.cli.record import record_main
     from hhpe.replay.recording import RecordingSource
 
     out = tmp_path / "rec"
@@ -524,7 +524,7 @@ def test_record_keeps_the_sdk_recording_beside_ours(tmp_path, monkeypatch, capsy
 def test_record_keep_sdk_without_a_camera_is_one_line_and_leaves_no_directory(tmp_path, capsys):
     if rs.context().query_devices().size():
         pytest.skip("a RealSense camera is connected")
-    from hhpe.pipeline.record_cli import record_main
+    from hhpe.pipeline.cli.record import record_main
 
     out = tmp_path / "rec"
     assert record_main(["--source", "realsense", "--out", str(out), "--keep-sdk-recording"]) == 2

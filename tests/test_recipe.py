@@ -9,12 +9,13 @@ from pathlib import Path
 
 import pytest
 
-from hhpe.models.train import build_parser as train_parser
-from hhpe.models.train import data_specs, parse_refine, refine_of, stage_names
-from hhpe.models.train import main as train_main
-from hhpe.pipeline.eval import build_parser as eval_parser
-from hhpe.pipeline.eval import eval_main
-from hhpe.pipeline.recipe import ConfigError, load_recipe, parse_with_config
+from hhpe.models.cli.train import build_parser as train_parser
+from hhpe.models.cli.train import main as train_main
+from hhpe.models.cli.train import parse_refine
+from hhpe.models.train import data_specs, refine_of, stage_names
+from hhpe.pipeline.cli.eval import build_parser as eval_parser
+from hhpe.pipeline.cli.eval import eval_main
+from hhpe.pipeline.cli.recipe import ConfigError, load_recipe, parse_with_config
 
 REPO = Path(__file__).resolve().parents[1]
 RECIPES = REPO / "models" / "recipes"

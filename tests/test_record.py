@@ -17,7 +17,7 @@ from test_oak import DEV, FakeDevices, _frame
 
 from hhpe.device import oak
 from hhpe.device.mcap import check_mcap, open_mcap, read_sidecar
-from hhpe.pipeline.record_cli import mcap_path_for, record_main
+from hhpe.pipeline.cli.record import mcap_path_for, record_main
 from hhpe.replay.recording import RecordingSource
 from hhpe.replay.synthetic import open_synthetic
 
@@ -126,7 +126,7 @@ def test_existing_mcap_is_not_overwritten(tmp_path, capsys):
 def test_sigterm_stops_cleanly(tmp_path):
     """SIGTERM mid-recording: exit 130, and both files are complete (the .mcap has its footer)."""
     out = tmp_path / "long"
-    code = "import sys; from hhpe.pipeline.record_cli import record_main; sys.exit(record_main(sys.argv[1:]))"
+    code = "import sys; from hhpe.pipeline.cli.record import record_main; sys.exit(record_main(sys.argv[1:]))"
     proc = subprocess.Popen([sys.executable, "-c", code, "--source", "synthetic:clean?frames=100000", "--out",
                              str(out), "--mcap", "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
@@ -160,7 +160,7 @@ def test_usage_errors(argv):
 
 @pytest.mark.subprocess
 def test_the_oak_scheme_needs_no_depthai_import():
-    code = ("import sys, hhpe.device.oak, hhpe.device.mcap, hhpe.pipeline.record_cli, hhpe.pipeline.client; "
+    code = ("import sys, hhpe.device.oak, hhpe.device.mcap, hhpe.pipeline.cli.record, hhpe.pipeline.client; "
             "print('depthai' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=TIMEOUT_S)
     assert out.stdout.strip() == "False", out.stderr

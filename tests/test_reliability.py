@@ -27,7 +27,7 @@ from hhpe.replay.recording import RecordingWriter
 from hhpe.replay.sources import open_source
 
 TIMEOUT_S = 120.0
-_STREAM = "from hhpe.pipeline.stream_cli import stream_main; raise SystemExit(stream_main())"
+_STREAM = "from hhpe.pipeline.cli.stream import stream_main; raise SystemExit(stream_main())"
 
 
 def _port() -> int:

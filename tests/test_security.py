@@ -20,8 +20,9 @@ import pytest
 import zmq
 from processes import finish
 
+from hhpe.pipeline.cli.keys import keys_main
 from hhpe.pipeline.client import MAX_FRAME_BYTES, subscribe
-from hhpe.pipeline.keys import CurveKeyError, keys_main, read_key, write_keypair
+from hhpe.pipeline.keys import CurveKeyError, read_key, write_keypair
 from hhpe.pipeline.wire import TOPIC_JOINTS, encode
 from hhpe.pipeline.zmq_sink import InsecureBindError, ZmqPublisher
 from hhpe.replay.errors import HhpeError
@@ -80,7 +81,7 @@ def test_a_subscriber_process_receives_over_curve_on_a_network_bind(keys, tmp_pa
     with pub:
         assert pub.curve
         port = pub.endpoint.rsplit(":", 1)[1]
-        code = "import sys; from hhpe.pipeline.record_cli import listen_main; sys.exit(listen_main(sys.argv[1:]))"
+        code = "import sys; from hhpe.pipeline.cli.record import listen_main; sys.exit(listen_main(sys.argv[1:]))"
         proc = subprocess.Popen([sys.executable, "-c", code, "--endpoint", f"tcp://127.0.0.1:{port}",
                                  "--server-key", str(public), "--count", "5", "--out", str(out),
                                  "--timeout", str(TIMEOUT_S), "--quiet"],

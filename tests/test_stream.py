@@ -48,8 +48,8 @@ from hhpe.replay.recording import RecordingWriter
 from hhpe.replay.sources import open_source
 
 TIMEOUT_S = 120.0   # generous: only reached when something is broken
-STREAM = "import sys; from hhpe.pipeline.stream_cli import stream_main; sys.exit(stream_main(sys.argv[1:]))"
-LISTEN = "import sys; from hhpe.pipeline.record_cli import listen_main; sys.exit(listen_main(sys.argv[1:]))"
+STREAM = "import sys; from hhpe.pipeline.cli.stream import stream_main; sys.exit(stream_main(sys.argv[1:]))"
+LISTEN = "import sys; from hhpe.pipeline.cli.record import listen_main; sys.exit(listen_main(sys.argv[1:]))"
 E2E_FRAMES = 24
 
 
@@ -277,7 +277,7 @@ def test_missing_camera_is_one_line_and_nonzero(endpoint):
 
 
 def test_bad_options_are_typed_errors(tmp_path, endpoint, capsys):
-    from hhpe.pipeline.stream_cli import stream_main
+    from hhpe.pipeline.cli.stream import stream_main
 
     assert stream_main(["--source", "replay:/nonexistent", "--rerun", "off", "--zmq-bind", endpoint]) == 2
     assert stream_main(["--frames", "0", "--rerun", "off", "--zmq-bind", endpoint]) == 2
@@ -576,7 +576,7 @@ def test_latest_frame_slot_replaces_and_never_queues(clip):
 @pytest.mark.subprocess
 def test_the_stream_never_imports_torch(endpoint):
     code = ("import sys; from hhpe.pipeline.stream import Stream, StreamConfig, run_stream; "
-            "import hhpe.pipeline.stream_cli; "
+            "import hhpe.pipeline.cli.stream; "
             f"run_stream(Stream(StreamConfig(variant='hier_sa', frames=2, fast=True, zmq_bind={endpoint!r}))); "
             "assert 'torch' not in sys.modules, 'torch imported'")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=TIMEOUT_S, env=_env())
@@ -595,7 +595,7 @@ def test_loop_plays_the_replay_again(tmp_path, clip, endpoint):
 
 
 def test_bench_stream_reports_latency_and_fps(capsys):
-    from hhpe.pipeline.stream_cli import bench_stream_main
+    from hhpe.pipeline.cli.stream import bench_stream_main
 
     assert bench_stream_main(["--variant", "hier_sa", "--frames", "6"]) == 0
     out = capsys.readouterr().out
@@ -605,7 +605,7 @@ def test_bench_stream_reports_latency_and_fps(capsys):
 
 
 def test_bench_stream_with_rerun_reports_its_cost(capsys, tmp_path):
-    from hhpe.pipeline.stream_cli import bench_stream_main
+    from hhpe.pipeline.cli.stream import bench_stream_main
 
     rrd = tmp_path / "b.rrd"
     assert bench_stream_main(["--variant", "hier_sa", "--frames", "6", "--rerun", f"save:{rrd}"]) == 0

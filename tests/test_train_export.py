@@ -16,7 +16,8 @@ from test_models import _weights_fit_every_x86_kernel
 
 from hhpe.models import data as D
 from hhpe.models.export import export_cascade
-from hhpe.models.train import Cascade, Trainer, torch_hier_sa, train_hier_sa
+from hhpe.models.reference import torch_hier_sa
+from hhpe.models.train import Cascade, Trainer, train_hier_sa
 from hhpe.pipeline.estimator import HierSA, ModelError, ModelSet
 
 
@@ -159,8 +160,8 @@ def test_restart_lr_gives_the_new_epochs_a_schedule_of_their_own_and_a_resume_ke
     of its own at that rate (recorded in each epoch and the checkpoint); interrupted, a resumed run
     goes on with that schedule, not with the stretched one of a plain continuation."""
     from hhpe.models import nets
+    from hhpe.models.cli.train import main as train_main
     from hhpe.models.train import CosineSchedule
-    from hhpe.models.train import main as train_main
 
     work, _, val, _, _ = tiny
     shutil.copytree(work / "ckpt", tmp_path / "ckpt")
@@ -287,7 +288,8 @@ def test_the_checkpoints_rebuild_with_their_widths(tiny):
 def test_refinement_widths_are_parsed_and_kept_on_resume():
     import argparse
 
-    from hhpe.models.train import parse_refine, resumed_widths
+    from hhpe.models.cli.train import parse_refine
+    from hhpe.models.train import resumed_widths
 
     assert parse_refine("1=1:64,2=2,3=1:128", argparse.ArgumentParser()) == ({1: 1, 2: 2, 3: 1}, {1: 64, 3: 128})
     earlier = {"hidden": {"hier_sa.l1.ref1": 64, "hier_sa.l2.ref1": 32, "holi": 999}}
@@ -317,7 +319,7 @@ def test_only_the_sized_stages_take_a_width():
 
 @pytest.mark.parametrize("spec", ["4=1", "3=9", "3", "x=1", "1=1:", "1=1:4", "1=1:x", "2=1:64:1"])
 def test_a_bad_refine_spec_is_a_usage_error_naming_it(spec, tmp_path, capsys):
-    from hhpe.models.train import main
+    from hhpe.models.cli.train import main
 
     with pytest.raises(SystemExit) as e:
         main(["--workdir", str(tmp_path), "--refine", spec])
@@ -391,7 +393,7 @@ def test_a_stage_continued_with_another_loss_records_each_epochs_loss(tiny, tmp_
 
 
 def test_an_unknown_loss_is_a_usage_error(tmp_path, capsys):
-    from hhpe.models.train import main
+    from hhpe.models.cli.train import main
 
     with pytest.raises(SystemExit) as e:
         main(["--workdir", str(tmp_path), "--loss", "huber"])
@@ -506,7 +508,7 @@ def test_hhpe_train_from_models_takes_the_folders_stages(tiny, tmp_path, capsys)
     """`hhpe-train --from-models`: the refinement stages (and their widths) of the folder, without
     --refine; nothing trains when every stage has its epochs. A folder without a manifest is a
     usage error naming it."""
-    from hhpe.models.train import main
+    from hhpe.models.cli.train import main
 
     _, _, _, out, _ = tiny
     work = tmp_path / "w"
@@ -548,7 +550,7 @@ def test_hhpe_train_frames_0_exports_a_model_folder_again(tiny, tmp_path, capsys
     import onnx
     from onnx import numpy_helper
 
-    from hhpe.models.train import main
+    from hhpe.models.cli.train import main
 
     _, _, _, out, manifest = tiny
     # A folder whose networks had been trained on before (its record's continued_from).

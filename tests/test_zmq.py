@@ -47,7 +47,7 @@ def _joints(i: int) -> np.ndarray:
 
 def _listener(endpoint: str, out: Path, count: int) -> subprocess.Popen:
     """hhpe-listen in another interpreter, recording ``count`` messages to ``out``."""
-    code = "import sys; from hhpe.pipeline.record_cli import listen_main; sys.exit(listen_main(sys.argv[1:]))"
+    code = "import sys; from hhpe.pipeline.cli.record import listen_main; sys.exit(listen_main(sys.argv[1:]))"
     return subprocess.Popen([sys.executable, "-c", code, "--endpoint", endpoint, "--count", str(count),
                              "--out", str(out), "--timeout", str(TIMEOUT_S), "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -250,7 +250,7 @@ def test_bind_errors_are_typed():
 
 
 def test_listen_cli_reports_a_timeout_in_one_line(capsys):
-    from hhpe.pipeline.record_cli import listen_main
+    from hhpe.pipeline.cli.record import listen_main
 
     with ZmqPublisher("tcp://127.0.0.1:*") as pub:
         assert listen_main(["--endpoint", pub.endpoint, "--timeout", "0.2"]) == 1
@@ -259,7 +259,7 @@ def test_listen_cli_reports_a_timeout_in_one_line(capsys):
 
 
 def test_message_line():
-    from hhpe.pipeline.record_cli import message_line
+    from hhpe.pipeline.cli.record import message_line
     from hhpe.pipeline.wire import decode
 
     line = message_line(decode(encode({**_header(1), "seq": 1, "error_mm": 12.25}, _joints(1))))

@@ -1,10 +1,10 @@
-"""``hhpe-stream`` and ``hhpe-bench-stream``. Typed errors are reported once, in one line, exit code 2.
+"""``hhpe-stream`` and ``hhpe-bench stream``. Typed errors are reported once, in one line, exit code 2.
 
     hhpe-stream --source replay:nyu                    # paced replay → ZeroMQ + Rerun, then a summary
     hhpe-stream --source oak --smooth                  # a camera, One-Euro smoothing
     hhpe-stream --source replay:nyu --fast --frames 240 --rerun off --summary-json s.json
-    hhpe-bench-stream                                  # the benchmark: the line above, printed as a table
-    hhpe-bench-stream --rerun save:/tmp/b.rrd          # the same, logging to Rerun: what a frame's logging costs
+    hhpe-bench stream                                  # the benchmark: the line above, printed as a table
+    hhpe-bench stream --rerun save:/tmp/b.rrd          # the same, logging to Rerun: what a frame's logging costs
 
 Exit codes: 0 at the end of the source (or ``--frames``), 130 after Ctrl-C or SIGTERM (the
 summary is still printed and written), 2 for an error (one line; the summary too when the
@@ -299,9 +299,9 @@ def _percentile_text(p: dict[str, Any]) -> str:
     return f"p50 {p['p50_ms']:.2f}  p90 {p['p90_ms']:.2f}  p99 {p['p99_ms']:.2f}  max {p['max_ms']:.2f}"
 
 
-def bench_stream_main(argv: Sequence[str] | None = None) -> int:
-    """``hhpe-bench-stream``: end-to-end latency and sustained fps of the stream on a replay with --fast."""
-    p = argparse.ArgumentParser(prog="hhpe-bench-stream", description=(
+def bench_stream_main(argv: Sequence[str] | None = None, *, prog: str = "hhpe-bench stream") -> int:
+    """``hhpe-bench stream``: end-to-end latency and sustained fps of the stream on a replay with --fast."""
+    p = argparse.ArgumentParser(prog=prog, description=(
         "The stream benchmark: runs hhpe-stream --fast on a replay (publishing on ZeroMQ, loopback, any free "
         "port; no Rerun unless --rerun) and reports end-to-end latency percentiles and the sustained fps."))
     _add_stream_options(p, bench=True)

@@ -105,6 +105,8 @@ LAYER_JOINTS: tuple[tuple[int, ...], ...] = (
     (11, 12, 13, 14, 15),
     (16, 17, 18, 19, 20),
 )
+#: Each layer's joints as rows of the (N_JOINTS, 3) joints: they are consecutive.
+LAYER_ROWS: tuple[slice, ...] = tuple(slice(j[0], j[-1] + 1) for j in LAYER_JOINTS)
 
 
 def layer_slice(layer: int) -> slice:

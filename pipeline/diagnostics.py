@@ -38,8 +38,7 @@ class OracleError(HhpeError):
 
 
 def _layers(v: str) -> tuple[int, ...]:
-    layers = tuple(int(x) for x in v.split("+"))
-    return layers
+    return tuple(int(x) for x in v.split("+"))
 
 
 class Diagnostic:

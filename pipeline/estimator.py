@@ -69,7 +69,7 @@ from typing import ClassVar
 import numpy as np
 
 from hhpe.models.camera import Intrinsics
-from hhpe.models.hand import DEFAULT_SHAPE, HAND_SIDES
+from hhpe.models.hand import DEFAULT_SHAPE, HAND_SIDES, JOINT_PARENT, LAYER_JOINTS, LAYER_ROWS, N_JOINTS, layer_slice
 from hhpe.pipeline.attention import (
     CONTEXT,
     attend,
@@ -222,7 +222,7 @@ class Estimate:
     cube_mm: float | None = None
 
 
-NO_JOINTS = np.full((21, 3), np.nan, dtype=np.float32)
+NO_JOINTS = np.full((N_JOINTS, 3), np.nan, dtype=np.float32)
 NO_JOINTS.flags.writeable = False
 
 
@@ -523,8 +523,8 @@ class HierSA(Estimator):
         if passed is not s0:
             s0, theta = passed, float(in_plane_angle(passed[0, :2], passed[3, :2]))
         s0 = self._constrain(0, s0, crop, lat, deadline, degraded)
-        out = np.empty((21, 3))
-        out[:6] = s0
+        out = np.empty((N_JOINTS, 3))
+        out[LAYER_ROWS[0]] = s0
         t = time.perf_counter()
         x = np.ascontiguousarray(x, dtype=np.float32)
         pyramid(x, self._half, self._quarter)
@@ -552,7 +552,7 @@ class HierSA(Estimator):
                 prev = nxt
             prev = self._pass_on(layer, prev, crop)
             prev = np.ascontiguousarray(self._constrain(layer, prev, crop, lat, deadline, degraded))
-            out[5 * layer + 1: 5 * layer + 6] = prev
+            out[LAYER_ROWS[layer]] = prev
         return out
 
     def _constrain(self, layer: int, joints_crop: np.ndarray, crop: HandCrop, lat: dict[str, float],
@@ -566,8 +566,9 @@ class HierSA(Estimator):
         if self._last is None:
             return False
         cam = crop.to_camera(out)
-        for j in range(5 * layer + 1, 21):
-            cam[j] = cam[j - 5] + (self._last[j] - self._last[j - 5])
+        for rows in LAYER_ROWS[layer:]:   # each layer from the one before, already filled
+            parents = JOINT_PARENT[rows]
+            cam[rows] = cam[parents] + (self._last[rows] - self._last[parents])
         out[:] = crop.to_crop(cam)
         degraded.append(f"layers_from_last_pose:{layer}-3")
         return True
@@ -590,7 +591,7 @@ class Holi(Estimator):
 
     def _pose(self, x: np.ndarray, lat: dict[str, float]) -> np.ndarray:
         t = time.perf_counter()
-        j = self._run("holi", x)[0].reshape(21, 3).astype(np.float64)
+        j = self._run("holi", x)[0].reshape(N_JOINTS, 3).astype(np.float64)
         _timed(lat, "holistic", t)
         return j
 
@@ -602,13 +603,13 @@ class HoliSA(Estimator):
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         c = self.models.manifest["lambda_crop"]
-        self._lam = np.empty((21, 48, c, c), dtype=np.float32)
-        self._A21 = np.empty((21, 2, 3))
+        self._lam = np.empty((N_JOINTS, 48, c, c), dtype=np.float32)
+        self._A21 = np.empty((N_JOINTS, 2, 3))
 
     def _pose(self, x: np.ndarray, lat: dict[str, float]) -> np.ndarray:
         t = time.perf_counter()
         j, lam = self._run("holi", x)
-        s = j.reshape(21, 3).astype(np.float64)
+        s = j.reshape(N_JOINTS, 3).astype(np.float64)
         t = _timed(lat, "holistic", t)
         b = self.models.b["holi_sa.ref"]
         attend(lam, float(in_plane_angle(s[0, :2], s[3, :2])), s, b, 0.0, self._A21, self._lam, 0)
@@ -633,7 +634,7 @@ class HoliDerot(Estimator):
         A = attention_matrix(np.array([np.arctan2(cs[1], cs[0])]), np.zeros((1, 2)), 1.0)
         warp(np.ascontiguousarray(x, dtype=np.float32), np.zeros(1, dtype=np.int64), A, 1.0, self._derot)
         t = _timed(lat, "rotation", t)
-        j = self._run("holi_derot.pose", self._derot)[0].reshape(21, 3).astype(np.float64)
+        j = self._run("holi_derot.pose", self._derot)[0].reshape(N_JOINTS, 3).astype(np.float64)
         out = from_attention(A[0], j)
         _timed(lat, "holistic", t)
         return out
@@ -719,9 +720,9 @@ class HybrHierSA(HierSA):
             self.pso.set_shape(self.shape.scaled(self.hand_scale))
 
     def _cut(self, layer: int, out: np.ndarray, crop: HandCrop, degraded: list[str]) -> bool:
-        for l in range(layer, 4):
+        for l in range(layer, len(LAYER_JOINTS)):
             if self._last_pose is not None:
-                self.pso.hold(l, self._last_pose[7 + 15 * (l - 1): 7 + 15 * l].reshape(5, 3)[:, :2].reshape(10))
+                self.pso.hold(l, self._last_pose[layer_slice(l)].reshape(5, 3)[:, :2].reshape(10))
             else:
                 self.pso.hold(l, np.zeros(10))
         degraded.append(f"layers_{'from_last_pose' if self._last_pose is not None else 'neutral'}:{layer}-3")

@@ -31,6 +31,7 @@ from hhpe.models.hand import (
     JOINT_NAMES,
     LAYER_JOINTS,
     N_FINGERS,
+    N_JOINTS,
     N_LAYERS,
     joint_index,
     reference_bone_lengths,
@@ -288,12 +289,12 @@ def evaluate(source_uri: str, variants: Sequence[str], *, frames: int | None = N
     truth_locator = HandLocator(LocateConfig(**{**DEFAULT_LOCATE.__dict__, "cube_mm": float(crop["cube_mm"])}),
                                 size=int(crop["size"]))
     labelled = n > 0 and src[0].joints_mm is not None
-    pred = {v: np.full((n, 21, 3), np.nan) for v in variants}
+    pred = {v: np.full((n, N_JOINTS, 3), np.nan) for v in variants}
     centres = {v: np.full((n, 3), np.nan) for v in variants}
     ms = {v: np.zeros(n) for v in variants}
     scale: dict[str, float] = {}
-    truth = np.full((n, 21, 3), np.nan)
-    hidden = np.zeros((n, 21), bool)
+    truth = np.full((n, N_JOINTS, 3), np.nan)
+    hidden = np.zeros((n, N_JOINTS), bool)
     # Frames drawn independently (the synthetic test sets): no frame's pose informs the next.
     t0 = time.time()
     for i in range(n):

@@ -52,7 +52,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from hhpe.models.camera import Intrinsics
-from hhpe.models.hand import DEFAULT_SHAPE, HAND_SIDES, POSE_DIM, fit_palm
+from hhpe.models.hand import DEFAULT_SHAPE, HAND_SIDES, N_JOINTS, POSE_DIM, fit_palm
 from hhpe.models.rotation import quat_to_matrix
 from hhpe.pipeline.pso import palm_scale
 from hhpe.pipeline.segment import DEFAULT_LOCATE, _crop_box, check_depth
@@ -248,8 +248,8 @@ class FitMeasure:
         self.maps = None
         check_depth(depth_mm, intrinsics)
         joints = np.asarray(joints_mm, dtype=np.float64)
-        if joints.shape != (21, 3):
-            raise FitError(f"joints_mm must be (21, 3) mm, got shape {joints.shape}")
+        if joints.shape != (N_JOINTS, 3):
+            raise FitError(f"joints_mm must be ({N_JOINTS}, 3) mm, got shape {joints.shape}")
         if hand not in HAND_SIDES:
             raise FitError(f"hand must be one of {', '.join(HAND_SIDES)}, got {hand!r}")
         bad = np.flatnonzero(~np.isfinite(joints).all(axis=1))

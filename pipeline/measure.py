@@ -1,6 +1,6 @@
 """What every measurement reports beside its numbers: one percentile summary and one machine description.
 
-The stream's summary, ``hhpe-bench``, ``hhpe-bench-estimator`` and ``hhpe-bench-sources`` all
+The stream's summary, ``hhpe-bench``, ``hhpe-bench estimator`` and ``hhpe-bench sources`` all
 summarise a series of times with :func:`percentiles_ms` (one key set, :data:`PERCENTILE_KEYS`) and
 describe the machine with :func:`machine` / :func:`machine_line`.
 """

@@ -49,7 +49,16 @@ import cv2
 import numpy as np
 
 from hhpe.models._numba import kernel
-from hhpe.models.hand import DEFAULT_SHAPE, LAYER_JOINTS, N_JOINTS, POSE_DIM, POSE_LIMITS, HandShape, layer_slice
+from hhpe.models.hand import (
+    DEFAULT_SHAPE,
+    LAYER_JOINTS,
+    LAYER_ROWS,
+    N_JOINTS,
+    POSE_DIM,
+    POSE_LIMITS,
+    HandShape,
+    layer_slice,
+)
 from hhpe.models.hand_kernels import _local_rotation, shape_arrays
 from hhpe.models.rotation import kabsch
 from hhpe.models.rotation_kernels import kabsch_nb, matrix_to_quat_nb, quat_to_matrix_nb
@@ -166,8 +175,6 @@ Swarm = namedtuple("Swarm", "cfg bounds Z X V PB PBE work vec")
 
 #: The first joint of each layer in the (N_JOINTS, 3) joints (a tuple the kernels index).
 _FIRST_JOINT = tuple(j[0] for j in LAYER_JOINTS)
-#: Each layer's joints, a slice of the (N_JOINTS, 3) joints.
-_LAYER_SLICE = tuple(slice(j[0], j[-1] + 1) for j in LAYER_JOINTS)
 #: Where each layer's φ begins in the (POSE_DIM,) pose (a tuple the kernels index).
 _FIRST_POSE = tuple(layer_slice(layer).start for layer in range(len(LAYER_JOINTS)))
 
@@ -896,7 +903,7 @@ class PartialPSO:
         Returns the layer's optimised joints (camera mm, a view). Layer 0 raises
         :class:`NoValidPose` for joints that admit no palm."""
         self._layer(layer, joints_mm, 0, generations)
-        return self.joints[_LAYER_SLICE[layer]]
+        return self.joints[LAYER_ROWS[layer]]
 
     def layer_crop(self, layer: int, joints_crop: np.ndarray, generations: int | None = None) -> np.ndarray:
         """:meth:`layer` with the CNN's joints and the result in the crop's coordinates (what
@@ -918,7 +925,7 @@ class PartialPSO:
         e.g. the last good pose's when the frame is over budget."""
         self._swarm.vec[0] = np.clip(angles, self._bounds[layer, 0], self._bounds[layer, 1])
         self._call(layer, self.joints[:5], 1, 0)
-        return self.joints[_LAYER_SLICE[layer]]
+        return self.joints[LAYER_ROWS[layer]]
 
     def angles(self, layer: int) -> np.ndarray:
         """(10,) (flex, abd) of each finger of ``layer`` in :attr:`pose`."""

@@ -182,3 +182,74 @@ def test_bench_estimator_times_stages_back_to_back_or_with_a_cameras_gaps(tmp_pa
     assert "layer3.onnx" in r["results"]["hier_sa"] and "hier_sa:" in capsys.readouterr().out
     assert bench_estimator_main(["--source", "replay:nyu", "--gap-ms", "-1"]) == 2
     assert "--gap-ms must be between 0 and 10000" in capsys.readouterr().err
+
+
+# -- the command: hhpe-bench, its subcommands, and their old names ------------------------------------
+
+#: Each subcommand and a flag it took under its old name (hhpe-bench-NAME).
+SUBCOMMAND_FLAGS = {"estimator": "--gap-ms", "stream": "--zmq-bind", "sources": "--nyu"}
+
+
+def test_hhpe_bench_lists_its_subcommands(capsys):
+    from hhpe.pipeline.cli.bench import bench_main
+
+    with pytest.raises(SystemExit) as e:
+        bench_main(["--help"])
+    out = capsys.readouterr().out
+    assert e.value.code == 0 and out.startswith("usage: hhpe-bench [-h]")
+    assert "--soak" in out   # the full run's options stay at the top
+    for name in SUBCOMMAND_FLAGS:
+        assert f"'hhpe-bench {name}'" in " ".join(out.split()), name
+
+
+@pytest.mark.parametrize("name", sorted(SUBCOMMAND_FLAGS))
+def test_each_subcommand_has_its_help_with_its_old_flags(name, capsys):
+    from hhpe.pipeline.cli.bench import bench_main
+
+    with pytest.raises(SystemExit) as e:
+        bench_main([name, "--help"])
+    out = capsys.readouterr().out
+    assert e.value.code == 0 and out.startswith(f"usage: hhpe-bench {name} [-h]"), out[:80]
+    assert SUBCOMMAND_FLAGS[name] in out and "--soak" not in out
+
+
+def test_hhpe_bench_sources_runs_under_its_new_name(tmp_path, capsys):
+    from hhpe.pipeline.cli.bench import bench_main
+
+    out = tmp_path / "sources.json"
+    assert bench_main(["sources", "--frames", "2", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    results = json.loads(out.read_text())["results"]
+    assert printed[0].split()[:2] == ["what", "frames/s"] and printed[-1].startswith("machine: ")
+    assert len(printed) == len(results) + 2   # a row per measurement
+    assert {"render synthetic:nyu (sequence)", "read replay:nyu (bundled clip, NYU format)"} <= set(results)
+    for what, r in results.items():
+        # 2 frames in the best of 3 repeats: frames/s and ms/frame are the same time, inverted.
+        assert r["frames"] == 2 and r["fps"] > 0, what
+        assert r["fps"] * r["ms_per_frame"] == pytest.approx(1000, rel=0.01), what
+        assert r["p50_ms"] <= r["p90_ms"], what
+
+
+def test_an_old_name_warns_once_and_runs_the_subcommand_under_that_name(capsys):
+    from hhpe.pipeline.cli.bench import bench_estimator_alias, bench_main
+
+    assert bench_estimator_alias(["--source", "replay:nyu", "--gap-ms", "-1"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err == ["hhpe-bench-estimator: deprecated, and gone in the next release: type 'hhpe-bench estimator' "
+                   "instead (the same options)",
+                   "hhpe-bench-estimator: error: --gap-ms must be between 0 and 10000, got -1.0"]
+    assert bench_main(["estimator", "--source", "replay:nyu", "--gap-ms", "-1"]) == 2   # the new name: no warning
+    assert capsys.readouterr().err.splitlines() == [
+        "hhpe-bench estimator: error: --gap-ms must be between 0 and 10000, got -1.0"]
+
+
+@pytest.mark.subprocess
+@pytest.mark.parametrize("name", sorted(SUBCOMMAND_FLAGS))
+def test_the_old_console_scripts_are_installed_and_warn(name):
+    old = shutil.which(f"hhpe-bench-{name}", path=str(Path(sys.executable).parent))
+    assert old is not None, f"hhpe-bench-{name} is not installed next to {sys.executable} (pip install -e .)"
+    p = subprocess.run([old, "--help"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and p.stdout.startswith(f"usage: hhpe-bench-{name} [-h]"), p.stderr
+    assert SUBCOMMAND_FLAGS[name] in p.stdout
+    assert p.stderr.splitlines() == [f"hhpe-bench-{name}: deprecated, and gone in the next release: type "
+                                     f"'hhpe-bench {name}' instead (the same options)"]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import textwrap
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import NamedTuple
@@ -39,7 +40,7 @@ def bench_main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] in SUBCOMMANDS:
         return SUBCOMMANDS[argv[0]].main(argv[1:], prog=f"hhpe-bench {argv[0]}")
-    p = argparse.ArgumentParser(prog="hhpe-bench", epilog=_SUBCOMMANDS_HELP, description=(
+    p = argparse.ArgumentParser(prog="hhpe-bench", epilog=_SUBCOMMANDS_HELP, formatter_class=_WholeNames, description=(
         "Measure the estimator (per-stage p50/p90/p99), the stream end to end (hhpe-stream --fast on a "
         "replay: latency, sustained fps, publish), cold start with an empty and a warm numba cache, peak "
         "RSS, and - a SPEED comparison only, random weights - the inference of the A2J, V2V-PoseNet and "
@@ -204,6 +205,14 @@ SUBCOMMANDS: dict[str, Subcommand] = {
 _SUBCOMMANDS_HELP = ("Subcommands, each with its own options (hhpe-bench SUBCOMMAND --help): "
                      + "; ".join(f"'hhpe-bench {name}': {s.what}" for name, s in SUBCOMMANDS.items())
                      + ". Without one, hhpe-bench runs the full benchmark with the options above.")
+
+
+class _WholeNames(argparse.HelpFormatter):
+    """argparse's help, its paragraphs wrapped at spaces only: ``hhpe-bench`` stays one word."""
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        return textwrap.fill(" ".join(text.split()), width, initial_indent=indent, subsequent_indent=indent,
+                             break_on_hyphens=False)
 
 
 def _deprecated(old: str, subcommand: str, argv: Sequence[str] | None) -> int:

@@ -19,8 +19,9 @@ from typing import NamedTuple
 import numpy as np
 
 from hhpe.pipeline.bench import DEFAULT_SOURCE, DEFAULT_VARIANTS, BenchError, run_bench, soak, table_text
+from hhpe.pipeline.bench_sources import run_benchmarks
 from hhpe.pipeline.cli import run_cli
-from hhpe.pipeline.measure import machine
+from hhpe.pipeline.measure import machine, machine_line, percentiles_ms
 
 # -- hhpe-bench ---------------------------------------------------------------------------------
 
@@ -125,9 +126,6 @@ def sources_main(argv: Sequence[str] | None = None, *, prog: str = "hhpe-bench s
     p.add_argument("--msra", metavar="ROOT", help="also time the MSRA reader on a real dataset")
 
     def main(args: argparse.Namespace) -> int:
-        from hhpe.pipeline.bench_sources import run_benchmarks
-        from hhpe.pipeline.measure import machine_line
-
         results = run_benchmarks(frames=args.frames, nyu=args.nyu, icvl=args.icvl, msra=args.msra)
         width = max(len(k) for k in results["results"])
         print(f"{'what':<{width}}  frames/s   ms/frame    p50 ms    p90 ms  (frames)")
@@ -160,7 +158,6 @@ def estimator_main(argv: Sequence[str] | None = None, *, prog: str = "hhpe-bench
     def main(args: argparse.Namespace) -> int:
         from hhpe.pipeline.bench import BenchError, stage_latencies
         from hhpe.pipeline.estimator import ModelSet, available_variants, create_estimator
-        from hhpe.pipeline.measure import percentiles_ms
         from hhpe.replay.sources import open_source
 
         if not (np.isfinite(args.gap_ms) and 0 <= args.gap_ms <= 10_000):

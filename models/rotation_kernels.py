@@ -86,4 +86,22 @@ def kabsch_nb(model, observed, R, t):
             t[i] -= Rt[i, j] * cm[j]
 
 
-__all__ = ["kabsch_nb", "matrix_to_quat_nb", "quat_to_matrix_nb"]
+@kernel(inline="always")
+def rodrigues_nb(wx, wy, wz, M):
+    """The rotation matrix exp([ω]×) of rotation vector ω = (wx, wy, wz) into ``M`` (3, 3); first
+    order below 1e-12 rad."""
+    th = math.sqrt(wx * wx + wy * wy + wz * wz)
+    if th < 1e-12:
+        M[0, 0], M[0, 1], M[0, 2] = 1.0, -wz, wy
+        M[1, 0], M[1, 1], M[1, 2] = wz, 1.0, -wx
+        M[2, 0], M[2, 1], M[2, 2] = -wy, wx, 1.0
+        return
+    kx, ky, kz = wx / th, wy / th, wz / th
+    c, s = math.cos(th), math.sin(th)
+    v = 1.0 - c
+    M[0, 0], M[0, 1], M[0, 2] = c + kx * kx * v, kx * ky * v - kz * s, kx * kz * v + ky * s
+    M[1, 0], M[1, 1], M[1, 2] = ky * kx * v + kz * s, c + ky * ky * v, ky * kz * v - kx * s
+    M[2, 0], M[2, 1], M[2, 2] = kz * kx * v - ky * s, kz * ky * v + kx * s, c + kz * kz * v
+
+
+__all__ = ["kabsch_nb", "matrix_to_quat_nb", "quat_to_matrix_nb", "rodrigues_nb"]

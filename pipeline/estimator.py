@@ -69,7 +69,17 @@ from typing import ClassVar
 import numpy as np
 
 from hhpe.models.camera import Intrinsics
-from hhpe.models.hand import DEFAULT_SHAPE, HAND_SIDES, JOINT_PARENT, LAYER_JOINTS, LAYER_ROWS, N_JOINTS, layer_slice
+from hhpe.models.hand import (
+    DEFAULT_SHAPE,
+    HAND_SIDES,
+    JOINT_PARENT,
+    LAYER_JOINTS,
+    LAYER_ROWS,
+    N_JOINTS,
+    HandShape,
+    layer_slice,
+)
+from hhpe.models.kinematic_fit import PoseFitter
 from hhpe.pipeline.attention import (
     CONTEXT,
     attend,
@@ -188,6 +198,11 @@ def _flag(v: str) -> bool:
 def _scale_option(v: str) -> float | str:
     return v if v == "auto" else float(v)
 
+
+#: Levenberg-Marquardt steps of ``hybr_hier_sa``'s whole-hand fits (models/kinematic_fit.py):
+#: 4 give most of what more would (tests/test_kinematic_fit.py shows the fit's gain), at half
+#: the time of 8.
+FIT_ITERS = 4
 
 #: What ``hhpe.pipeline.diagnostics`` adds to a spec; create_estimator says so when given one.
 DIAGNOSTIC_OPTIONS = ("oracle", "skip")
@@ -650,7 +665,7 @@ class HybrHierSA(HierSA):
 
     name = "hybr_hier_sa"
     options: ClassVar[dict[str, Callable[[str], object]]] = {**HierSA.options, "hand_scale": _scale_option,
-                                                             **PSO_OPTIONS}
+                                                             "fit": _flag, **PSO_OPTIONS}
 
     @classmethod
     def configure(cls, options: dict) -> dict:
@@ -660,11 +675,19 @@ class HybrHierSA(HierSA):
 
     def __init__(self, models: ModelSet | None = None, locate: LocateConfig = DEFAULT_LOCATE, *,
                  pso: PSOConfig = DEFAULT_PSO, hand_scale: float | str = 1.0, scale_frames: int = 30,
-                 hand: str = "right", cube_scale: float | str = 1.0) -> None:
+                 hand: str = "right", cube_scale: float | str = 1.0, fit: bool = True) -> None:
         super().__init__(models, locate, hand=hand, cube_scale=cube_scale)
         if not (hand_scale == "auto" or (isinstance(hand_scale, (int, float)) and 0.5 <= hand_scale <= 2.0)):
             raise VariantOptionError(f"hand_scale must be 'auto' or a number in [0.5, 2], got {hand_scale!r}")
         self.pso = PartialPSO(pso, self.shape)
+        #: the whole-hand fit to every layer's CNN joints after the last layer (None: off)
+        self.fitter = PoseFitter(self.shape, iters=FIT_ITERS) if fit else None
+        self._cnn_crop = np.zeros((N_JOINTS, 3))   # each layer's CNN joints, crop coordinates
+        self._target = np.zeros((N_JOINTS, 3))
+        #: the fit's joint weights when layers 0..l are placed: 1 for theirs, 0 for the rest
+        self._fit_weights = np.zeros((4, N_JOINTS))
+        for layer in range(4):
+            self._fit_weights[layer, :LAYER_ROWS[layer].stop] = 1.0
         self._auto_scale = hand_scale == "auto"
         self._scale_frames = int(scale_frames)
         self._fixed_scale = 1.0 if self._auto_scale else float(hand_scale)
@@ -678,7 +701,12 @@ class HybrHierSA(HierSA):
         self._last_pose: np.ndarray | None = None
         self._scales: list[float] = []
         self.hand_scale = self._fixed_scale
-        self.pso.set_shape(self.shape.scaled(self.hand_scale))
+        self._set_hand_shape(self.shape.scaled(self.hand_scale))
+
+    def _set_hand_shape(self, shape: HandShape) -> None:
+        self.pso.set_shape(shape)
+        if self.fitter is not None:
+            self.fitter.set_shape(shape)
 
     def _extras(self, posed: bool) -> dict:
         if not posed:
@@ -689,6 +717,7 @@ class HybrHierSA(HierSA):
     def _constrain(self, layer: int, joints_crop: np.ndarray, crop: HandCrop, lat: dict[str, float],
                    deadline: float | None, degraded: list[str]) -> np.ndarray:
         t = time.perf_counter()
+        self._cnn_crop[LAYER_JOINTS[layer], :] = joints_crop
         if layer == 0:
             self.pso.set_previous(self._prev_pose)
             self.pso.observe(crop)
@@ -704,6 +733,8 @@ class HybrHierSA(HierSA):
         if layer == 0 and self._auto_scale and len(self._scales) < self._scale_frames:
             self._observe_scale(crop.to_camera(joints_crop))
         out = self.pso.layer_crop(layer, joints_crop, generations=g)
+        if self.fitter is not None and layer in (1, 2):
+            out = self._fit_hand(layer, crop)
         took = (time.perf_counter() - t) * 1e3
         lat[f"pso.layer{layer}"] = took
         lat["pso"] += took
@@ -711,13 +742,28 @@ class HybrHierSA(HierSA):
             self._gen_ms[layer] = 0.9 * self._gen_ms[layer] + 0.1 * took / g
         return out
 
+    def _fit_hand(self, layer: int, crop: HandCrop) -> np.ndarray:
+        """Layers 0..``layer`` of the hand fitted at once to their CNN joints, from the PSO's pose
+        (:mod:`hhpe.models.kinematic_fit`), and made the PSO's chain: placing each layer on the
+        last carries a parent's errors into its children, the fit shares them out. Returns the
+        fitted joints of ``layer`` in crop coordinates (what the next layer crops around)."""
+        rows = LAYER_ROWS[layer]
+        n = rows.stop
+        target = crop.to_camera(self._cnn_crop[:n])
+        if not np.all(np.isfinite(target)):
+            return crop.to_crop(self.pso.joints[rows])
+        self._target[:n] = target
+        pose, _, _ = self.fitter.fit(self._target, self.pso.pose, self._fit_weights[layer])
+        self.pso.sync(pose, layer)
+        return crop.to_crop(self.pso.joints[rows])
+
     def _observe_scale(self, palm_cnn: np.ndarray) -> None:
         if not np.all(np.isfinite(palm_cnn)):
             return
         self._scales.append(palm_scale(self.shape.palm, palm_cnn))
         if len(self._scales) == self._scale_frames:
             self.hand_scale = float(np.clip(np.median(self._scales), 0.7, 1.4))
-            self.pso.set_shape(self.shape.scaled(self.hand_scale))
+            self._set_hand_shape(self.shape.scaled(self.hand_scale))
 
     def _cut(self, layer: int, out: np.ndarray, crop: HandCrop, degraded: list[str]) -> bool:
         for l in range(layer, len(LAYER_JOINTS)):
@@ -729,6 +775,8 @@ class HybrHierSA(HierSA):
         return True
 
     def _finish(self, out_crop: np.ndarray, crop: HandCrop, cut: bool) -> np.ndarray:
+        if self.fitter is not None and not cut:
+            self._fit_hand(3, crop)
         joints = self.pso.joints.copy()
         if not cut:
             self._last = joints

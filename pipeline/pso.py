@@ -61,7 +61,7 @@ from hhpe.models.hand import (
 )
 from hhpe.models.hand_kernels import _local_rotation, shape_arrays
 from hhpe.models.rotation import kabsch
-from hhpe.models.rotation_kernels import kabsch_nb, matrix_to_quat_nb, quat_to_matrix_nb
+from hhpe.models.rotation_kernels import kabsch_nb, matrix_to_quat_nb, quat_to_matrix_nb, rodrigues_nb
 from hhpe.pipeline.segment import HandCrop
 from hhpe.replay.errors import HhpeError
 
@@ -192,22 +192,6 @@ def _hash_uniform(c):
     x = (x * 0x846CA68B) & 0xFFFFFFFF
     x ^= x >> 16
     return x * 2.3283064365386963e-10
-
-
-@kernel(inline="always")
-def _rodrigues(wx, wy, wz, M):
-    th = math.sqrt(wx * wx + wy * wy + wz * wz)
-    if th < 1e-12:
-        M[0, 0], M[0, 1], M[0, 2] = 1.0, -wz, wy
-        M[1, 0], M[1, 1], M[1, 2] = wz, 1.0, -wx
-        M[2, 0], M[2, 1], M[2, 2] = -wy, wx, 1.0
-        return
-    kx, ky, kz = wx / th, wy / th, wz / th
-    c, s = math.cos(th), math.sin(th)
-    v = 1.0 - c
-    M[0, 0], M[0, 1], M[0, 2] = c + kx * kx * v, kx * ky * v - kz * s, kx * kz * v + ky * s
-    M[1, 0], M[1, 1], M[1, 2] = ky * kx * v + kz * s, c + ky * ky * v, ky * kz * v - kx * s
-    M[2, 0], M[2, 1], M[2, 2] = kz * kx * v - ky * s, kz * ky * v + kx * s, c + kz * kz * v
 
 
 @kernel(inline="always")
@@ -506,7 +490,7 @@ def _commit(layer, x, chain, hand):
     T = np.empty((3, 3))
     L = np.empty((3, 3))
     if layer == 0:
-        _rodrigues(x[0], x[1], x[2], M)
+        rodrigues_nb(x[0], x[1], x[2], M)
         for i in range(3):
             for j in range(3):
                 T[i, j] = R0[i, 0] * M[0, j] + R0[i, 1] * M[1, j] + R0[i, 2] * M[2, j]
@@ -542,6 +526,25 @@ def _commit(layer, x, chain, hand):
                 F[f, i, j] = T[i, j]
             P[f, i] = P[f, i] + b * F[f, i, 1]
             out_joints[_FIRST_JOINT[layer] + f, i] = P[f, i]
+
+
+@kernel
+def _sync(layer, pose, chain, hand, x):
+    """The chain of layers 0..``layer`` made that of ``pose`` (e.g. a whole-hand fit's): R0, t0,
+    the joints, and each finger's frame and joint at ``layer``. ``chain`` and ``hand`` as plain
+    tuples (see :func:`run_layer`)."""
+    chain, hand = Chain(*chain), Hand(*hand)
+    quat_to_matrix_nb(pose[0], pose[1], pose[2], pose[3], chain.R0)
+    for i in range(3):
+        chain.t0[i] = pose[4 + i]
+    for k in range(10):
+        x[k] = 0.0
+    _commit(0, x, chain, hand)
+    for l in range(1, layer + 1):
+        for f in range(5):
+            x[2 * f] = pose[_FIRST_POSE[l] + 3 * f]
+            x[2 * f + 1] = pose[_FIRST_POSE[l] + 3 * f + 1]
+        _commit(l, x, chain, hand)
 
 
 # Status codes of run_layer.
@@ -793,6 +796,7 @@ class PartialPSO:
         self.set_shape(shape)
         N = c.particles
         self._out_crop = np.empty((2, 6, 3))
+        self._x10 = np.zeros(10)
         obs = np.zeros(1, dtype=OBS_DTYPE)
         obs[0]["zc"] = obs[0]["r"] = 1.0
         self._seen = Seen(obs=obs, bmap=np.zeros(4, dtype=np.float32), front=np.full(4, -np.inf, dtype=np.float32),
@@ -925,6 +929,13 @@ class PartialPSO:
         e.g. the last good pose's when the frame is over budget."""
         self._swarm.vec[0] = np.clip(angles, self._bounds[layer, 0], self._bounds[layer, 1])
         self._call(layer, self.joints[:5], 1, 0)
+        return self.joints[LAYER_ROWS[layer]]
+
+    def sync(self, pose: np.ndarray, layer: int) -> np.ndarray:
+        """Make layers 0..``layer`` of the chain those of ``pose`` (52,), angles within their
+        limits (a whole-hand fit's), so the next layer's swarm starts from it. Returns the
+        joints of ``layer`` (camera mm, a view)."""
+        _sync(layer, np.ascontiguousarray(pose, dtype=np.float64), tuple(self._chain), tuple(self._hand), self._x10)
         return self.joints[LAYER_ROWS[layer]]
 
     def angles(self, layer: int) -> np.ndarray:

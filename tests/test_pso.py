@@ -376,3 +376,19 @@ def test_collision_term_penalises_fingers_through_each_other(clean_samples):
         pso.layer(0, truth[:6], generations=0)
     assert on.energy_of(1, crossed) < 0.5 * off.energy_of(1, crossed)
     assert on.energy_of(1, spread) == pytest.approx(off.energy_of(1, spread))
+
+
+def test_the_chain_follows_a_synced_pose_and_the_next_layer_builds_on_it(clean_samples):
+    """After ``sync(pose, 1)`` (a whole-hand fit's pose) the PSO's joints of layers 0..1 are the
+    pose's, and a layer 2 held at the pose's own angles gives the pose's layer-2 joints."""
+    from hhpe.models.hand import LAYER_ROWS, clamp_pose, inverse_kinematics
+
+    _, crop, truth = clean_samples[0]
+    pso = PartialPSO()
+    pso.observe(crop)
+    pose = clamp_pose(inverse_kinematics(truth, pso.shape))
+    expected = forward_kinematics(pose, pso.shape)
+    pso.sync(pose, 1)
+    np.testing.assert_allclose(pso.joints[:LAYER_ROWS[1].stop], expected[:LAYER_ROWS[1].stop], atol=1e-9)
+    pso.hold(2, pose[22:37].reshape(5, 3)[:, :2].reshape(10))
+    np.testing.assert_allclose(pso.joints[LAYER_ROWS[2]], expected[LAYER_ROWS[2]], atol=1e-9)

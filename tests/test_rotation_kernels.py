@@ -54,3 +54,18 @@ def test_kabsch_agrees_and_recovers_rigid_transforms():
     kabsch_nb(model, model * [-1, 1, 1], R2, t2)                   # a mirror image: still a proper rotation
     assert np.isclose(np.linalg.det(R2), 1.0)
     np.testing.assert_allclose(R2, kabsch(model, model * [-1, 1, 1])[0], atol=1e-9)
+
+
+def test_rodrigues_is_the_axis_angle_rotation():
+    """exp([ω]×) turns by |ω| about ω/|ω|: the quaternion of that axis and angle gives the same
+    matrix; a rotation vector of zero is the identity."""
+    from hhpe.models.rotation import quat_from_axis_angle
+    from hhpe.models.rotation_kernels import rodrigues_nb
+
+    rng = np.random.default_rng(12)
+    M = np.empty((3, 3))
+    for w in np.concatenate([rng.normal(0, 1.2, (50, 3)), [[0.0, 0.0, 0.0], [1e-13, 0.0, 0.0]]]):
+        rodrigues_nb(w[0], w[1], w[2], M)
+        angle = np.linalg.norm(w)
+        axis = w / angle if angle > 0 else np.array([1.0, 0.0, 0.0])
+        np.testing.assert_allclose(M, quat_to_matrix(quat_from_axis_angle(axis, angle)), atol=1e-12)

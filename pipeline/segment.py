@@ -105,6 +105,11 @@ class LocateConfig:
     convex_ratio: float = 20.0   # not convex: outline²/area of a disc (the factor convex_factor) ...
     hand_ratio: float = 80.0     # ... and of an open hand (the factor 1); linear between, clipped
     convex_factor: float = 0.3
+    # A hand at the end of its arm (module docstring, 3.): the near part's mean farther than this
+    # from the near part's far end is on the arm (a palm's centre is 100-130 mm from the fingertips
+    # of an adult hand, up to ~160 for the biggest) ...
+    arm_reach_mm: float = 160.0
+    hand_reach_mm: float = 120.0   # ... and the hand is then the near part within this of that end
     # Tracking (module docstring, 2.): a stream looks near the last frame's hand first.
     track: bool = True
     track_radius_mm: float = 100.0  # how far the hand's centre moves between frames (3 m/s at 30 fps)
@@ -118,7 +123,7 @@ DEFAULT_LOCATE = LocateConfig()
 #: Depth bins of the seed order, mm.
 BIN_MM = 10.0
 #: What ``HandLocator.last_info`` holds, in this order (the chosen blob; ``blobs``: candidates scored).
-INFO_FIELDS = ("score", "near_area_cm2", "free", "z_near_mm", "tracked", "pixels", "area_cm2", "blobs")
+INFO_FIELDS = ("score", "near_area_cm2", "free", "z_near_mm", "tracked", "pixels", "area_cm2", "blobs", "arm")
 
 
 @kernel
@@ -170,8 +175,8 @@ def _solid_order(depth, z_min, z_max, cont, step, solid_fraction, label, seed_bi
 
 #: Columns of the candidate table (one row per blob that passes the gates, in sweep order; ``_M``: its
 #: near part's grid pixels).
-_X, _Y, _Z, _ZNEAR, _N, _AREA, _NEAR, _EDGE, _CUT, _SCORE, _M = range(11)
-_CANDIDATE_COLUMNS = 11
+_X, _Y, _Z, _ZNEAR, _N, _AREA, _NEAR, _EDGE, _CUT, _SCORE, _M, _K = range(12)
+_CANDIDATE_COLUMNS = 12
 
 
 @kernel(inline="always")
@@ -189,13 +194,14 @@ def _neighbour(v, u, q):
 @kernel
 def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min_support, min_pixels,
             max_area_mm2, cube_half, iters, solid_fraction, hand_area_mm2, depth_scale, convex_ratio,
-            hand_ratio, convex_factor, tracking, last,
-            track_radius, track_min_score, track_share, label, seed_bin, queue, order, bins, table, out, info):
+            hand_ratio, convex_factor, arm_reach, hand_reach, tracking, last,
+            track_radius, track_min_score, track_share, label, seed_bin, queue, order, bins, table, keep, out, info):
     """Centre (x, y, z) mm of the best-scoring hand into ``out``; returns its grid pixels (0: none).
 
     ``last`` (3,) mm: the hand's centre in the previous frame, used when ``tracking``. ``table``
-    (R, _CANDIDATE_COLUMNS): scratch, a row per candidate blob. ``info`` (len(INFO_FIELDS),)
-    describes the chosen one."""
+    (R, _CANDIDATE_COLUMNS): scratch, a row per candidate blob; ``keep`` (gh·gw,) int8 scratch, per
+    blob whether the refinement may take its pixels. ``info`` (len(INFO_FIELDS),) describes the chosen
+    one."""
     H, W = depth.shape
     gh, gw = (H + step - 1) // step, (W + step - 1) // step
     nbins = bins.shape[1] - 1
@@ -247,6 +253,9 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
             n = tail
             area *= cell_mm2
             near_area *= cell_mm2
+            # Fragments too small to be judged on their own (a finger cut off, speckle) may join the
+            # hand's refinement; a blob big enough to be a thing of its own (a candidate, a body) may not.
+            keep[k] = 1 if n < min_pixels else 0
             if n < min_pixels or m == 0 or area > max_area_mm2:
                 k += 1
                 continue
@@ -276,7 +285,7 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
             t = table[rows]
             t[_X], t[_Y], t[_Z] = sx / m, sy / m, sz / m
             t[_ZNEAR], t[_N], t[_AREA], t[_NEAR], t[_EDGE], t[_CUT] = z_near, n, area, near_area, edge, cut
-            t[_M] = m
+            t[_M], t[_K] = m, k
             rows += 1
             k += 1
     # Score every candidate: near-part area (up to a hand's) × how freely it ends × how near it is.
@@ -321,6 +330,24 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
     info[3], info[4], info[5], info[6] = r[_ZNEAR], 1.0 if tracked else 0.0, r[_N], w[_AREA] / 100.0
     n_out = int(r[_N])
     z_com = r[_ZNEAR] + com_band
+    # The refinement takes the winner, the piece that gives the centre and the smaller pieces in
+    # the cube (fingers cut off), never another thing big enough to be judged on its own (a head,
+    # a cup beside the hand, the body behind it).
+    keep[int(w[_K])] = 1
+    keep[int(r[_K])] = 1
+    for j in range(rows):
+        q = table[j]
+        if abs(q[_X] - w[_X]) <= cube_half and abs(q[_Y] - w[_Y]) <= cube_half and \
+                abs(q[_Z] - w[_Z]) <= cube_half and q[_NEAR] < hand_area_mm2:
+            keep[int(q[_K])] = 1
+    # A hand is at the end of its arm: when the near part's mean lies farther than ``arm_reach`` from
+    # the near part's far end (the cell farthest, along the blob, from where it is cut: the arm going
+    # on behind the near part, the image border), the mean is on the arm; the hand is the near part
+    # within ``hand_reach`` of that end.
+    arm = _arm_end(depth, fx, fy, cx, cy, step, cont, int(r[_K]), z_com, label, seed_bin, queue, out, arm_reach,
+                   hand_reach)
+    info[8] = 1.0 if arm else 0.0
+    end_x, end_y, end_z = out[3], out[4], out[5]
     # Refine: mean of the valid pixels inside the cube around the centre (every other pixel).
     for _ in range(iters):
         zc = out[2]
@@ -339,9 +366,14 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
                 d = float(depth[v, u])
                 if d <= 0 or abs(d - zc) > cube_half or d >= z_com:
                     continue
+                lab = label[v // step, u // step]
+                if lab >= 0 and keep[lab] == 0:
+                    continue
                 x = (u - cx) * d / fx
                 y = (v - cy) * d / fy
                 if abs(x - out[0]) > cube_half or abs(y - out[1]) > cube_half:
+                    continue
+                if arm and (x - end_x) ** 2 + (y - end_y) ** 2 + (d - end_z) ** 2 > arm_reach * arm_reach:
                     continue
                 n += 1
                 sx += x
@@ -351,6 +383,77 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
             break
         out[0], out[1], out[2] = sx / n, sy / n, sz / n
     return n_out
+
+
+@kernel
+def _arm_end(depth, fx, fy, cx, cy, step, cont, k, z_com, label, hops, queue, out, arm_reach, hand_reach):
+    """Move ``out[:3]`` (blob ``k``'s near-part mean, mm) onto the hand when it lies on the arm.
+
+    The near part (cells of ``label == k`` nearer than ``z_com``) is walked breadth first from
+    where it is cut (a cell beside the image border, or beside a depth-continuous surface outside
+    the near part: the arm going on, a body it touches). Its far end is the cell most steps away.
+    When the mean lies farther than ``arm_reach`` mm from that end, ``out[:3]`` becomes the mean of
+    the near part within ``hand_reach`` mm of it and True is returned; ``out[3:6]`` holds the end.
+    A near part that is nowhere cut, or whose mean is near its end, is left as it is (False).
+    ``hops`` (gh, gw) int32 and ``queue`` (gh·gw, 2) are scratch."""
+    gh, gw = label.shape
+    for gv in range(gh):
+        for gu in range(gw):
+            inside = label[gv, gu] == k and float(depth[gv * step, gu * step]) < z_com
+            hops[gv, gu] = -1 if inside else -2
+    tail = 0
+    for gv in range(gh):
+        for gu in range(gw):
+            if hops[gv, gu] != -1:
+                continue
+            dv = float(depth[gv * step, gu * step])
+            for q in range(4):
+                nv, nu = _neighbour(gv, gu, q)
+                if nv < 0 or nv >= gh or nu < 0 or nu >= gw:
+                    cut = True
+                else:
+                    dn = float(depth[nv * step, nu * step])
+                    cut = hops[nv, nu] == -2 and dn > 0 and abs(dn - dv) <= cont
+                if cut:
+                    hops[gv, gu] = 0
+                    queue[tail, 0], queue[tail, 1] = gv, gu
+                    tail += 1
+                    break
+    if tail == 0:
+        return False
+    head = 0
+    far = 0
+    while head < tail:
+        v, u = queue[head, 0], queue[head, 1]
+        far = head
+        head += 1
+        for q in range(4):
+            nv, nu = _neighbour(v, u, q)
+            if 0 <= nv < gh and 0 <= nu < gw and hops[nv, nu] == -1:
+                hops[nv, nu] = hops[v, u] + 1
+                queue[tail, 0], queue[tail, 1] = nv, nu
+                tail += 1
+    v, u = queue[far, 0], queue[far, 1]
+    d = float(depth[v * step, u * step])
+    ex, ey, ez = (u * step - cx) * d / fx, (v * step - cy) * d / fy, d
+    out[3], out[4], out[5] = ex, ey, ez
+    if (out[0] - ex) ** 2 + (out[1] - ey) ** 2 + (out[2] - ez) ** 2 <= arm_reach * arm_reach:
+        return False
+    n = 0
+    sx = sy = sz = 0.0
+    for gv in range(gh):
+        for gu in range(gw):
+            if hops[gv, gu] == -2:
+                continue
+            d = float(depth[gv * step, gu * step])
+            x, y = (gu * step - cx) * d / fx, (gv * step - cy) * d / fy
+            if (x - ex) ** 2 + (y - ey) ** 2 + (d - ez) ** 2 <= hand_reach * hand_reach:
+                n += 1
+                sx += x
+                sy += y
+                sz += d
+    out[0], out[1], out[2] = sx / n, sy / n, sz / n     # n >= 1: the end itself
+    return True
 
 
 @kernel
@@ -443,7 +546,8 @@ class HandLocator:
         nbins = int((config.z_max_mm - config.z_min_mm) / BIN_MM) + 1
         self._bins = np.zeros((3, nbins + 1), dtype=np.int64)
         self._table = np.zeros((1, _CANDIDATE_COLUMNS))
-        self._out = np.zeros(3)
+        self._keep = np.zeros(1, dtype=np.int8)
+        self._out = np.zeros(6)
         self._info = np.zeros(len(INFO_FIELDS))
         self._last = np.zeros(3)
         self._has_last = False
@@ -475,15 +579,16 @@ class HandLocator:
             self._queue = np.zeros((gh * gw, 2), dtype=np.int64)
             self._order = np.zeros(gh * gw, dtype=np.int64)
             self._table = np.zeros((gh * gw // max(c.min_pixels, 1) + 1, _CANDIDATE_COLUMNS))
+            self._keep = np.zeros(gh * gw + 1, dtype=np.int8)
         K = intrinsics
         tracking = c.track and self._has_last
         n = _locate(depth_mm, K.fx, K.fy, K.cx, K.cy, c.z_min_mm, c.z_max_mm, c.band_mm, c.com_band_mm,
                     c.continuity_mm, c.step, c.min_support, c.min_pixels, c.max_area_m2 * 1e6, c.cube_mm / 2,
                     c.refine_iters, c.solid_fraction, c.hand_area_cm2 * 100.0, c.depth_scale_mm, c.convex_ratio,
-                    c.hand_ratio, c.convex_factor, tracking,
+                    c.hand_ratio, c.convex_factor, c.arm_reach_mm, c.hand_reach_mm, tracking,
                     self._last, c.track_radius_mm, c.track_min_score, c.track_share, self._label, self._seed_bin,
-                    self._queue, self._order, self._bins, self._table, self._out, self._info)
-        centre = self._out
+                    self._queue, self._order, self._bins, self._table, self._keep, self._out, self._info)
+        centre = self._out[:3]
         if n == 0 or not np.all(np.isfinite(centre)) or centre[2] <= 0:
             self._has_last = False
             return None

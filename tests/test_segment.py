@@ -151,3 +151,61 @@ def test_a_ball_beside_the_hand_loses_to_the_hand():
     flat = HandLocator(LocateConfig(track=False, convex_factor=1.0))
     uv = NYU_KINECT.project(flat.locate(depth, NYU_KINECT)[None])[0]
     assert np.hypot(uv[0] - 450, uv[1] - 290) < 40, uv
+
+
+def _open_hand(depth: np.ndarray, z: int, *, u0: int, v0: int) -> None:
+    """Paint an upright open hand at depth ``z`` (~1 mm a pixel at 600 mm): a 90 x 80 px palm whose
+    top-left corner is (u0, v0), four fingers 14 px wide and 70 px long above it, a thumb sideways."""
+    depth[v0:v0 + 90, u0:u0 + 80] = z
+    for k in range(4):
+        depth[v0 - 70:v0, u0 + 2 + 19 * k: u0 + 16 + 19 * k] = z
+    depth[v0 + 30:v0 + 50, u0 + 80:u0 + 130] = z
+
+
+def test_the_centre_is_not_pulled_onto_another_thing_in_the_cube():
+    # An open hand and, 60 mm behind it (a depth jump: another blob) and overlapping its cube, a
+    # head-sized disc. The hand wins the score, but the refinement used to take every pixel of the
+    # cube within 120 mm of the hand's depth, the disc included, and the centre slid onto the disc.
+    depth = np.zeros((480, 640), np.uint16)
+    v, u = np.mgrid[:480, :640]
+    depth[(v - 300) ** 2 + (u - 310) ** 2 <= 75 ** 2] = 660
+    _open_hand(depth, 600, u0=120, v0=250)
+    hand = depth == 600
+    loc = HandLocator(LocateConfig(track=False))
+    uv = NYU_KINECT.project(loc.locate(depth, NYU_KINECT)[None])[0]
+    hu, hv = u[hand].mean(), v[hand].mean()
+    # What the old refinement averaged: everything valid within ±150 mm (~150 px) of the hand.
+    near = (depth > 0) & (np.abs(u - hu) < 150) & (np.abs(v - hv) < 150)
+    assert u[near].mean() - hu > 50
+    assert np.hypot(uv[0] - hu, uv[1] - hv) < 25, (uv, hu, hv)
+
+
+def test_a_hand_at_the_end_of_a_long_arm_is_found_at_the_end():
+    # A forearm lying sideways across the view at the hand's depth, from the image border to an
+    # open hand: the near part is mostly arm and its mean lies on the arm, ~170 mm from the palm.
+    # Walked from where the blob is cut (the border), the hand is its far end.
+    depth = np.zeros((480, 640), np.uint16)
+    depth[255:325, 0:400] = 600                          # the forearm, 70 px (~70 mm) wide
+    _open_hand(depth, 600, u0=400, v0=240)
+    palm_u, palm_v = 440, 285
+    loc = HandLocator(LocateConfig(track=False))
+    uv = NYU_KINECT.project(loc.locate(depth, NYU_KINECT)[None])[0]
+    assert loc.last_info["arm"] == 1.0
+    assert np.hypot(uv[0] - palm_u, uv[1] - palm_v) < 60, uv
+    # Without the rule, the centre stays on the arm: the test sees the rule at work.
+    off = HandLocator(LocateConfig(track=False, arm_reach_mm=1e9))
+    uv = NYU_KINECT.project(off.locate(depth, NYU_KINECT)[None])[0]
+    assert off.last_info["arm"] == 0.0 and palm_u - uv[0] > 120, uv
+
+
+def test_a_raised_hand_is_not_taken_for_an_arm():
+    # An open hand whose forearm goes away from the camera: the near part is cut where the arm
+    # leaves it, but its mean is within a hand's reach of its far end; the rule leaves it.
+    depth = np.zeros((480, 640), np.uint16)
+    _open_hand(depth, 600, u0=280, v0=200)
+    ramp = np.linspace(600, 1000, 190).astype(np.uint16)
+    depth[290:480, 290:350] = ramp[:, None]               # the forearm, receding to 1 m
+    loc = HandLocator(LocateConfig(track=False))
+    uv = NYU_KINECT.project(loc.locate(depth, NYU_KINECT)[None])[0]
+    assert loc.last_info["arm"] == 0.0
+    assert np.hypot(uv[0] - 320, uv[1] - 245) < 40, uv

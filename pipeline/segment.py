@@ -109,7 +109,9 @@ class LocateConfig:
     # from the near part's far end is on the arm (a palm's centre is 100-130 mm from the fingertips
     # of an adult hand, up to ~160 for the biggest) ...
     arm_reach_mm: float = 160.0
-    hand_reach_mm: float = 120.0   # ... and the hand is then the near part within this of that end
+    hand_reach_mm: float = 120.0   # ... and the hand is then the near part within this of that end;
+    wrist_reach_mm: float = 240.0  # the refinement after that stays within this of the end (the hand and
+    #                                its wrist, as the cube holds them when the arm is not in the near part)
     # Tracking (module docstring, 2.): a stream looks near the last frame's hand first.
     track: bool = True
     track_radius_mm: float = 100.0  # how far the hand's centre moves between frames (3 m/s at 30 fps)
@@ -194,7 +196,7 @@ def _neighbour(v, u, q):
 @kernel
 def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min_support, min_pixels,
             max_area_mm2, cube_half, iters, solid_fraction, hand_area_mm2, depth_scale, convex_ratio,
-            hand_ratio, convex_factor, arm_reach, hand_reach, tracking, last,
+            hand_ratio, convex_factor, arm_reach, hand_reach, wrist_reach, tracking, last,
             track_radius, track_min_score, track_share, label, seed_bin, queue, order, bins, table, keep, out, info):
     """Centre (x, y, z) mm of the best-scoring hand into ``out``; returns its grid pixels (0: none).
 
@@ -373,7 +375,7 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
                 y = (v - cy) * d / fy
                 if abs(x - out[0]) > cube_half or abs(y - out[1]) > cube_half:
                     continue
-                if arm and (x - end_x) ** 2 + (y - end_y) ** 2 + (d - end_z) ** 2 > arm_reach * arm_reach:
+                if arm and (x - end_x) ** 2 + (y - end_y) ** 2 + (d - end_z) ** 2 > wrist_reach * wrist_reach:
                     continue
                 n += 1
                 sx += x
@@ -585,7 +587,7 @@ class HandLocator:
         n = _locate(depth_mm, K.fx, K.fy, K.cx, K.cy, c.z_min_mm, c.z_max_mm, c.band_mm, c.com_band_mm,
                     c.continuity_mm, c.step, c.min_support, c.min_pixels, c.max_area_m2 * 1e6, c.cube_mm / 2,
                     c.refine_iters, c.solid_fraction, c.hand_area_cm2 * 100.0, c.depth_scale_mm, c.convex_ratio,
-                    c.hand_ratio, c.convex_factor, c.arm_reach_mm, c.hand_reach_mm, tracking,
+                    c.hand_ratio, c.convex_factor, c.arm_reach_mm, c.hand_reach_mm, c.wrist_reach_mm, tracking,
                     self._last, c.track_radius_mm, c.track_min_score, c.track_share, self._label, self._seed_bin,
                     self._queue, self._order, self._bins, self._table, self._keep, self._out, self._info)
         centre = self._out[:3]

@@ -103,7 +103,7 @@ class LocateConfig:
     #                              a smaller blob scores in proportion (speckle: a few cm²)
     depth_scale_mm: float = 150.0  # nearness: the score falls by 1/e per this much behind the nearest blob
     convex_ratio: float = 20.0   # not convex: outline²/area of a disc (the factor convex_factor) ...
-    hand_ratio: float = 80.0     # ... and of an open hand (the factor 1); linear between, clipped
+    hand_ratio: float = 60.0     # ... and of an open hand (the factor 1); linear between, clipped
     convex_factor: float = 0.3
     # A hand at the end of its arm (module docstring, 3.): the near part's mean farther than this
     # from the near part's far end is on the arm (a palm's centre is 100-130 mm from the fingertips
@@ -177,8 +177,8 @@ def _solid_order(depth, z_min, z_max, cont, step, solid_fraction, label, seed_bi
 
 #: Columns of the candidate table (one row per blob that passes the gates, in sweep order; ``_M``: its
 #: near part's grid pixels).
-_X, _Y, _Z, _ZNEAR, _N, _AREA, _NEAR, _EDGE, _CUT, _SCORE, _M, _K = range(12)
-_CANDIDATE_COLUMNS = 12
+_X, _Y, _Z, _ZNEAR, _N, _AREA, _NEAR, _EDGE, _CUT, _SCORE, _M, _K, _V0, _V1, _U0, _U1 = range(16)
+_CANDIDATE_COLUMNS = 16
 
 
 @kernel(inline="always")
@@ -228,6 +228,7 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
             queue[0, 0], queue[0, 1] = sv, su
             label[sv, su] = k
             m = 0
+            bv0, bv1, bu0, bu1 = gh, -1, gw, -1
             sx = sy = sz = 0.0
             area = near_area = 0.0
             while head < tail:
@@ -237,6 +238,7 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
                 area += dv * dv
                 if dv < z_com:
                     m += 1
+                    bv0, bv1, bu0, bu1 = min(bv0, v), max(bv1, v), min(bu0, u), max(bu1, u)
                     sx += (u * step - cx) * dv / fx
                     sy += (v * step - cy) * dv / fy
                     sz += dv
@@ -288,6 +290,7 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
             t[_X], t[_Y], t[_Z] = sx / m, sy / m, sz / m
             t[_ZNEAR], t[_N], t[_AREA], t[_NEAR], t[_EDGE], t[_CUT] = z_near, n, area, near_area, edge, cut
             t[_M], t[_K] = m, k
+            t[_V0], t[_V1], t[_U0], t[_U1] = bv0, bv1, bu0, bu1
             rows += 1
             k += 1
     # Score every candidate: near-part area (up to a hand's) × how freely it ends × how near it is.
@@ -298,7 +301,8 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
         free = r[_EDGE] / max(r[_EDGE] + r[_CUT], 1.0)
         # A hand touching the body loses much of its free outline: the outline alone at most halves.
         shape = min(r[_NEAR] / hand_area_mm2, 1.0) * 0.5 * (1.0 + free)
-        ratio = (r[_EDGE] + r[_CUT]) ** 2 / max(r[_M], 1.0)
+        ratio = _filled_ratio(depth, step, label, int(r[_K]), r[_ZNEAR] + com_band, int(r[_V0]), int(r[_V1]),
+                              int(r[_U0]), int(r[_U1]), seed_bin, queue)
         t = min(max((ratio - convex_ratio) / max(hand_ratio - convex_ratio, 1e-9), 0.0), 1.0)
         not_convex = convex_factor + (1.0 - convex_factor) * t
         score = shape * not_convex * np.exp(-(r[_ZNEAR] - table[0, _ZNEAR]) / depth_scale)
@@ -385,6 +389,52 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
             break
         out[0], out[1], out[2] = sx / n, sy / n, sz / n
     return n_out
+
+
+@kernel
+def _filled_ratio(depth, step, label, k, z_com, v0, v1, u0, u1, mark, queue):
+    """Outline² / area (grid units) of blob ``k``'s near part (cells nearer than ``z_com``, inside the
+    box rows ``v0..v1``, columns ``u0..u1``) with its holes filled.
+
+    Holes (no depth inside the blob: a stereo sensor's texture holes, dropouts) would add outline
+    and make a ball as "non-convex" as a hand; a hole is a cell of the box outside the near part
+    that the box's border does not reach, 4-connected, through other such cells. ``mark`` (gh, gw)
+    int32 and ``queue`` (gh·gw, 2) are scratch."""
+    for gv in range(v0, v1 + 1):
+        for gu in range(u0, u1 + 1):
+            if label[gv, gu] == k and float(depth[gv * step, gu * step]) < z_com:
+                mark[gv, gu] = 1
+            else:
+                mark[gv, gu] = 0
+    # The outside: what the box's border reaches (mark 2); what stays 0 is a hole.
+    tail = 0
+    for gv in range(v0, v1 + 1):
+        for gu in range(u0, u1 + 1):
+            if mark[gv, gu] == 0 and (gv == v0 or gv == v1 or gu == u0 or gu == u1):
+                mark[gv, gu] = 2
+                queue[tail, 0], queue[tail, 1] = gv, gu
+                tail += 1
+    head = 0
+    while head < tail:
+        v, u = queue[head, 0], queue[head, 1]
+        head += 1
+        for q in range(4):
+            nv, nu = _neighbour(v, u, q)
+            if v0 <= nv <= v1 and u0 <= nu <= u1 and mark[nv, nu] == 0:
+                mark[nv, nu] = 2
+                queue[tail, 0], queue[tail, 1] = nv, nu
+                tail += 1
+    outline = 0
+    for gv in range(v0, v1 + 1):
+        for gu in range(u0, u1 + 1):
+            if mark[gv, gu] != 1:
+                continue
+            for q in range(4):
+                nv, nu = _neighbour(gv, gu, q)
+                if nv < v0 or nv > v1 or nu < u0 or nu > u1 or mark[nv, nu] == 2:
+                    outline += 1
+    area = (v1 - v0 + 1) * (u1 - u0 + 1) - tail     # the near part and its holes
+    return outline * outline / max(area, 1)
 
 
 @kernel

@@ -209,3 +209,23 @@ def test_a_raised_hand_is_not_taken_for_an_arm():
     uv = NYU_KINECT.project(loc.locate(depth, NYU_KINECT)[None])[0]
     assert loc.last_info["arm"] == 0.0
     assert np.hypot(uv[0] - 320, uv[1] - 245) < 40, uv
+
+
+def test_holes_in_a_ball_do_not_make_it_a_hand():
+    # A stereo sensor leaves holes where a surface has no texture. A ball riddled with them has a
+    # long outline around the holes; filled, its outline is a disc's (outline²/area ~20), and the
+    # open hand beside it, 20 mm farther, still wins.
+    depth = np.zeros((480, 640), np.uint16)
+    v, u = np.mgrid[:480, :640]
+    ball = (v - 290) ** 2 + (u - 450) ** 2 <= 70 ** 2
+    depth[ball] = 580
+    depth[ball & (v % 16 < 8) & (u % 16 < 8)] = 0          # 8 x 8 px holes, every 16 px
+    _open_hand(depth, 600, u0=120, v0=250)
+    loc = HandLocator(LocateConfig(track=False))
+    uv = NYU_KINECT.project(loc.locate(depth, NYU_KINECT)[None])[0]
+    assert 110 <= uv[0] <= 260 and 170 <= uv[1] <= 345, uv
+    # The holes are the ball's own: its outline around them is over four times a disc's,
+    # and the localiser took the ball while it counted that outline.
+    holes = ball & (depth == 0)
+    outline = np.sum(holes[1:] != holes[:-1]) + np.sum(holes[:, 1:] != holes[:, :-1])
+    assert outline > 4 * 2 * np.pi * 70

@@ -301,8 +301,10 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
         free = r[_EDGE] / max(r[_EDGE] + r[_CUT], 1.0)
         # A hand touching the body loses much of its free outline: the outline alone at most halves.
         shape = min(r[_NEAR] / hand_area_mm2, 1.0) * 0.5 * (1.0 + free)
-        ratio = _filled_ratio(depth, step, label, int(r[_K]), r[_ZNEAR] + com_band, int(r[_V0]), int(r[_V1]),
-                              int(r[_U0]), int(r[_U1]), seed_bin, queue)
+        ratio = (r[_EDGE] + r[_CUT]) ** 2 / max(r[_M], 1.0)
+        if ratio > convex_ratio:     # filling holes only shortens the outline and adds area
+            ratio = _filled_ratio(depth, step, label, int(r[_K]), r[_ZNEAR] + com_band, int(r[_V0]), int(r[_V1]),
+                                  int(r[_U0]), int(r[_U1]), seed_bin, queue)
         t = min(max((ratio - convex_ratio) / max(hand_ratio - convex_ratio, 1e-9), 0.0), 1.0)
         not_convex = convex_factor + (1.0 - convex_factor) * t
         score = shape * not_convex * np.exp(-(r[_ZNEAR] - table[0, _ZNEAR]) / depth_scale)
@@ -350,8 +352,8 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
     # the near part's far end (the cell farthest, along the blob, from where it is cut: the arm going
     # on behind the near part, the image border), the mean is on the arm; the hand is the near part
     # within ``hand_reach`` of that end.
-    arm = _arm_end(depth, fx, fy, cx, cy, step, cont, int(r[_K]), z_com, label, seed_bin, queue, out, arm_reach,
-                   hand_reach)
+    arm = _arm_end(depth, fx, fy, cx, cy, step, cont, int(r[_K]), z_com, int(r[_V0]), int(r[_V1]), int(r[_U0]),
+                   int(r[_U1]), label, seed_bin, queue, out, arm_reach, hand_reach)
     info[8] = 1.0 if arm else 0.0
     end_x, end_y, end_z = out[3], out[4], out[5]
     # Refine: mean of the valid pixels inside the cube around the centre (every other pixel).
@@ -438,10 +440,12 @@ def _filled_ratio(depth, step, label, k, z_com, v0, v1, u0, u1, mark, queue):
 
 
 @kernel
-def _arm_end(depth, fx, fy, cx, cy, step, cont, k, z_com, label, hops, queue, out, arm_reach, hand_reach):
+def _arm_end(depth, fx, fy, cx, cy, step, cont, k, z_com, v0, v1, u0, u1, label, hops, queue, out, arm_reach,
+             hand_reach):
     """Move ``out[:3]`` (blob ``k``'s near-part mean, mm) onto the hand when it lies on the arm.
 
-    The near part (cells of ``label == k`` nearer than ``z_com``) is walked breadth first from
+    The near part (cells of ``label == k`` nearer than ``z_com``, within rows ``v0..v1`` and columns
+    ``u0..u1``) is walked breadth first from
     where it is cut (a cell beside the image border, or beside a depth-continuous surface outside
     the near part: the arm going on, a body it touches). Its far end is the cell most steps away.
     When the mean lies farther than ``arm_reach`` mm from that end, ``out[:3]`` becomes the mean of
@@ -449,13 +453,13 @@ def _arm_end(depth, fx, fy, cx, cy, step, cont, k, z_com, label, hops, queue, ou
     A near part that is nowhere cut, or whose mean is near its end, is left as it is (False).
     ``hops`` (gh, gw) int32 and ``queue`` (gh·gw, 2) are scratch."""
     gh, gw = label.shape
-    for gv in range(gh):
-        for gu in range(gw):
+    for gv in range(v0, v1 + 1):
+        for gu in range(u0, u1 + 1):
             inside = label[gv, gu] == k and float(depth[gv * step, gu * step]) < z_com
             hops[gv, gu] = -1 if inside else -2
     tail = 0
-    for gv in range(gh):
-        for gu in range(gw):
+    for gv in range(v0, v1 + 1):
+        for gu in range(u0, u1 + 1):
             if hops[gv, gu] != -1:
                 continue
             dv = float(depth[gv * step, gu * step])
@@ -465,7 +469,8 @@ def _arm_end(depth, fx, fy, cx, cy, step, cont, k, z_com, label, hops, queue, ou
                     cut = True
                 else:
                     dn = float(depth[nv * step, nu * step])
-                    cut = hops[nv, nu] == -2 and dn > 0 and abs(dn - dv) <= cont
+                    out_near = nv < v0 or nv > v1 or nu < u0 or nu > u1 or hops[nv, nu] == -2
+                    cut = out_near and dn > 0 and abs(dn - dv) <= cont
                 if cut:
                     hops[gv, gu] = 0
                     queue[tail, 0], queue[tail, 1] = gv, gu
@@ -481,7 +486,7 @@ def _arm_end(depth, fx, fy, cx, cy, step, cont, k, z_com, label, hops, queue, ou
         head += 1
         for q in range(4):
             nv, nu = _neighbour(v, u, q)
-            if 0 <= nv < gh and 0 <= nu < gw and hops[nv, nu] == -1:
+            if v0 <= nv <= v1 and u0 <= nu <= u1 and hops[nv, nu] == -1:
                 hops[nv, nu] = hops[v, u] + 1
                 queue[tail, 0], queue[tail, 1] = nv, nu
                 tail += 1
@@ -493,8 +498,8 @@ def _arm_end(depth, fx, fy, cx, cy, step, cont, k, z_com, label, hops, queue, ou
         return False
     n = 0
     sx = sy = sz = 0.0
-    for gv in range(gh):
-        for gu in range(gw):
+    for gv in range(v0, v1 + 1):
+        for gu in range(u0, u1 + 1):
             if hops[gv, gu] == -2:
                 continue
             d = float(depth[gv * step, gu * step])

@@ -17,8 +17,10 @@
      or an arm coming at the camera at the edge of the view, goes on;
    - *nearness*: ``exp(-(z - z_nearest) / depth_scale_mm)`` behind the nearest candidate (the hand
      is held in front of the body);
-   - *not convex*: the near part's isoperimetric ratio, outline² / area in grid units (outline:
-     the 4-neighbour pixel sides counted above, area: its grid pixels). A disc has about 64/π ≈ 20
+   - *not convex*: the near part's isoperimetric ratio, outline² / area in grid units, with its
+     holes filled (outline: the 4-neighbour pixel sides facing the outside; area: its grid pixels
+     and its holes; a hole is no depth inside the blob, such as a stereo sensor's texture holes,
+     which would otherwise give a ball a hand's outline). A disc has about 64/π ≈ 20
      (8r sides around πr² pixels) and any convex blob 16–30; a hand, with its fingers and the
      notches between them, 50–200 (a fist with its wrist about 30–50). The factor rises linearly
      from ``convex_factor`` at ``convex_ratio`` to 1 at ``hand_ratio``: a cup, a ball, a head or
@@ -33,9 +35,19 @@
    ``track_min_score`` and a score at least ``track_share`` of the best, is taken instead (the hand
    stays the hand when another blob scores about as well); else the full search decides. A frame
    with no hand forgets it; :meth:`HandLocator.reset` too (a new stream, independent frames).
-3. The centre: the mean of the chosen blob's near part, refined a few times as the mean of all
+3. The centre: the mean of the chosen blob's near part, refined a few times as the mean of the
    valid pixels inside a metric cube around the current centre (the usual refinement of
-   DeepPrior-style pipelines).
+   DeepPrior-style pipelines). The refinement takes the pixels of the chosen blob, of the piece
+   that gives the centre, of smaller candidates in the cube (pieces of the hand, under
+   ``hand_area_cm2``) and of fragments under ``min_pixels`` (or of no blob), never those of
+   another thing big enough to be a candidate or a body (a head, a cup beside the hand).
+   A hand is at the end of its arm: the near part is walked breadth first from where it is cut
+   (beside the image border, or beside a depth-continuous surface outside it: the arm going on,
+   a body), and its far end is the cell most steps away. When the near part's mean lies farther
+   than ``arm_reach_mm`` from that end (a forearm lying in the near part, a hand pointing away
+   with the forearm at the camera), the mean is on the arm: the centre is the mean of the near
+   part within ``hand_reach_mm`` of the end, and the refinement stays within ``wrist_reach_mm``
+   of it (``last_info["arm"]`` is 1).
 4. The crop: the cube (``cube_mm`` on a side, centred on the hand) projected into the image,
    resampled to ``size``×``size`` with depth normalised to [-1, 1] (``(d - z_c) / (cube/2)``;
    no depth or outside the cube → 1, the background).
@@ -617,7 +629,8 @@ class HandLocator:
     def last_info(self) -> dict[str, float]:
         """What the last :meth:`locate` chose (``INFO_FIELDS``: its score, near-part area cm²,
         ends-freely share, seed depth mm, whether the tracked search gave it, grid pixels,
-        area cm², candidates scored); all 0 but ``blobs`` when it found no hand."""
+        area cm², candidates scored, 1 when the hand was found at the end of an arm); all 0 but
+        ``blobs`` when it found no hand."""
         return dict(zip(INFO_FIELDS, self._info.tolist(), strict=True))
 
     def locate(self, depth_mm: np.ndarray, intrinsics: Intrinsics) -> np.ndarray | None:

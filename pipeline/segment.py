@@ -17,8 +17,10 @@
      or an arm coming at the camera at the edge of the view, goes on;
    - *nearness*: ``exp(-(z - z_nearest) / depth_scale_mm)`` behind the nearest candidate (the hand
      is held in front of the body);
-   - *not convex*: the near part's isoperimetric ratio, outline² / area in grid units (outline:
-     the 4-neighbour pixel sides counted above, area: its grid pixels). A disc has about 64/π ≈ 20
+   - *not convex*: the near part's isoperimetric ratio, outline² / area in grid units, with its
+     holes filled (outline: the 4-neighbour pixel sides facing the outside; area: its grid pixels
+     and its holes; a hole is no depth inside the blob, such as a stereo sensor's texture holes,
+     which would otherwise give a ball a hand's outline). A disc has about 64/π ≈ 20
      (8r sides around πr² pixels) and any convex blob 16–30; a hand, with its fingers and the
      notches between them, 50–200 (a fist with its wrist about 30–50). The factor rises linearly
      from ``convex_factor`` at ``convex_ratio`` to 1 at ``hand_ratio``: a cup, a ball, a head or
@@ -33,9 +35,19 @@
    ``track_min_score`` and a score at least ``track_share`` of the best, is taken instead (the hand
    stays the hand when another blob scores about as well); else the full search decides. A frame
    with no hand forgets it; :meth:`HandLocator.reset` too (a new stream, independent frames).
-3. The centre: the mean of the chosen blob's near part, refined a few times as the mean of all
+3. The centre: the mean of the chosen blob's near part, refined a few times as the mean of the
    valid pixels inside a metric cube around the current centre (the usual refinement of
-   DeepPrior-style pipelines).
+   DeepPrior-style pipelines). The refinement takes the pixels of the chosen blob, of the piece
+   that gives the centre, of smaller candidates in the cube (pieces of the hand, under
+   ``hand_area_cm2``) and of fragments under ``min_pixels`` (or of no blob), never those of
+   another thing big enough to be a candidate or a body (a head, a cup beside the hand).
+   A hand is at the end of its arm: the near part is walked breadth first from where it is cut
+   (beside the image border, or beside a depth-continuous surface outside it: the arm going on,
+   a body), and its far end is the cell most steps away. When the near part's mean lies farther
+   than ``arm_reach_mm`` from that end (a forearm lying in the near part, a hand pointing away
+   with the forearm at the camera), the mean is on the arm: the centre is the mean of the near
+   part within ``hand_reach_mm`` of the end, and the refinement stays within ``wrist_reach_mm``
+   of it (``last_info["arm"]`` is 1).
 4. The crop: the cube (``cube_mm`` on a side, centred on the hand) projected into the image,
    resampled to ``size``×``size`` with depth normalised to [-1, 1] (``(d - z_c) / (cube/2)``;
    no depth or outside the cube → 1, the background).
@@ -103,8 +115,15 @@ class LocateConfig:
     #                              a smaller blob scores in proportion (speckle: a few cm²)
     depth_scale_mm: float = 150.0  # nearness: the score falls by 1/e per this much behind the nearest blob
     convex_ratio: float = 20.0   # not convex: outline²/area of a disc (the factor convex_factor) ...
-    hand_ratio: float = 80.0     # ... and of an open hand (the factor 1); linear between, clipped
+    hand_ratio: float = 60.0     # ... and of an open hand (the factor 1); linear between, clipped
     convex_factor: float = 0.3
+    # A hand at the end of its arm (module docstring, 3.): the near part's mean farther than this
+    # from the near part's far end is on the arm (a palm's centre is 100-130 mm from the fingertips
+    # of an adult hand, up to ~160 for the biggest) ...
+    arm_reach_mm: float = 160.0
+    hand_reach_mm: float = 120.0   # ... and the hand is then the near part within this of that end;
+    wrist_reach_mm: float = 240.0  # the refinement after that stays within this of the end (the hand and
+    #                                its wrist, as the cube holds them when the arm is not in the near part)
     # Tracking (module docstring, 2.): a stream looks near the last frame's hand first.
     track: bool = True
     track_radius_mm: float = 100.0  # how far the hand's centre moves between frames (3 m/s at 30 fps)
@@ -118,7 +137,7 @@ DEFAULT_LOCATE = LocateConfig()
 #: Depth bins of the seed order, mm.
 BIN_MM = 10.0
 #: What ``HandLocator.last_info`` holds, in this order (the chosen blob; ``blobs``: candidates scored).
-INFO_FIELDS = ("score", "near_area_cm2", "free", "z_near_mm", "tracked", "pixels", "area_cm2", "blobs")
+INFO_FIELDS = ("score", "near_area_cm2", "free", "z_near_mm", "tracked", "pixels", "area_cm2", "blobs", "arm")
 
 
 @kernel
@@ -170,8 +189,8 @@ def _solid_order(depth, z_min, z_max, cont, step, solid_fraction, label, seed_bi
 
 #: Columns of the candidate table (one row per blob that passes the gates, in sweep order; ``_M``: its
 #: near part's grid pixels).
-_X, _Y, _Z, _ZNEAR, _N, _AREA, _NEAR, _EDGE, _CUT, _SCORE, _M = range(11)
-_CANDIDATE_COLUMNS = 11
+_X, _Y, _Z, _ZNEAR, _N, _AREA, _NEAR, _EDGE, _CUT, _SCORE, _M, _K, _V0, _V1, _U0, _U1 = range(16)
+_CANDIDATE_COLUMNS = 16
 
 
 @kernel(inline="always")
@@ -189,13 +208,14 @@ def _neighbour(v, u, q):
 @kernel
 def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min_support, min_pixels,
             max_area_mm2, cube_half, iters, solid_fraction, hand_area_mm2, depth_scale, convex_ratio,
-            hand_ratio, convex_factor, tracking, last,
-            track_radius, track_min_score, track_share, label, seed_bin, queue, order, bins, table, out, info):
+            hand_ratio, convex_factor, arm_reach, hand_reach, wrist_reach, tracking, last,
+            track_radius, track_min_score, track_share, label, seed_bin, queue, order, bins, table, keep, out, info):
     """Centre (x, y, z) mm of the best-scoring hand into ``out``; returns its grid pixels (0: none).
 
     ``last`` (3,) mm: the hand's centre in the previous frame, used when ``tracking``. ``table``
-    (R, _CANDIDATE_COLUMNS): scratch, a row per candidate blob. ``info`` (len(INFO_FIELDS),)
-    describes the chosen one."""
+    (R, _CANDIDATE_COLUMNS): scratch, a row per candidate blob; ``keep`` (gh·gw,) int8 scratch, per
+    blob whether the refinement may take its pixels. ``info`` (len(INFO_FIELDS),) describes the chosen
+    one."""
     H, W = depth.shape
     gh, gw = (H + step - 1) // step, (W + step - 1) // step
     nbins = bins.shape[1] - 1
@@ -220,6 +240,7 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
             queue[0, 0], queue[0, 1] = sv, su
             label[sv, su] = k
             m = 0
+            bv0, bv1, bu0, bu1 = gh, -1, gw, -1
             sx = sy = sz = 0.0
             area = near_area = 0.0
             while head < tail:
@@ -229,6 +250,7 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
                 area += dv * dv
                 if dv < z_com:
                     m += 1
+                    bv0, bv1, bu0, bu1 = min(bv0, v), max(bv1, v), min(bu0, u), max(bu1, u)
                     sx += (u * step - cx) * dv / fx
                     sy += (v * step - cy) * dv / fy
                     sz += dv
@@ -247,6 +269,9 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
             n = tail
             area *= cell_mm2
             near_area *= cell_mm2
+            # Fragments too small to be judged on their own (a finger cut off, speckle) may join the
+            # hand's refinement; a blob big enough to be a thing of its own (a candidate, a body) may not.
+            keep[k] = 1 if n < min_pixels else 0
             if n < min_pixels or m == 0 or area > max_area_mm2:
                 k += 1
                 continue
@@ -276,7 +301,8 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
             t = table[rows]
             t[_X], t[_Y], t[_Z] = sx / m, sy / m, sz / m
             t[_ZNEAR], t[_N], t[_AREA], t[_NEAR], t[_EDGE], t[_CUT] = z_near, n, area, near_area, edge, cut
-            t[_M] = m
+            t[_M], t[_K] = m, k
+            t[_V0], t[_V1], t[_U0], t[_U1] = bv0, bv1, bu0, bu1
             rows += 1
             k += 1
     # Score every candidate: near-part area (up to a hand's) × how freely it ends × how near it is.
@@ -288,6 +314,9 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
         # A hand touching the body loses much of its free outline: the outline alone at most halves.
         shape = min(r[_NEAR] / hand_area_mm2, 1.0) * 0.5 * (1.0 + free)
         ratio = (r[_EDGE] + r[_CUT]) ** 2 / max(r[_M], 1.0)
+        if ratio > convex_ratio:     # filling holes only shortens the outline and adds area
+            ratio = _filled_ratio(depth, step, label, int(r[_K]), r[_ZNEAR] + com_band, int(r[_V0]), int(r[_V1]),
+                                  int(r[_U0]), int(r[_U1]), seed_bin, queue)
         t = min(max((ratio - convex_ratio) / max(hand_ratio - convex_ratio, 1e-9), 0.0), 1.0)
         not_convex = convex_factor + (1.0 - convex_factor) * t
         score = shape * not_convex * np.exp(-(r[_ZNEAR] - table[0, _ZNEAR]) / depth_scale)
@@ -321,6 +350,24 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
     info[3], info[4], info[5], info[6] = r[_ZNEAR], 1.0 if tracked else 0.0, r[_N], w[_AREA] / 100.0
     n_out = int(r[_N])
     z_com = r[_ZNEAR] + com_band
+    # The refinement takes the winner, the piece that gives the centre and the smaller pieces in
+    # the cube (fingers cut off), never another thing big enough to be judged on its own (a head,
+    # a cup beside the hand, the body behind it).
+    keep[int(w[_K])] = 1
+    keep[int(r[_K])] = 1
+    for j in range(rows):
+        q = table[j]
+        if abs(q[_X] - w[_X]) <= cube_half and abs(q[_Y] - w[_Y]) <= cube_half and \
+                abs(q[_Z] - w[_Z]) <= cube_half and q[_NEAR] < hand_area_mm2:
+            keep[int(q[_K])] = 1
+    # A hand is at the end of its arm: when the near part's mean lies farther than ``arm_reach`` from
+    # the near part's far end (the cell farthest, along the blob, from where it is cut: the arm going
+    # on behind the near part, the image border), the mean is on the arm; the hand is the near part
+    # within ``hand_reach`` of that end.
+    arm = _arm_end(depth, fx, fy, cx, cy, step, cont, int(r[_K]), z_com, int(r[_V0]), int(r[_V1]), int(r[_U0]),
+                   int(r[_U1]), label, seed_bin, queue, out, arm_reach, hand_reach)
+    info[8] = 1.0 if arm else 0.0
+    end_x, end_y, end_z = out[3], out[4], out[5]
     # Refine: mean of the valid pixels inside the cube around the centre (every other pixel).
     for _ in range(iters):
         zc = out[2]
@@ -339,9 +386,14 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
                 d = float(depth[v, u])
                 if d <= 0 or abs(d - zc) > cube_half or d >= z_com:
                     continue
+                lab = label[v // step, u // step]
+                if lab >= 0 and keep[lab] == 0:
+                    continue
                 x = (u - cx) * d / fx
                 y = (v - cy) * d / fy
                 if abs(x - out[0]) > cube_half or abs(y - out[1]) > cube_half:
+                    continue
+                if arm and (x - end_x) ** 2 + (y - end_y) ** 2 + (d - end_z) ** 2 > wrist_reach * wrist_reach:
                     continue
                 n += 1
                 sx += x
@@ -351,6 +403,126 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
             break
         out[0], out[1], out[2] = sx / n, sy / n, sz / n
     return n_out
+
+
+@kernel
+def _filled_ratio(depth, step, label, k, z_com, v0, v1, u0, u1, mark, queue):
+    """Outline² / area (grid units) of blob ``k``'s near part (cells nearer than ``z_com``, inside the
+    box rows ``v0..v1``, columns ``u0..u1``) with its holes filled.
+
+    Holes (no depth inside the blob: a stereo sensor's texture holes, dropouts) would add outline
+    and make a ball as "non-convex" as a hand; a hole is a cell of the box outside the near part
+    that the box's border does not reach, 4-connected, through other such cells. ``mark`` (gh, gw)
+    int32 and ``queue`` (gh·gw, 2) are scratch."""
+    for gv in range(v0, v1 + 1):
+        for gu in range(u0, u1 + 1):
+            if label[gv, gu] == k and float(depth[gv * step, gu * step]) < z_com:
+                mark[gv, gu] = 1
+            else:
+                mark[gv, gu] = 0
+    # The outside: what the box's border reaches (mark 2); what stays 0 is a hole.
+    tail = 0
+    for gv in range(v0, v1 + 1):
+        for gu in range(u0, u1 + 1):
+            if mark[gv, gu] == 0 and (gv == v0 or gv == v1 or gu == u0 or gu == u1):
+                mark[gv, gu] = 2
+                queue[tail, 0], queue[tail, 1] = gv, gu
+                tail += 1
+    head = 0
+    while head < tail:
+        v, u = queue[head, 0], queue[head, 1]
+        head += 1
+        for q in range(4):
+            nv, nu = _neighbour(v, u, q)
+            if v0 <= nv <= v1 and u0 <= nu <= u1 and mark[nv, nu] == 0:
+                mark[nv, nu] = 2
+                queue[tail, 0], queue[tail, 1] = nv, nu
+                tail += 1
+    outline = 0
+    for gv in range(v0, v1 + 1):
+        for gu in range(u0, u1 + 1):
+            if mark[gv, gu] != 1:
+                continue
+            for q in range(4):
+                nv, nu = _neighbour(gv, gu, q)
+                if nv < v0 or nv > v1 or nu < u0 or nu > u1 or mark[nv, nu] == 2:
+                    outline += 1
+    area = (v1 - v0 + 1) * (u1 - u0 + 1) - tail     # the near part and its holes
+    return outline * outline / max(area, 1)
+
+
+@kernel
+def _arm_end(depth, fx, fy, cx, cy, step, cont, k, z_com, v0, v1, u0, u1, label, hops, queue, out, arm_reach,
+             hand_reach):
+    """Move ``out[:3]`` (blob ``k``'s near-part mean, mm) onto the hand when it lies on the arm.
+
+    The near part (cells of ``label == k`` nearer than ``z_com``, within rows ``v0..v1`` and columns
+    ``u0..u1``) is walked breadth first from
+    where it is cut (a cell beside the image border, or beside a depth-continuous surface outside
+    the near part: the arm going on, a body it touches). Its far end is the cell most steps away.
+    When the mean lies farther than ``arm_reach`` mm from that end, ``out[:3]`` becomes the mean of
+    the near part within ``hand_reach`` mm of it and True is returned; ``out[3:6]`` holds the end.
+    A near part that is nowhere cut, or whose mean is near its end, is left as it is (False).
+    ``hops`` (gh, gw) int32 and ``queue`` (gh·gw, 2) are scratch."""
+    gh, gw = label.shape
+    for gv in range(v0, v1 + 1):
+        for gu in range(u0, u1 + 1):
+            inside = label[gv, gu] == k and float(depth[gv * step, gu * step]) < z_com
+            hops[gv, gu] = -1 if inside else -2
+    tail = 0
+    for gv in range(v0, v1 + 1):
+        for gu in range(u0, u1 + 1):
+            if hops[gv, gu] != -1:
+                continue
+            dv = float(depth[gv * step, gu * step])
+            for q in range(4):
+                nv, nu = _neighbour(gv, gu, q)
+                if nv < 0 or nv >= gh or nu < 0 or nu >= gw:
+                    cut = True
+                else:
+                    dn = float(depth[nv * step, nu * step])
+                    out_near = nv < v0 or nv > v1 or nu < u0 or nu > u1 or hops[nv, nu] == -2
+                    cut = out_near and dn > 0 and abs(dn - dv) <= cont
+                if cut:
+                    hops[gv, gu] = 0
+                    queue[tail, 0], queue[tail, 1] = gv, gu
+                    tail += 1
+                    break
+    if tail == 0:
+        return False
+    head = 0
+    far = 0
+    while head < tail:
+        v, u = queue[head, 0], queue[head, 1]
+        far = head
+        head += 1
+        for q in range(4):
+            nv, nu = _neighbour(v, u, q)
+            if v0 <= nv <= v1 and u0 <= nu <= u1 and hops[nv, nu] == -1:
+                hops[nv, nu] = hops[v, u] + 1
+                queue[tail, 0], queue[tail, 1] = nv, nu
+                tail += 1
+    v, u = queue[far, 0], queue[far, 1]
+    d = float(depth[v * step, u * step])
+    ex, ey, ez = (u * step - cx) * d / fx, (v * step - cy) * d / fy, d
+    out[3], out[4], out[5] = ex, ey, ez
+    if (out[0] - ex) ** 2 + (out[1] - ey) ** 2 + (out[2] - ez) ** 2 <= arm_reach * arm_reach:
+        return False
+    n = 0
+    sx = sy = sz = 0.0
+    for gv in range(v0, v1 + 1):
+        for gu in range(u0, u1 + 1):
+            if hops[gv, gu] == -2:
+                continue
+            d = float(depth[gv * step, gu * step])
+            x, y = (gu * step - cx) * d / fx, (gv * step - cy) * d / fy
+            if (x - ex) ** 2 + (y - ey) ** 2 + (d - ez) ** 2 <= hand_reach * hand_reach:
+                n += 1
+                sx += x
+                sy += y
+                sz += d
+    out[0], out[1], out[2] = sx / n, sy / n, sz / n     # n >= 1: the end itself
+    return True
 
 
 @kernel
@@ -443,7 +615,8 @@ class HandLocator:
         nbins = int((config.z_max_mm - config.z_min_mm) / BIN_MM) + 1
         self._bins = np.zeros((3, nbins + 1), dtype=np.int64)
         self._table = np.zeros((1, _CANDIDATE_COLUMNS))
-        self._out = np.zeros(3)
+        self._keep = np.zeros(1, dtype=np.int8)
+        self._out = np.zeros(6)
         self._info = np.zeros(len(INFO_FIELDS))
         self._last = np.zeros(3)
         self._has_last = False
@@ -456,7 +629,8 @@ class HandLocator:
     def last_info(self) -> dict[str, float]:
         """What the last :meth:`locate` chose (``INFO_FIELDS``: its score, near-part area cm²,
         ends-freely share, seed depth mm, whether the tracked search gave it, grid pixels,
-        area cm², candidates scored); all 0 but ``blobs`` when it found no hand."""
+        area cm², candidates scored, 1 when the hand was found at the end of an arm); all 0 but
+        ``blobs`` when it found no hand."""
         return dict(zip(INFO_FIELDS, self._info.tolist(), strict=True))
 
     def locate(self, depth_mm: np.ndarray, intrinsics: Intrinsics) -> np.ndarray | None:
@@ -475,15 +649,16 @@ class HandLocator:
             self._queue = np.zeros((gh * gw, 2), dtype=np.int64)
             self._order = np.zeros(gh * gw, dtype=np.int64)
             self._table = np.zeros((gh * gw // max(c.min_pixels, 1) + 1, _CANDIDATE_COLUMNS))
+            self._keep = np.zeros(gh * gw + 1, dtype=np.int8)
         K = intrinsics
         tracking = c.track and self._has_last
         n = _locate(depth_mm, K.fx, K.fy, K.cx, K.cy, c.z_min_mm, c.z_max_mm, c.band_mm, c.com_band_mm,
                     c.continuity_mm, c.step, c.min_support, c.min_pixels, c.max_area_m2 * 1e6, c.cube_mm / 2,
                     c.refine_iters, c.solid_fraction, c.hand_area_cm2 * 100.0, c.depth_scale_mm, c.convex_ratio,
-                    c.hand_ratio, c.convex_factor, tracking,
+                    c.hand_ratio, c.convex_factor, c.arm_reach_mm, c.hand_reach_mm, c.wrist_reach_mm, tracking,
                     self._last, c.track_radius_mm, c.track_min_score, c.track_share, self._label, self._seed_bin,
-                    self._queue, self._order, self._bins, self._table, self._out, self._info)
-        centre = self._out
+                    self._queue, self._order, self._bins, self._table, self._keep, self._out, self._info)
+        centre = self._out[:3]
         if n == 0 or not np.all(np.isfinite(centre)) or centre[2] <= 0:
             self._has_last = False
             return None

@@ -524,7 +524,7 @@ class HierSA(Estimator):
                   degraded: list[str]) -> np.ndarray:
         fine = None if crop.fine is None else crop.fine[None, None]
         out = self._layers(crop.image[None, None], fine, lat, crop, deadline, degraded)
-        return self._finish(out, crop, any(d.startswith("layers_") for d in degraded))
+        return self._finish(out, crop, any(d.startswith("layers_") for d in degraded), lat)
 
     def _pose(self, x: np.ndarray, lat: dict[str, float], fine: np.ndarray | None = None) -> np.ndarray:
         """The raw cascade on crop image ``x`` (and its ``fine`` crop), crop coordinates (what the
@@ -588,8 +588,9 @@ class HierSA(Estimator):
         degraded.append(f"layers_from_last_pose:{layer}-3")
         return True
 
-    def _finish(self, out_crop: np.ndarray, crop: HandCrop, cut: bool) -> np.ndarray:
-        """Camera-frame joints of the estimate; a frame not cut short becomes the last good one."""
+    def _finish(self, out_crop: np.ndarray, crop: HandCrop, cut: bool, lat: dict[str, float]) -> np.ndarray:
+        """Camera-frame joints of the estimate; a frame not cut short becomes the last good one
+        (``lat``: the frame's latencies, for what a subclass does here)."""
         joints = crop.to_camera(out_crop)
         if not cut:
             self._last = joints
@@ -733,20 +734,21 @@ class HybrHierSA(HierSA):
         if layer == 0 and self._auto_scale and len(self._scales) < self._scale_frames:
             self._observe_scale(crop.to_camera(joints_crop))
         out = self.pso.layer_crop(layer, joints_crop, generations=g)
-        if self.fitter is not None and layer in (1, 2):
-            out = self._fit_hand(layer, crop)
         took = (time.perf_counter() - t) * 1e3
         lat[f"pso.layer{layer}"] = took
         lat["pso"] += took
         if g > 0:
             self._gen_ms[layer] = 0.9 * self._gen_ms[layer] + 0.1 * took / g
+        if self.fitter is not None and layer in (1, 2):
+            out = self._fit_hand(layer, crop, lat)
         return out
 
-    def _fit_hand(self, layer: int, crop: HandCrop) -> np.ndarray:
+    def _fit_hand(self, layer: int, crop: HandCrop, lat: dict[str, float]) -> np.ndarray:
         """Layers 0..``layer`` of the hand fitted at once to their CNN joints, from the PSO's pose
         (:mod:`hhpe.models.kinematic_fit`), and made the PSO's chain: placing each layer on the
         last carries a parent's errors into its children, the fit shares them out. Returns the
         fitted joints of ``layer`` in crop coordinates (what the next layer crops around)."""
+        t = time.perf_counter()
         rows = LAYER_ROWS[layer]
         n = rows.stop
         target = crop.to_camera(self._cnn_crop[:n])
@@ -755,6 +757,7 @@ class HybrHierSA(HierSA):
         self._target[:n] = target
         pose, _, _ = self.fitter.fit(self._target, self.pso.pose, self._fit_weights[layer])
         self.pso.sync(pose, layer)
+        lat["fit"] = lat.get("fit", 0.0) + (time.perf_counter() - t) * 1e3
         return crop.to_crop(self.pso.joints[rows])
 
     def _observe_scale(self, palm_cnn: np.ndarray) -> None:
@@ -774,9 +777,9 @@ class HybrHierSA(HierSA):
         degraded.append(f"layers_{'from_last_pose' if self._last_pose is not None else 'neutral'}:{layer}-3")
         return True
 
-    def _finish(self, out_crop: np.ndarray, crop: HandCrop, cut: bool) -> np.ndarray:
+    def _finish(self, out_crop: np.ndarray, crop: HandCrop, cut: bool, lat: dict[str, float]) -> np.ndarray:
         if self.fitter is not None and not cut:
-            self._fit_hand(3, crop)
+            self._fit_hand(3, crop, lat)
         joints = self.pso.joints.copy()
         if not cut:
             self._last = joints

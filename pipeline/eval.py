@@ -522,6 +522,19 @@ def error_correlation(fit: dict, frame_error_mm: np.ndarray) -> dict:
     return out
 
 
+def without_per_frame(result: dict) -> dict:
+    """A source's result (:func:`evaluate`) without the fits' per-frame lists (a copy; the
+    summaries stay): what ``hhpe-eval --json`` writes unless asked for every frame."""
+    def strip(fit: dict) -> dict:
+        return {k: v for k, v in fit.items() if k != "per_frame"}
+
+    out = {**result, "variants": {v: ({**m, "fit": strip(m["fit"])} if "fit" in m else m)
+                                  for v, m in result["variants"].items()}}
+    if "truth_fit" in result:
+        out["truth_fit"] = strip(result["truth_fit"])
+    return out
+
+
 def pooled_fit(results: list[dict]) -> dict[str, dict]:
     """Each variant's fit over every frame of several sources' results (:func:`evaluate`), as
     :func:`hhpe.pipeline.fit.summarise` gives it for one (without ``per_frame``); the ground truth's

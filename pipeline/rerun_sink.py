@@ -128,7 +128,7 @@ STAGE_GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("segment", ("segment",)),
     ("crops", ("crops", "layer*.crops")),
     ("networks", ("layer*.onnx",)),
-    ("pso", ("pso",)),
+    ("pso", ("pso", "fit")),
     ("smooth", ("smooth",)),
 )
 STAGE_SERIES: tuple[str, ...] = (*(name for name, _ in STAGE_GROUPS), "other")

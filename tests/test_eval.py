@@ -134,6 +134,8 @@ def test_eval_command_with_the_shipped_models(tmp_path):
         assert len(v["per_joint_error_mm"]) == 21
         assert list(v["frames_within_mm"]) == [str(d) for d in range(10, 81, 10)]
         assert 0 < v["mean_error_mm"] < 100
+        assert v["fit"]["frames_fitted"] == 12 and "per_frame" not in v["fit"]   # summaries only
+    assert "per_frame" not in r["truth_fit"]
     # The PSO variant outputs real hands; the raw CNN's bones vary.
     assert "hybr_hier_sa" in variants
     assert r["variants"]["hybr_hier_sa"]["bone_length_error_mm"] < 0.01

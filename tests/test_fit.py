@@ -175,7 +175,7 @@ def test_hhpe_eval_reports_the_fit_on_a_folder_without_labels(tmp_path, capsys):
     out, pictures = tmp_path / "r.json", tmp_path / "pictures"
     variants = ["hier_sa", "hybr_hier_sa"]
     assert eval_main(["--source", f"replay:png:{folder}", "--variants", ",".join(variants), "--json", str(out),
-                      "--overlay", str(pictures)]) == 0
+                      "--overlay", str(pictures), "--per-frame"]) == 0
     printed = capsys.readouterr().out
     assert "(3 frames, no labels)" in printed and "IoU" in printed and "mean mm" not in printed
     r = json.loads(out.read_text())

@@ -13,7 +13,15 @@ from pathlib import Path
 from hhpe.models.hand import HAND_SIDES
 from hhpe.pipeline.cli import configure_logging, error_text
 from hhpe.pipeline.cli.recipe import add_config_option, parse_command_line
-from hhpe.pipeline.eval import evaluate, fit_table, joint_tables, plot, pooled_fit, record_in_manifest
+from hhpe.pipeline.eval import (
+    evaluate,
+    fit_table,
+    joint_tables,
+    plot,
+    pooled_fit,
+    record_in_manifest,
+    without_per_frame,
+)
 from hhpe.replay.errors import HhpeError
 
 
@@ -32,6 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=None, help="evaluate the first N frames only")
     p.add_argument("--models", default=None, help="model folder (default: the shipped models)")
     p.add_argument("--json", help="write the results as JSON (one object, or a list for several sources)")
+    p.add_argument("--per-frame", action="store_true",
+                   help="with --json, keep each frame's fit measures (the fit's per_frame lists; by default only "
+                        "the summaries are written)")
     p.add_argument("--plot", help="write the frames-within-D curves as PNG")
     p.add_argument("--record", metavar="KEY", default=None,
                    help="also write a summary into the model folder's manifest.json, as evaluation.KEY: "
@@ -86,7 +97,8 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
             print(f"all {len(results)} sources ({sum(r['frames'] for r in results)} frames)")
             print(fit_table(list(pooled_fit(results).items())))
         if args.json:
-            Path(args.json).write_text(json.dumps(results[0] if len(results) == 1 else results, indent=2) + "\n")
+            out = results if args.per_frame else [without_per_frame(r) for r in results]
+            Path(args.json).write_text(json.dumps(out[0] if len(out) == 1 else out, indent=2) + "\n")
         if args.plot:
             plot(results, args.plot)
         if args.record is not None:

@@ -14,7 +14,7 @@ its three bones: twist is fixed by its limits [0, 0]):
 
 - first the palm alone: with the fingers' angles held, the hand's joints in its own frame are
   fixed, and the rigid motion that maps them best onto the targets is a weighted Kabsch fit;
-- then Levenberg-Marquardt on all parameters at once (forward-difference Jacobian, every step
+- then Levenberg-Marquardt on all parameters at once (the Jacobian analytic, every step
   clipped to the limits and kept only if it lowers the sum). A finger's joints move with the
   palm's parameters and their own finger's only, so the normal equations skip the zero blocks.
 
@@ -29,14 +29,12 @@ import numpy as np
 
 from hhpe.models._numba import kernel
 from hhpe.models.hand import DEFAULT_SHAPE, N_JOINTS, POSE_DIM, POSE_LIMITS, HandShape
-from hhpe.models.hand_kernels import fk_batch, shape_arrays
+from hhpe.models.hand_kernels import _local_rotation, fk_batch, shape_arrays
 from hhpe.models.rotation_kernels import matrix_to_quat_nb, quat_to_matrix_nb, rodrigues_nb
 
 #: Levenberg-Marquardt's starting damping and its growth on a rejected step.
 LM_DAMPING = 1e-3
 LM_GROWTH = 10.0
-#: Forward-difference step of the Jacobian (rad, or mm for the wrist).
-FD_STEP = 1e-5
 #: The free parameters: the palm's rotation (3) and wrist (3), then each finger's flexion and
 #: abduction of its three bones (twist is fixed by its limits), finger-major: parameter
 #: 6 + 6f + 2(l-1) + {0, 1} is pose index FREE[6f + 2(l-1) + {0, 1}].
@@ -145,8 +143,94 @@ def _apply(base, x, step, out, lo, hi, M, R, T, q):
 
 
 @kernel
+def jacobian(pose, w, palm, root_frames, bones, joints, Jac, F, L, T):
+    """The joints L(φ) of ``pose`` into ``joints`` (21, 3), and ∂(√w_j · joint_j)/∂(parameter)
+    into ``Jac`` (63, N_PARAMS), analytically: a parameter turning about axis a through pivot o
+    moves each joint p after it by a × (p − o); the palm's ω_k turns everything about R·e_k
+    through the wrist; the wrist's shift moves everything. A finger's columns are written for its
+    own joints only (the rest of ``Jac`` is not touched; the normal equations skip it).
+    Buffers: ``F``, ``L``, ``T`` (3, 3)."""
+    quat_to_matrix_nb(pose[0], pose[1], pose[2], pose[3], F)
+    tx, ty, tz = pose[4], pose[5], pose[6]
+    for p in range(6):
+        for i in range(3):
+            joints[p, i] = F[i, 0] * palm[p, 0] + F[i, 1] * palm[p, 1] + F[i, 2] * palm[p, 2] + pose[4 + i]
+    for i in range(3):
+        for j in range(3):
+            T[i, j] = F[i, j]      # T: the palm's rotation R, kept for its columns below
+    for f in range(5):
+        for i in range(3):
+            for j in range(3):
+                F[i, j] = (T[i, 0] * root_frames[f, 0, j] + T[i, 1] * root_frames[f, 1, j]
+                           + T[i, 2] * root_frames[f, 2, j])
+        # A left hand's frames are mirrors (det −1): F·[v]× = −[F·v]×·F, so its axes turn the other way.
+        rf = root_frames[f]
+        det = (rf[0, 0] * (rf[1, 1] * rf[2, 2] - rf[1, 2] * rf[2, 1])
+               - rf[0, 1] * (rf[1, 0] * rf[2, 2] - rf[1, 2] * rf[2, 0])
+               + rf[0, 2] * (rf[1, 0] * rf[2, 1] - rf[1, 1] * rf[2, 0]))
+        sgn = 1.0 if det > 0.0 else -1.0
+        for layer in range(1, 4):
+            k = 7 + 15 * (layer - 1) + 3 * f
+            par = 5 * (layer - 1) + f + 1          # the bone's first joint (its pivot)
+            c = par + 5
+            col = 6 + 6 * f + 2 * (layer - 1)
+            # flexion turns about F·x; abduction about F·Rx(flex)·z
+            fx0, fx1, fx2 = sgn * F[0, 0], sgn * F[1, 0], sgn * F[2, 0]
+            cf, sf = math.cos(pose[k]), math.sin(pose[k])
+            ab0 = sgn * (-sf * F[0, 1] + cf * F[0, 2])
+            ab1 = sgn * (-sf * F[1, 1] + cf * F[1, 2])
+            ab2 = sgn * (-sf * F[2, 1] + cf * F[2, 2])
+            _local_rotation(pose[k], pose[k + 1], pose[k + 2], L)
+            for i in range(3):
+                r0 = F[i, 0] * L[0, 0] + F[i, 1] * L[1, 0] + F[i, 2] * L[2, 0]
+                r1 = F[i, 0] * L[0, 1] + F[i, 1] * L[1, 1] + F[i, 2] * L[2, 1]
+                r2 = F[i, 0] * L[0, 2] + F[i, 1] * L[1, 2] + F[i, 2] * L[2, 2]
+                F[i, 0], F[i, 1], F[i, 2] = r0, r1, r2
+            b = bones[layer - 1, f]
+            for i in range(3):
+                joints[c, i] = joints[par, i] + b * F[i, 1]
+            # this bone's joint is placed; the joints after it come in the next layers, so the
+            # columns of (flex, abd) of every layer up to this one are written for joint c now
+            sw = math.sqrt(w[c])
+            for up in range(1, layer + 1):
+                o = 5 * (up - 1) + f + 1
+                cu = 6 + 6 * f + 2 * (up - 1)
+                if up == layer:
+                    a0, a1, a2, d0, d1, d2 = fx0, fx1, fx2, ab0, ab1, ab2
+                else:
+                    a0, a1, a2 = Jac[0, cu], Jac[1, cu], Jac[2, cu]          # stored below
+                    d0, d1, d2 = Jac[0, cu + 1], Jac[1, cu + 1], Jac[2, cu + 1]
+                v0 = joints[c, 0] - joints[o, 0]
+                v1 = joints[c, 1] - joints[o, 1]
+                v2 = joints[c, 2] - joints[o, 2]
+                Jac[3 * c, cu] = sw * (a1 * v2 - a2 * v1)
+                Jac[3 * c + 1, cu] = sw * (a2 * v0 - a0 * v2)
+                Jac[3 * c + 2, cu] = sw * (a0 * v1 - a1 * v0)
+                Jac[3 * c, cu + 1] = sw * (d1 * v2 - d2 * v1)
+                Jac[3 * c + 1, cu + 1] = sw * (d2 * v0 - d0 * v2)
+                Jac[3 * c + 2, cu + 1] = sw * (d0 * v1 - d1 * v0)
+            # rows 0-2 (the wrist's) of a finger column are zero in the Jacobian; they hold the
+            # bone's axes until the finger is done
+            Jac[0, col], Jac[1, col], Jac[2, col] = fx0, fx1, fx2
+            Jac[0, col + 1], Jac[1, col + 1], Jac[2, col + 1] = ab0, ab1, ab2
+        for cu in range(6 + 6 * f, 12 + 6 * f):
+            Jac[0, cu] = Jac[1, cu] = Jac[2, cu] = 0.0
+    for j in range(N_JOINTS):
+        sw = math.sqrt(w[j])
+        v0, v1, v2 = joints[j, 0] - tx, joints[j, 1] - ty, joints[j, 2] - tz
+        for kk in range(3):
+            a0, a1, a2 = T[0, kk], T[1, kk], T[2, kk]
+            Jac[3 * j, kk] = sw * (a1 * v2 - a2 * v1)
+            Jac[3 * j + 1, kk] = sw * (a2 * v0 - a0 * v2)
+            Jac[3 * j + 2, kk] = sw * (a0 * v1 - a1 * v0)
+        for i in range(3):
+            for kk in range(3):
+                Jac[3 * j + i, 3 + kk] = sw if i == kk else 0.0
+
+
+@kernel
 def fit_pose_kernel(target, w, pose, lo, hi, palm, root_frames, bones, iters,
-                    P, H, M, R, T, t, q, e, Jac, A, g, dx):
+                    P, H, M, R, T, t, q, Jac, A, g, dx):
     """Fit ``pose`` (52,) in place to ``target`` (21, 3), joint weights ``w`` (21,), its angles
     within [``lo``, ``hi``] (52,): the palm by Kabsch, then ``iters`` Levenberg-Marquardt steps
     on all N_PARAMS parameters at once (module docstring). The rest are the caller's buffers
@@ -154,7 +238,7 @@ def fit_pose_kernel(target, w, pose, lo, hi, palm, root_frames, bones, iters,
     _palm_step(target, w, pose, palm, root_frames, bones, P[0:1], H[0:1], M, R, t, q)
     n = N_PARAMS
     lam = LM_DAMPING
-    # P[0]: the pose, P[1 + k]: moved along parameter k, P[n + 1]: a trial step
+    # P[0], H[0]: the pose and its joints; P[1], H[1]: a trial step's
     for k in range(POSE_DIM):
         P[0, k] = pose[k]
     fk_batch(P[0:1], palm, root_frames, bones, H[0:1])
@@ -164,20 +248,7 @@ def fit_pose_kernel(target, w, pose, lo, hi, palm, root_frames, bones, iters,
             d = H[0, j, i] - target[j, i]
             cost += w[j] * d * d
     for _ in range(iters):
-        for k in range(n):
-            for m in range(n):
-                e[m] = 0.0
-            e[k] = 1.0
-            _apply(P[0], e, FD_STEP, P[1 + k], lo, hi, M, R, T, q)
-            if k >= 6 and P[1 + k, FREE[k - 6]] == P[0, FREE[k - 6]]:   # at its upper limit
-                _apply(P[0], e, -FD_STEP, P[1 + k], lo, hi, M, R, T, q)
-        fk_batch(P[1:n + 1], palm, root_frames, bones, H[1:n + 1])
-        for k in range(n):
-            h = FD_STEP if k < 6 else P[1 + k, FREE[k - 6]] - P[0, FREE[k - 6]]
-            for j in range(N_JOINTS):
-                sw = math.sqrt(w[j])
-                for i in range(3):
-                    Jac[3 * j + i, k] = sw * (H[1 + k, j, i] - H[0, j, i]) / h
+        jacobian(P[0], w, palm, root_frames, bones, H[0], Jac, M, R, T)
         # Normal equations, skipping the zeros: a finger's joint moves with the palm's six
         # parameters and its own finger's six only.
         for a in range(n):
@@ -212,21 +283,21 @@ def fit_pose_kernel(target, w, pose, lo, hi, palm, root_frames, bones, iters,
             A[a, a] += lam * A[a, a] + 1e-9
         if not _solve_spd(A, g, n, dx):
             break
-        _apply(P[0], dx, 1.0, P[n + 1], lo, hi, M, R, T, q)
-        fk_batch(P[n + 1:n + 2], palm, root_frames, bones, H[n + 1:n + 2])
+        _apply(P[0], dx, 1.0, P[1], lo, hi, M, R, T, q)
+        fk_batch(P[1:2], palm, root_frames, bones, H[1:2])
         c = 0.0
         for j in range(N_JOINTS):
             for i in range(3):
-                d = H[n + 1, j, i] - target[j, i]
+                d = H[1, j, i] - target[j, i]
                 c += w[j] * d * d
         if c < cost:
             cost = c
             lam = lam / LM_GROWTH
             for k in range(POSE_DIM):
-                P[0, k] = P[n + 1, k]
+                P[0, k] = P[1, k]
             for j in range(N_JOINTS):
                 for i in range(3):
-                    H[0, j, i] = H[n + 1, j, i]
+                    H[0, j, i] = H[1, j, i]
         else:
             lam = lam * LM_GROWTH
     for k in range(POSE_DIM):
@@ -255,14 +326,14 @@ class PoseFitter:
         n = N_PARAMS
         self.pose = np.zeros(POSE_DIM)
         self.joints = np.zeros((1, N_JOINTS, 3))
-        self._P = np.zeros((n + 2, POSE_DIM))
-        self._H = np.zeros((n + 2, N_JOINTS, 3))
+        self._P = np.zeros((2, POSE_DIM))
+        self._H = np.zeros((2, N_JOINTS, 3))
         self._m33 = np.zeros((3, 3, 3))   # M, R, T
         self._v3 = np.zeros(3)
         self._q = np.zeros(4)
         self._jac = np.zeros((3 * N_JOINTS, n))
         self._A = np.zeros((n, n))
-        self._vn = np.zeros((3, n))       # e, g, dx
+        self._vn = np.zeros((2, n))       # g, dx
 
     def set_shape(self, shape: HandShape) -> None:
         """The hand model the fit uses (e.g. after a hand-scale estimate)."""
@@ -279,8 +350,8 @@ class PoseFitter:
         m = self._m33
         v = self._vn
         cost = fit_pose_kernel(target, w, self.pose, self.lo, self.hi, self._palm, self._frames, self._bones,
-                               self.iters, self._P, self._H, m[0], m[1], m[2], self._v3, self._q, v[0],
-                               self._jac, self._A, v[1], v[2])
+                               self.iters, self._P, self._H, m[0], m[1], m[2], self._v3, self._q,
+                               self._jac, self._A, v[0], v[1])
         self.joints[0] = self._H[0]
         return self.pose, self.joints[0], math.sqrt(cost / float(w.sum()))
 

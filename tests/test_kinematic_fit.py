@@ -105,3 +105,36 @@ def test_bad_targets_and_settings_are_refused():
         PoseFitter(iters=0)
     with pytest.raises(ValueError, match="weights"):
         PoseFitter(weights=np.zeros(21))
+
+
+def test_the_analytic_jacobian_is_the_derivative_of_the_hand_model():
+    """Each column of the kernel's Jacobian against central differences of forward kinematics
+    (numpy), the palm's ω as R·exp(ω): every joint, every free parameter, weighted."""
+    from hhpe.models.hand_kernels import shape_arrays
+    from hhpe.models.kinematic_fit import FREE, N_PARAMS, jacobian
+    from hhpe.models.rotation import matrix_to_quat, quat_from_axis_angle, quat_to_matrix
+
+    shape = DEFAULT_SHAPE.with_side("left").scaled(0.9)
+    rng = np.random.default_rng(6)
+    pose = _random_pose(rng)
+    w = rng.uniform(0.5, 2.0, 21)
+    joints, jac = np.zeros((21, 3)), np.zeros((63, N_PARAMS))
+    jacobian(pose, w, *shape_arrays(shape), joints, jac, np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3)))
+    np.testing.assert_allclose(joints, forward_kinematics(pose, shape), atol=1e-9)
+
+    def moved(k, h):
+        p = pose.copy()
+        if k < 3:
+            axis = np.eye(3)[k]
+            p[:4] = matrix_to_quat(quat_to_matrix(pose[:4]) @ quat_to_matrix(quat_from_axis_angle(axis, h)))
+        elif k < 6:
+            p[4 + k - 3] += h
+        else:
+            p[FREE[k - 6]] += h
+        return forward_kinematics(p, shape)
+
+    h = 1e-6
+    for k in range(N_PARAMS):
+        numeric = (moved(k, h) - moved(k, -h)) / (2 * h) * np.sqrt(w)[:, None]
+        np.testing.assert_allclose(jac[:, k].reshape(21, 3)[6:] if k >= 6 else jac[:, k].reshape(21, 3),
+                                   numeric[6:] if k >= 6 else numeric, atol=1e-4, err_msg=f"parameter {k}")

@@ -688,7 +688,8 @@ class Stream:
     def _prepare_bundled_clip(self, spec: Any) -> None:
         """``replay:nyu`` without a dataset plays hhpe's bundled clip, rendered on first use: a
         child process renders it while this one compiles the estimator's kernels (two cores, half
-        the wait; docs/benchmarks.md, "Cold start")."""
+        the wait), and the stream then follows the rendering from its first frames; closing the
+        stream waits for the rest of the clip (docs/benchmarks.md, "Cold start")."""
         if spec.scheme != "replay:nyu":
             return   # (importing the NYU reader costs a camera's one-line error a quarter second)
         from hhpe.replay.nyu import plays_bundled_clip
@@ -710,7 +711,7 @@ class Stream:
             with self._compiling(variant, also=f" while a second process renders {clip}"):
                 warm_up(create_estimator(variant, self._models, hand=self._models.hand))
             self._tell_first_run(f"rendering {clip}")
-            child.wait()
+            self._closers.append(child.wait)   # closed last: the clip is whole for the next run
         except BaseException:
             child.send_signal(signal.SIGINT)   # it removes its half-rendered folder
             child.wait()

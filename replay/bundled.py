@@ -1,21 +1,32 @@
 """The built-in default: a clip in NYU's exact on-disk layout, rendered by our renderer.
 
 ``replay:nyu`` with no dataset on disk plays it. It is rendered deterministically on first use
-(about two seconds) into a user cache and reused after that; it needs no network.
+into a user cache and reused after that; it needs no network. One process renders it at a time
+(an exclusive lock on ``nyu-clip-vN.lock`` beside it): its labels first, then its frames in
+order, each file whole, and last ``hhpe-clip.json``, which says the clip is complete. A process
+that opens the clip while another renders it follows the rendering (:class:`FollowedClip`): a
+first ``hhpe-stream`` starts on the clip's first frames instead of waiting for all of them
+(docs/benchmarks.md, "Cold start").
 Cache: ``$HHPE_CACHE_DIR``, else ``$XDG_CACHE_HOME/hhpe``, else ``~/.cache/hhpe``.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
 import subprocess
 import sys
-import tempfile
+import threading
 from pathlib import Path
 
 import numpy as np
+
+from hhpe.replay.errors import DatasetNotFoundError
+from hhpe.replay.frame import Frame
+from hhpe.replay.native import check_index
+from hhpe.replay.nyu import JOINT_FILE, NyuSource, nyu_depth_name
 
 #: Bump when the renderer's output changes, so caches of an older clip are not reused.
 CLIP_VERSION = 4
@@ -24,6 +35,9 @@ CLIP_SEED = 2016
 CLIP_PRESET = "nyu"
 CLIP_KEYFRAME_EVERY = 24
 _CLIP_DIR = f"nyu-clip-v{CLIP_VERSION}"
+_MARKER = "hhpe-clip.json"
+#: How often a follower looks for the next frame file, s (a frame takes the renderer ~10-30 ms).
+_POLL_S = 0.003
 
 
 def cache_root() -> Path:
@@ -35,71 +49,152 @@ def cache_root() -> Path:
 
 
 def _render_clip(root: Path) -> None:
+    """Render the clip into ``root`` (empty or missing): labels, frames, then the marker."""
     from hhpe.replay.nyu import write_nyu_split
     from hhpe.replay.synthetic import open_synthetic
 
     src = open_synthetic(CLIP_PRESET, seed=CLIP_SEED, frames=CLIP_FRAMES, mode="sequence",
                          keyframe_every=CLIP_KEYFRAME_EVERY)
-    joints = np.empty((CLIP_FRAMES, 21, 3))
-
-    def depth_frames():
-        for i in range(CLIP_FRAMES):
-            frame = src.read(i)
-            joints[i] = frame.joints_mm
-            yield frame.depth_mm
-
-    # write_nyu_split consumes the frames before it writes the labels, so joints are complete.
-    write_nyu_split(root, "test", depth_frames(), joints, src.intrinsics, writers=os.cpu_count() or 1)
-    (root / "hhpe-clip.json").write_text(json.dumps({
+    # Every label before any frame (no rendering needed): a follower can open the clip at once.
+    joints = np.stack([src.joints_mm(i) for i in range(CLIP_FRAMES)])
+    write_nyu_split(root, "test", (src.read(i).depth_mm for i in range(CLIP_FRAMES)), joints, src.intrinsics,
+                    writers=os.cpu_count() or 1)
+    part = root / f".{_MARKER}.part"
+    part.write_text(json.dumps({
         "what": "hhpe's bundled synthetic clip in NYU layout (view 1, test split)",
         "version": CLIP_VERSION, "preset": CLIP_PRESET, "seed": CLIP_SEED, "frames": CLIP_FRAMES,
         "keyframe_every": CLIP_KEYFRAME_EVERY,
     }, indent=2) + "\n")
+    os.replace(part, root / _MARKER)
 
 
 def _clip_dir() -> Path:
     return cache_root() / _CLIP_DIR
 
 
+def _lock_path() -> Path:
+    return cache_root() / f"{_CLIP_DIR}.lock"
+
+
 def clip_rendered() -> bool:
     """Whether the bundled clip is in the cache already (a look at one file)."""
-    return (_clip_dir() / "hhpe-clip.json").is_file()
+    return (_clip_dir() / _MARKER).is_file()
+
+
+def _open_lock() -> int:
+    path = _lock_path()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+
+
+def _try_lock(fd: int, kind: int) -> bool:
+    try:
+        fcntl.flock(fd, kind | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    return True
+
+
+def rendering_elsewhere() -> bool:
+    """Whether a process renders the clip now (holds its lock)."""
+    fd = _open_lock()
+    try:
+        return not _try_lock(fd, fcntl.LOCK_SH)
+    finally:
+        os.close(fd)   # (and with it the shared lock, if taken)
 
 
 def start_rendering() -> subprocess.Popen | None:
     """Render the bundled clip into the cache in a child process (``python -m hhpe.replay.bundled``),
-    so that a first run compiles its estimator meanwhile; None when it is rendered already. The
-    caller waits for the process; :func:`nyu_clip_root` then finds the clip (or, had the child
-    failed, renders it itself and raises what went wrong)."""
+    so that a first run compiles its estimator meanwhile and then follows the rendering; None when
+    the clip is rendered already or another process renders it. The child holds the lock from
+    before it starts (this process takes it and hands it over), so an ``open_source`` made right
+    after this call follows it. The caller waits for the child."""
     if clip_rendered():
         return None
-    return subprocess.Popen([sys.executable, "-m", "hhpe.replay.bundled"], stdin=subprocess.DEVNULL,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    fd = _open_lock()
+    try:
+        if not _try_lock(fd, fcntl.LOCK_EX):
+            return None
+        return subprocess.Popen([sys.executable, "-m", "hhpe.replay.bundled", str(fd)], pass_fds=(fd,),
+                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    finally:
+        os.close(fd)   # the child's copy keeps the lock
 
 
-def nyu_clip_root() -> Path:
+def nyu_clip_root(*, lock_fd: int | None = None) -> Path:
     """Root of the bundled clip (``<root>/test/`` in NYU layout), rendering it if needed.
 
-    Safe against concurrent first uses: each renders into its own temporary folder and the
-    first to finish renames it into place.
+    Safe against concurrent first uses: the renderer holds the clip's lock (``lock_fd``: one it
+    was handed, already locked; else this call waits for it), and what a renderer that was killed
+    left is rendered again. The clip is deterministic, so a follower of an earlier attempt reads
+    the same bytes from this one.
     """
     final = _clip_dir()
     if clip_rendered():
+        if lock_fd is not None:
+            os.close(lock_fd)
         return final
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{_CLIP_DIR}-", dir=final.parent))
+    fd = _open_lock() if lock_fd is None else lock_fd
     try:
-        _render_clip(tmp)
-        try:
-            os.replace(tmp, final)
-        except OSError:
-            if not (final / "hhpe-clip.json").is_file():
+        if lock_fd is None:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        if not clip_rendered():   # (another process may have finished it while this one waited)
+            shutil.rmtree(final, ignore_errors=True)
+            try:
+                _render_clip(final)
+            except BaseException:
+                shutil.rmtree(final, ignore_errors=True)
                 raise
     finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+        os.close(fd)
     return final
 
 
-if __name__ == "__main__":   # start_rendering's child
-    nyu_clip_root()
+class FollowedClip(NyuSource):
+    """The bundled clip while another process renders it: its labels are there first, its frames
+    come in order, each file whole (``write_nyu_split``); a frame not written yet is waited for.
+    Should the renderer stop before the end, this process renders the clip itself (and raises
+    what went wrong). ``close()`` ends a wait (a DatasetNotFoundError for that frame)."""
+
+    def __init__(self, root: Path) -> None:
+        self._closed = threading.Event()
+        self._complete = False
+        self._wait_for(root / "test" / JOINT_FILE)
+        super().__init__(root, "test", 1)
+
+    def _check_pngs(self, mat_path: Path) -> None:
+        if clip_rendered():   # complete already: the whole clip's check (else its frames are coming)
+            self._complete = True
+            super()._check_pngs(mat_path)
+
+    def _wait_for(self, path: Path) -> None:
+        """Until ``path`` exists, or the clip is complete (then a missing file is the reader's error)."""
+        while not self._complete and not path.exists():
+            if clip_rendered():
+                self._complete = True
+            elif not rendering_elsewhere():
+                nyu_clip_root()   # the renderer stopped: render here
+            elif self._closed.wait(_POLL_S):
+                raise DatasetNotFoundError(path, "closed while hhpe's bundled clip was rendering")
+
+    def read(self, index: int) -> Frame:
+        if not self._complete:
+            self._wait_for(self.split_dir / nyu_depth_name(self.view, check_index(self.name, index, len(self))))
+        return super().read(index)
+
+    def close(self) -> None:
+        self._closed.set()
+        super().close()
+
+
+def open_clip() -> NyuSource:
+    """The bundled clip's source: read from the cache, followed while another process renders it,
+    or rendered here first."""
+    if not clip_rendered() and rendering_elsewhere():
+        return FollowedClip(_clip_dir())
+    return NyuSource(nyu_clip_root(), "test", 1)
+
+
+if __name__ == "__main__":   # start_rendering's child: argv[1] is the lock it was handed
+    nyu_clip_root(lock_fd=int(sys.argv[1]))

@@ -38,9 +38,11 @@ import os
 import re
 import zlib
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
+from typing import BinaryIO
 
 import cv2
 import numpy as np
@@ -176,6 +178,10 @@ def write_nyu_split(root: str | Path, split: str, depth_frames: Iterable[np.ndar
     3) (u px, v px, depth mm), ``joint_names`` a 1×36 cell of the NYU names. The 21 → 36
     points follow :func:`hhpe21_to_nyu36`.
 
+    ``joint_data.mat`` is written first, then the PNGs in order; every file appears whole (written
+    under a temporary name, then renamed), so a reader can follow a split while it is written
+    (the bundled clip's first run, :mod:`hhpe.replay.bundled`).
+
     Returns:
         The split directory.
 
@@ -196,12 +202,24 @@ def write_nyu_split(root: str | Path, split: str, depth_frames: Iterable[np.ndar
         raise FileExistsError(f"{out_dir}: exists and is not empty; refusing to mix two clips")
     out_dir.mkdir(parents=True, exist_ok=True)
     n = joints.shape[0]
+    points = hhpe21_to_nyu36(joints)
+    names = np.empty((1, _N_NATIVE), dtype=object)
+    names[0, :] = NYU36_NAMES
+    with _whole(out_dir / JOINT_FILE) as f:
+        scipy.io.savemat(f, {
+            "joint_xyz": _flip_y(points)[None],
+            "joint_uvd": intrinsics.project(points)[None],
+            "joint_names": names,
+        })
     count = 0
-    pending: deque[tuple[Path, Future]] = deque()
+    pending: deque[Future] = deque()
 
-    def written(path: Path, done: Future) -> None:
-        if not done.result():
-            raise OSError(f"{path}: OpenCV could not write the PNG")
+    def encode(path: Path, bgr: np.ndarray) -> None:
+        ok, png = cv2.imencode(".png", bgr)
+        if not ok:
+            raise OSError(f"{path}: OpenCV could not encode the PNG")
+        with _whole(path) as f:
+            f.write(png.data)
 
     with ThreadPoolExecutor(max_workers=max(writers, 1), thread_name_prefix="hhpe-nyu-png") as pool:
         for depth in depth_frames:
@@ -212,25 +230,30 @@ def write_nyu_split(root: str | Path, split: str, depth_frames: Iterable[np.ndar
                 raise ValueError(f"depth frame {count} must be (480, 640) uint16, got {depth.dtype} "
                                  f"{depth.shape}")
             path = out_dir / nyu_depth_name(1, count)
-            pending.append((path, pool.submit(cv2.imwrite, str(path), encode_nyu_depth(depth))))
-            while len(pending) > 2 * writers or pending[0][1].done():   # a few frames in flight at most
-                written(*pending.popleft())
+            pending.append(pool.submit(encode, path, encode_nyu_depth(depth)))
+            while len(pending) > 2 * writers or pending[0].done():   # a few frames in flight at most
+                pending.popleft().result()
                 if not pending:
                     break
             count += 1
         while pending:
-            written(*pending.popleft())
+            pending.popleft().result()
     if count != n:
         raise ValueError(f"{count} depth frames for {n} joint rows")
-    points = hhpe21_to_nyu36(joints)
-    names = np.empty((1, _N_NATIVE), dtype=object)
-    names[0, :] = NYU36_NAMES
-    scipy.io.savemat(out_dir / JOINT_FILE, {
-        "joint_xyz": _flip_y(points)[None],
-        "joint_uvd": intrinsics.project(points)[None],
-        "joint_names": names,
-    })
     return out_dir
+
+
+@contextmanager
+def _whole(path: Path) -> Iterator[BinaryIO]:
+    """A file written under a temporary name beside ``path`` and renamed to it when complete: a
+    reader sees the whole file or none."""
+    part = path.with_name(f".{path.name}.part")
+    try:
+        with open(part, "wb") as f:
+            yield f
+        os.replace(part, path)
+    finally:
+        part.unlink(missing_ok=True)
 
 
 def _load_joints(path: Path, view: int) -> np.ndarray:
@@ -356,10 +379,12 @@ def open_nyu(spec: SourceSpec) -> NyuSource:
     if split != "test":
         raise SourceError(f"{spec.uri}: the bundled clip has only the test split; give a PATH or "
                           f"{NYU_ROOT_ENV} for split={split}")
-    from hhpe.replay.bundled import nyu_clip_root  # lazy: only needed without a dataset
+    if view != 1:
+        raise SourceError(f"{spec.uri}: the bundled clip has only view 1; give a PATH or {NYU_ROOT_ENV} "
+                          f"for view={view}")
+    from hhpe.replay.bundled import open_clip  # lazy: only needed without a dataset
 
-    clip = nyu_clip_root()
-    source = NyuSource(clip, split, view)
+    source = open_clip()
     source.notice = (f"replay:nyu: no dataset given (PATH or {NYU_ROOT_ENV}): playing hhpe's bundled "
-                     f"synthetic clip, {len(source)} frames, from {clip}")
+                     f"synthetic clip, {len(source)} frames, from {source.root}")
     return source

@@ -42,6 +42,7 @@ import numpy as np
 
 from hhpe.models.camera import ICVL_CAMERA, NYU_KINECT, Intrinsics, OAK_D_640x400
 from hhpe.models.hand import DEFAULT_SHAPE, HAND_SIDES, HandShape, mirror_pose
+from hhpe.models.hand_kernels import forward_kinematics_nb
 from hhpe.models.rotation import quat_to_matrix
 from hhpe.replay import domain as D
 from hhpe.replay import render as R
@@ -225,27 +226,34 @@ class SyntheticSource(IndexedSource):
             self._sensor = D.sample_sensor(self._rng(6, 0), self.domain, self.emitter, self.sensor_family)
         return self._sensor
 
-    def sample(self, index: int) -> Sample:
-        """Frame ``index`` with its pose, shape and part labels."""
+    def _articulation(self, index: int) -> tuple[D.HandDraw, np.ndarray, np.ndarray, str, np.random.Generator | None]:
+        """Frame ``index``'s hand, pose (52,), wrist angles and articulation kind; in ``iid`` mode
+        also the frame's generator, whose next draws are the frame's scene (None in a sequence)."""
         if not 0 <= index < self.frames:
             raise IndexError(f"{self.name}: frame {index} out of range (0..{self.frames - 1})")
-        kind = "classic"
         if self.mode == "iid":
             rng = self._rng(3, index)
             drawn = self._draw_hand(rng)
-            shape = drawn.shape
-            pose, wrist, kind = self._draw_pose(rng, shape)
-            scene = self._sample_scene(rng, pose, wrist, shape)
-        else:
-            k, r = divmod(index, self.keyframe_every)
-            (pa, wa), (pb, wb) = self._keyframe(k), self._keyframe(k + 1)
-            t = np.array([r / self.keyframe_every])
-            pose = S.interpolate_keyframes(pa, pb, t)[0]
-            s = float(S._smooth(t)[0])
-            wrist = wa + s * (wb - wa)
-            drawn = self._sequence_hand()
-            shape = drawn.shape
-            scene = self._sequence_scene()
+            pose, wrist, kind = self._draw_pose(rng, drawn.shape)
+            return drawn, pose, wrist, kind, rng
+        k, r = divmod(index, self.keyframe_every)
+        (pa, wa), (pb, wb) = self._keyframe(k), self._keyframe(k + 1)
+        t = np.array([r / self.keyframe_every])
+        pose = S.interpolate_keyframes(pa, pb, t)[0]
+        s = float(S._smooth(t)[0])
+        return self._sequence_hand(), pose, wa + s * (wb - wa), "classic", None
+
+    def joints_mm(self, index: int) -> np.ndarray:
+        """(21, 3) float32 frame ``index``'s joints, camera frame, mm: ``read(index).joints_mm``
+        without rendering the frame (a writer of labels has them before the frames)."""
+        drawn, pose, _, _, _ = self._articulation(index)
+        return forward_kinematics_nb(np.asarray(pose, dtype=np.float64), drawn.shape).astype(np.float32)
+
+    def sample(self, index: int) -> Sample:
+        """Frame ``index`` with its pose, shape and part labels."""
+        drawn, pose, wrist, kind, rng = self._articulation(index)
+        shape = drawn.shape
+        scene = self._sequence_scene() if rng is None else self._sample_scene(rng, pose, wrist, shape)
         min_away = S.MIN_FOREARM_AWAY if self.domain is None else self.domain.min_forearm_away
         forearm_hand, length = S.arm_for_view(pose[0:4], wrist, self.hand, min_away)
         elbow = pose[4:7] + quat_to_matrix(pose[0:4]) @ forearm_hand * R.FOREARM_LENGTH_MM * shape.scale

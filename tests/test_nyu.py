@@ -175,7 +175,7 @@ def test_bundled_clip_when_no_dataset_is_given(clip, monkeypatch):
     root, _, _ = clip
     monkeypatch.delenv("HHPE_NYU_ROOT", raising=False)
     fake = types.ModuleType("hhpe.replay.bundled")
-    fake.nyu_clip_root = lambda: root
+    fake.open_clip = lambda: NyuSource(root)
     monkeypatch.setitem(sys.modules, "hhpe.replay.bundled", fake)
     src = open_source("replay:nyu")
     assert len(src) == 3
@@ -183,6 +183,8 @@ def test_bundled_clip_when_no_dataset_is_given(clip, monkeypatch):
     assert "3 frames" in src.notice and str(root) in src.notice
     with pytest.raises(SourceError, match="only the test split"):
         open_source("replay:nyu?split=train")
+    with pytest.raises(SourceError, match="only view 1"):
+        open_source("replay:nyu?view=2")
 
 
 # -- broken input --------------------------------------------------------------------------------

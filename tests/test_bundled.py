@@ -2,11 +2,30 @@
 
 from __future__ import annotations
 
+import fcntl
+import os
+import threading
+import time
+
 import numpy as np
+import pytest
 
 from hhpe.models import hand as H
+from hhpe.pipeline.bench import first_pose_s
+from hhpe.replay import bundled as B
 from hhpe.replay import open_source
-from hhpe.replay.bundled import CLIP_FRAMES, CLIP_KEYFRAME_EVERY, CLIP_SEED, nyu_clip_root
+from hhpe.replay.bundled import (
+    CLIP_FRAMES,
+    CLIP_KEYFRAME_EVERY,
+    CLIP_SEED,
+    FollowedClip,
+    clip_rendered,
+    nyu_clip_root,
+    rendering_elsewhere,
+    start_rendering,
+)
+from hhpe.replay.errors import DatasetNotFoundError
+from hhpe.replay.nyu import write_nyu_split
 from hhpe.replay.synthetic import open_synthetic
 
 
@@ -33,3 +52,92 @@ def test_bundled_clip_plays_through_the_nyu_reader_with_its_labels():
     assert np.ptp(angles, axis=0).max() > 0.5
     # A second open reuses the cache.
     assert nyu_clip_root() == root
+
+
+def _fresh_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("HHPE_CACHE_DIR", str(tmp_path / "cache"))
+    return open_synthetic("nyu", seed=CLIP_SEED, frames=CLIP_FRAMES, keyframe_every=CLIP_KEYFRAME_EVERY)
+
+
+def _same_frame(f, t):
+    assert np.array_equal(f.depth_mm, t.depth_mm)
+    np.testing.assert_allclose(f.joints_mm, t.joints_mm, atol=1e-3)
+
+
+@pytest.mark.subprocess
+@pytest.mark.slow
+def test_a_first_run_plays_the_clip_while_a_child_renders_it(tmp_path, monkeypatch):
+    truth = _fresh_cache(tmp_path, monkeypatch)
+    child = start_rendering()
+    assert child is not None and rendering_elsewhere()   # the lock is the child's from its start
+    try:
+        src = open_source("replay:nyu")   # at once: it follows the rendering
+        assert isinstance(src, FollowedClip) and len(src) == CLIP_FRAMES
+        _same_frame(src[0], truth[0])
+        # The first frame came long before the last: 240 frames take the renderer seconds.
+        assert not clip_rendered()
+        assert start_rendering() is None   # one renderer at a time
+        for i in (1, 2, 100, CLIP_FRAMES - 1):
+            _same_frame(src[i], truth[i])
+    finally:
+        assert child.wait(timeout=300) == 0
+    assert clip_rendered() and not rendering_elsewhere()
+    assert sorted(p.name for p in nyu_clip_root().iterdir()) == ["hhpe-clip.json", "test"]
+    assert not [p for p in (nyu_clip_root() / "test").iterdir() if p.name.startswith(".")]  # no partial file
+
+
+@pytest.mark.slow
+def test_a_follower_renders_the_clip_itself_when_the_renderer_stops(tmp_path, monkeypatch):
+    truth = _fresh_cache(tmp_path, monkeypatch)
+    fd = B._open_lock()
+    fcntl.flock(fd, fcntl.LOCK_EX)   # a renderer that wrote the labels and two frames, then died
+    joints = np.stack([truth.joints_mm(i) for i in range(CLIP_FRAMES)])
+    with pytest.raises(ValueError, match="2 depth frames"):
+        write_nyu_split(B._clip_dir(), "test", (truth[i].depth_mm for i in range(2)), joints)
+    src = open_source("replay:nyu")
+    assert isinstance(src, FollowedClip)
+    _same_frame(src[1], truth[1])
+    os.close(fd)
+    _same_frame(src[150], truth[150])   # rendered here, the same bytes
+    assert clip_rendered()
+    _same_frame(src[0], truth[0])
+
+
+def test_closing_a_follower_ends_its_wait_naming_the_frame(tmp_path, monkeypatch):
+    truth = _fresh_cache(tmp_path, monkeypatch)
+    fd = B._open_lock()
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    try:
+        joints = np.stack([truth.joints_mm(i) for i in range(CLIP_FRAMES)])
+        with pytest.raises(ValueError, match="1 depth frames"):
+            write_nyu_split(B._clip_dir(), "test", (truth[i].depth_mm for i in range(1)), joints)
+        src = open_source("replay:nyu")
+        got: list[BaseException] = []
+
+        def read():
+            try:
+                src.read(5)
+            except DatasetNotFoundError as e:
+                got.append(e)
+
+        t = threading.Thread(target=read)
+        t.start()
+        time.sleep(0.2)
+        assert t.is_alive()   # waiting for frame 5, which a live renderer has yet to write
+        src.close()
+        t.join(5)
+        assert not t.is_alive() and "depth_1_0000006.png" in str(got[0]) and "closed" in str(got[0])
+    finally:
+        os.close(fd)
+
+
+@pytest.mark.subprocess
+@pytest.mark.slow
+def test_a_stream_that_ends_before_its_clip_is_rendered_leaves_the_clip_whole(tmp_path, monkeypatch):
+    monkeypatch.setenv("HHPE_CACHE_DIR", str(tmp_path / "cache"))
+    first = first_pose_s("hier_sa", source="replay:nyu", frames=2, numba_cache=None)   # exit code 0, or it raises
+    told = [line for line in first.stderr.splitlines() if "first run:" in line]
+    assert len(told) == 1 and "bundled clip" in told[0], first.stderr
+    # Two frames streamed long before 240 were rendered; closing the stream waited for the rest.
+    assert clip_rendered() and not rendering_elsewhere()
+    assert len(open_source("replay:nyu")) == CLIP_FRAMES

@@ -60,6 +60,12 @@ def test_synthetic_frames_are_deterministic_and_random_access(mode):
     assert fa[1].capture_ns == round(17 * 1e9 / 30)
     with pytest.raises(IndexError):
         a[40]
+    # The joints without rendering (the bundled clip writes its labels before its frames).
+    assert all(np.array_equal(a.joints_mm(i), f.joints_mm) for i, f in zip((0, 17, 39), fa, strict=True))
+    wide = open_source(f"synthetic:full?seed=5&frames=9&mode={mode}&domain=wide&hand=left")
+    assert np.array_equal(wide.joints_mm(8), wide[8].joints_mm)
+    with pytest.raises(IndexError):
+        a.joints_mm(40)
 
 
 @pytest.mark.slow

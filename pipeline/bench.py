@@ -308,6 +308,58 @@ def bench_cold_start(variant: str, *, source: str, frames: int) -> dict[str, Any
             "kernels_compiled": kernels}
 
 
+
+def _process_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a live process, from ``/proc/PID/stat``."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def bench_cold_halves(variant: str = "hier_sa", *, source: str = "replay:nyu") -> dict[str, Any]:
+    """The two halves of a fresh install's first run, each alone in its process (so a busy
+    machine's CPU seconds say where the time goes): the bundled clip's renderer from an empty
+    numba and hhpe cache (wall and CPU s when the clip's labels, its first frame and the whole clip
+    are on disk), then ``hhpe-stream`` with an empty numba cache and the clip rendered (wall and CPU
+    s to the end of its first pose). The first run's first pose waits for the longer of the
+    renderer's first frame and the stream's own part. Linux only (``/proc``)."""
+    from hhpe.replay import bundled
+
+    with tempfile.TemporaryDirectory(prefix="hhpe-halves-") as tmp:
+        saved = {k: os.environ.get(k) for k in ("NUMBA_CACHE_DIR", "HHPE_CACHE_DIR")}
+        os.environ.update(NUMBA_CACHE_DIR=str(Path(tmp) / "numba"), HHPE_CACHE_DIR=str(Path(tmp) / "hhpe"))
+        try:
+            split = Path(tmp) / "hhpe" / bundled._CLIP_DIR / "test"
+            watch = {"labels": split / "joint_data.mat", "first_frame": split / "depth_1_0000001.png"}
+            seen: dict[str, tuple[float, float]] = {}
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t0 = time.perf_counter()
+            child = bundled.start_rendering()
+            if child is None:
+                raise BenchError(f"{tmp}: the bundled clip did not start rendering in an empty cache")
+            while child.poll() is None:
+                for name, path in watch.items():
+                    if name not in seen and path.exists():
+                        seen[name] = (time.perf_counter() - t0, _process_cpu_s(child.pid))
+                time.sleep(0.005)
+            end = time.perf_counter() - t0
+            usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+            if child.returncode != 0 or not bundled.clip_rendered():
+                raise BenchError(f"python -m hhpe.replay.bundled: exit code {child.returncode}, no clip")
+            seen["clip"] = (end, usage.ru_utime + usage.ru_stime - before.ru_utime - before.ru_stime)
+            stream = first_pose_s(variant, source=source, frames=1, numba_cache=str(Path(tmp) / "numba-stream"))
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+    return {"renderer": {k: {"wall_s": round(w, 2), "cpu_s": round(c, 2)} for k, (w, c) in seen.items()},
+            "stream": {"wall_s": round(stream.seconds, 2), "cpu_s": round(stream.cpu_s, 2)},
+            "what": ("renderer: python -m hhpe.replay.bundled alone from empty caches, when its files appear; "
+                     f"stream: hhpe-stream --variant {variant} alone to the end of its first pose, empty numba "
+                     "cache, clip rendered")}
+
 # -- peers ------------------------------------------------------------------------------------------
 
 def peers_dir() -> Path:

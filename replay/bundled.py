@@ -154,13 +154,15 @@ def nyu_clip_root(*, lock_fd: int | None = None) -> Path:
 class FollowedClip(NyuSource):
     """The bundled clip while another process renders it: its labels are there first, its frames
     come in order, each file whole (``write_nyu_split``); a frame not written yet is waited for.
-    Should the renderer stop before the end, this process renders the clip itself (and raises
-    what went wrong). ``close()`` ends a wait (a DatasetNotFoundError for that frame)."""
+    A renderer that stops before the labels (a crash as it starts): this process renders the clip
+    itself, and raises what went wrong. One that stops later (interrupted, killed): reading a
+    frame it did not write raises DatasetNotFoundError naming the frame, as ``close()`` does
+    during a wait; the next run renders the clip again."""
 
     def __init__(self, root: Path) -> None:
         self._closed = threading.Event()
         self._complete = False
-        self._wait_for(root / "test" / JOINT_FILE)
+        self._wait_for(root / "test" / JOINT_FILE, render_if_stopped=True)
         super().__init__(root, "test", 1)
 
     def _check_pngs(self, mat_path: Path) -> None:
@@ -168,13 +170,15 @@ class FollowedClip(NyuSource):
             self._complete = True
             super()._check_pngs(mat_path)
 
-    def _wait_for(self, path: Path) -> None:
+    def _wait_for(self, path: Path, *, render_if_stopped: bool = False) -> None:
         """Until ``path`` exists, or the clip is complete (then a missing file is the reader's error)."""
         while not self._complete and not path.exists():
             if clip_rendered():
                 self._complete = True
             elif not rendering_elsewhere():
-                nyu_clip_root()   # the renderer stopped: render here
+                if not render_if_stopped:
+                    raise DatasetNotFoundError(path, "hhpe's bundled clip's renderer stopped before writing it")
+                nyu_clip_root()
             elif self._closed.wait(_POLL_S):
                 raise DatasetNotFoundError(path, "closed while hhpe's bundled clip was rendering")
 

@@ -87,10 +87,10 @@ def test_a_first_run_plays_the_clip_while_a_child_renders_it(tmp_path, monkeypat
 
 
 @pytest.mark.slow
-def test_a_follower_renders_the_clip_itself_when_the_renderer_stops(tmp_path, monkeypatch):
+def test_a_renderer_that_stops_mid_clip_is_named_and_the_next_open_renders_the_clip(tmp_path, monkeypatch):
     truth = _fresh_cache(tmp_path, monkeypatch)
     fd = B._open_lock()
-    fcntl.flock(fd, fcntl.LOCK_EX)   # a renderer that wrote the labels and two frames, then died
+    fcntl.flock(fd, fcntl.LOCK_EX)   # a renderer that wrote the labels and two frames, then was killed
     joints = np.stack([truth.joints_mm(i) for i in range(CLIP_FRAMES)])
     with pytest.raises(ValueError, match="2 depth frames"):
         write_nyu_split(B._clip_dir(), "test", (truth[i].depth_mm for i in range(2)), joints)
@@ -98,9 +98,12 @@ def test_a_follower_renders_the_clip_itself_when_the_renderer_stops(tmp_path, mo
     assert isinstance(src, FollowedClip)
     _same_frame(src[1], truth[1])
     os.close(fd)
-    _same_frame(src[150], truth[150])   # rendered here, the same bytes
-    assert clip_rendered()
-    _same_frame(src[0], truth[0])
+    with pytest.raises(DatasetNotFoundError, match=r"depth_1_0000151\.png: .*renderer stopped"):
+        src[150]
+    again = open_source("replay:nyu")   # no renderer, no complete clip: this process renders it
+    assert clip_rendered() and not isinstance(again, FollowedClip)
+    _same_frame(again[150], truth[150])
+    _same_frame(src[150], truth[150])   # the follower reads it now too: the same bytes
 
 
 def test_closing_a_follower_ends_its_wait_naming_the_frame(tmp_path, monkeypatch):

@@ -182,18 +182,3 @@ def test_bench_estimator_times_stages_back_to_back_or_with_a_cameras_gaps(tmp_pa
     assert "layer3.onnx" in r["results"]["hier_sa"] and "hier_sa:" in capsys.readouterr().out
     assert bench_estimator_main(["--source", "replay:nyu", "--gap-ms", "-1"]) == 2
     assert "--gap-ms must be between 0 and 10000" in capsys.readouterr().err
-
-
-@pytest.mark.subprocess
-@pytest.mark.slow
-def test_the_first_runs_halves_come_in_order():
-    """The renderer writes the clip's labels, then its first frame, then the rest (each later in
-    wall and CPU time); the stream alone reaches its first pose."""
-    from hhpe.pipeline.bench import bench_cold_halves
-
-    h = bench_cold_halves("hier_sa")
-    r = h["renderer"]
-    assert list(r) == ["labels", "first_frame", "clip"]
-    for a, b in (("labels", "first_frame"), ("first_frame", "clip")):
-        assert 0 < r[a]["wall_s"] <= r[b]["wall_s"] and 0 < r[a]["cpu_s"] <= r[b]["cpu_s"]
-    assert 0 < h["stream"]["cpu_s"] and 0 < h["stream"]["wall_s"]

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from hhpe.models import hand as H
-from hhpe.pipeline.bench import first_pose_s
+from hhpe.pipeline.bench import bench_cold_halves, first_pose_s
 from hhpe.replay import bundled as B
 from hhpe.replay import open_source
 from hhpe.replay.bundled import (
@@ -144,3 +144,16 @@ def test_a_stream_that_ends_before_its_clip_is_rendered_leaves_the_clip_whole(tm
     # Two frames streamed long before 240 were rendered; closing the stream waited for the rest.
     assert clip_rendered() and not rendering_elsewhere()
     assert len(open_source("replay:nyu")) == CLIP_FRAMES
+
+
+@pytest.mark.subprocess
+@pytest.mark.slow
+def test_the_first_runs_halves_come_in_order():
+    """The renderer writes the clip's labels, then its first frame, then the rest (each later in
+    wall and CPU time); the stream alone reaches its first pose."""
+    h = bench_cold_halves("hier_sa")
+    r = h["renderer"]
+    assert list(r) == ["labels", "first_frame", "clip"]
+    for a, b in (("labels", "first_frame"), ("first_frame", "clip")):
+        assert 0 < r[a]["wall_s"] <= r[b]["wall_s"] and 0 < r[a]["cpu_s"] <= r[b]["cpu_s"]
+    assert 0 < h["stream"]["cpu_s"] and 0 < h["stream"]["wall_s"]

@@ -48,8 +48,29 @@ def cache_root() -> Path:
     return Path(base) / "hhpe"
 
 
-def _render_clip(root: Path) -> None:
-    """Render the clip into ``root`` (empty or missing): labels, frames, then the marker."""
+#: A child renderer's first frames, at its parent's priority; then it yields the CPU (``_yield_cpu``).
+_URGENT_FRAMES = 3
+_LATER_NICE = 10
+
+
+def _yield_cpu() -> None:
+    """Lower every thread of this process by ``_LATER_NICE`` (Linux keeps a nice value per thread;
+    threads made later inherit it): the stream that follows the clip is still compiling its
+    kernels, and the frames after the first are not wanted before it is done."""
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    for tid in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, min(os.getpriority(os.PRIO_PROCESS, tid) + _LATER_NICE, 19))
+        except OSError:
+            pass
+
+
+def _render_clip(root: Path, *, for_follower: bool = False) -> None:
+    """Render the clip into ``root`` (empty or missing): labels, frames, then the marker.
+    ``for_follower``: a child of a first run, which yields the CPU after its first frames."""
     from hhpe.replay.nyu import write_nyu_split
     from hhpe.replay.synthetic import open_synthetic
 
@@ -57,8 +78,14 @@ def _render_clip(root: Path) -> None:
                          keyframe_every=CLIP_KEYFRAME_EVERY)
     # Every label before any frame (no rendering needed): a follower can open the clip at once.
     joints = np.stack([src.joints_mm(i) for i in range(CLIP_FRAMES)])
-    write_nyu_split(root, "test", (src.read(i).depth_mm for i in range(CLIP_FRAMES)), joints, src.intrinsics,
-                    writers=os.cpu_count() or 1)
+
+    def frames():
+        for i in range(CLIP_FRAMES):
+            if for_follower and i == _URGENT_FRAMES:
+                _yield_cpu()
+            yield src.read(i).depth_mm
+
+    write_nyu_split(root, "test", frames(), joints, src.intrinsics, writers=os.cpu_count() or 1)
     part = root / f".{_MARKER}.part"
     part.write_text(json.dumps({
         "what": "hhpe's bundled synthetic clip in NYU layout (view 1, test split)",
@@ -142,7 +169,7 @@ def nyu_clip_root(*, lock_fd: int | None = None) -> Path:
         if not clip_rendered():   # (another process may have finished it while this one waited)
             shutil.rmtree(final, ignore_errors=True)
             try:
-                _render_clip(final)
+                _render_clip(final, for_follower=lock_fd is not None)
             except BaseException:
                 shutil.rmtree(final, ignore_errors=True)
                 raise

@@ -69,7 +69,17 @@ from typing import ClassVar
 import numpy as np
 
 from hhpe.models.camera import Intrinsics
-from hhpe.models.hand import DEFAULT_SHAPE, HAND_SIDES
+from hhpe.models.hand import (
+    DEFAULT_SHAPE,
+    HAND_SIDES,
+    JOINT_PARENT,
+    LAYER_JOINTS,
+    LAYER_ROWS,
+    N_JOINTS,
+    HandShape,
+    layer_slice,
+)
+from hhpe.models.kinematic_fit import PoseFitter
 from hhpe.pipeline.attention import (
     CONTEXT,
     attend,
@@ -189,6 +199,11 @@ def _scale_option(v: str) -> float | str:
     return v if v == "auto" else float(v)
 
 
+#: Levenberg-Marquardt steps of ``hybr_hier_sa``'s whole-hand fits (models/kinematic_fit.py):
+#: 4 give most of what more would (tests/test_kinematic_fit.py shows the fit's gain), at half
+#: the time of 8.
+FIT_ITERS = 4
+
 #: What ``hhpe.pipeline.diagnostics`` adds to a spec; create_estimator says so when given one.
 DIAGNOSTIC_OPTIONS = ("oracle", "skip")
 #: The partial PSO's options (fields of PSOConfig) of ``hybr_hier_sa``, parsed.
@@ -222,7 +237,7 @@ class Estimate:
     cube_mm: float | None = None
 
 
-NO_JOINTS = np.full((21, 3), np.nan, dtype=np.float32)
+NO_JOINTS = np.full((N_JOINTS, 3), np.nan, dtype=np.float32)
 NO_JOINTS.flags.writeable = False
 
 
@@ -509,7 +524,7 @@ class HierSA(Estimator):
                   degraded: list[str]) -> np.ndarray:
         fine = None if crop.fine is None else crop.fine[None, None]
         out = self._layers(crop.image[None, None], fine, lat, crop, deadline, degraded)
-        return self._finish(out, crop, any(d.startswith("layers_") for d in degraded))
+        return self._finish(out, crop, any(d.startswith("layers_") for d in degraded), lat)
 
     def _pose(self, x: np.ndarray, lat: dict[str, float], fine: np.ndarray | None = None) -> np.ndarray:
         """The raw cascade on crop image ``x`` (and its ``fine`` crop), crop coordinates (what the
@@ -523,8 +538,8 @@ class HierSA(Estimator):
         if passed is not s0:
             s0, theta = passed, float(in_plane_angle(passed[0, :2], passed[3, :2]))
         s0 = self._constrain(0, s0, crop, lat, deadline, degraded)
-        out = np.empty((21, 3))
-        out[:6] = s0
+        out = np.empty((N_JOINTS, 3))
+        out[LAYER_ROWS[0]] = s0
         t = time.perf_counter()
         x = np.ascontiguousarray(x, dtype=np.float32)
         pyramid(x, self._half, self._quarter)
@@ -552,7 +567,7 @@ class HierSA(Estimator):
                 prev = nxt
             prev = self._pass_on(layer, prev, crop)
             prev = np.ascontiguousarray(self._constrain(layer, prev, crop, lat, deadline, degraded))
-            out[5 * layer + 1: 5 * layer + 6] = prev
+            out[LAYER_ROWS[layer]] = prev
         return out
 
     def _constrain(self, layer: int, joints_crop: np.ndarray, crop: HandCrop, lat: dict[str, float],
@@ -566,14 +581,16 @@ class HierSA(Estimator):
         if self._last is None:
             return False
         cam = crop.to_camera(out)
-        for j in range(5 * layer + 1, 21):
-            cam[j] = cam[j - 5] + (self._last[j] - self._last[j - 5])
+        for rows in LAYER_ROWS[layer:]:   # each layer from the one before, already filled
+            parents = JOINT_PARENT[rows]
+            cam[rows] = cam[parents] + (self._last[rows] - self._last[parents])
         out[:] = crop.to_crop(cam)
         degraded.append(f"layers_from_last_pose:{layer}-3")
         return True
 
-    def _finish(self, out_crop: np.ndarray, crop: HandCrop, cut: bool) -> np.ndarray:
-        """Camera-frame joints of the estimate; a frame not cut short becomes the last good one."""
+    def _finish(self, out_crop: np.ndarray, crop: HandCrop, cut: bool, lat: dict[str, float]) -> np.ndarray:
+        """Camera-frame joints of the estimate; a frame not cut short becomes the last good one
+        (``lat``: the frame's latencies, for what a subclass does here)."""
         joints = crop.to_camera(out_crop)
         if not cut:
             self._last = joints
@@ -590,7 +607,7 @@ class Holi(Estimator):
 
     def _pose(self, x: np.ndarray, lat: dict[str, float]) -> np.ndarray:
         t = time.perf_counter()
-        j = self._run("holi", x)[0].reshape(21, 3).astype(np.float64)
+        j = self._run("holi", x)[0].reshape(N_JOINTS, 3).astype(np.float64)
         _timed(lat, "holistic", t)
         return j
 
@@ -602,13 +619,13 @@ class HoliSA(Estimator):
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         c = self.models.manifest["lambda_crop"]
-        self._lam = np.empty((21, 48, c, c), dtype=np.float32)
-        self._A21 = np.empty((21, 2, 3))
+        self._lam = np.empty((N_JOINTS, 48, c, c), dtype=np.float32)
+        self._A21 = np.empty((N_JOINTS, 2, 3))
 
     def _pose(self, x: np.ndarray, lat: dict[str, float]) -> np.ndarray:
         t = time.perf_counter()
         j, lam = self._run("holi", x)
-        s = j.reshape(21, 3).astype(np.float64)
+        s = j.reshape(N_JOINTS, 3).astype(np.float64)
         t = _timed(lat, "holistic", t)
         b = self.models.b["holi_sa.ref"]
         attend(lam, float(in_plane_angle(s[0, :2], s[3, :2])), s, b, 0.0, self._A21, self._lam, 0)
@@ -633,7 +650,7 @@ class HoliDerot(Estimator):
         A = attention_matrix(np.array([np.arctan2(cs[1], cs[0])]), np.zeros((1, 2)), 1.0)
         warp(np.ascontiguousarray(x, dtype=np.float32), np.zeros(1, dtype=np.int64), A, 1.0, self._derot)
         t = _timed(lat, "rotation", t)
-        j = self._run("holi_derot.pose", self._derot)[0].reshape(21, 3).astype(np.float64)
+        j = self._run("holi_derot.pose", self._derot)[0].reshape(N_JOINTS, 3).astype(np.float64)
         out = from_attention(A[0], j)
         _timed(lat, "holistic", t)
         return out
@@ -649,7 +666,7 @@ class HybrHierSA(HierSA):
 
     name = "hybr_hier_sa"
     options: ClassVar[dict[str, Callable[[str], object]]] = {**HierSA.options, "hand_scale": _scale_option,
-                                                             **PSO_OPTIONS}
+                                                             "fit": _flag, **PSO_OPTIONS}
 
     @classmethod
     def configure(cls, options: dict) -> dict:
@@ -659,11 +676,19 @@ class HybrHierSA(HierSA):
 
     def __init__(self, models: ModelSet | None = None, locate: LocateConfig = DEFAULT_LOCATE, *,
                  pso: PSOConfig = DEFAULT_PSO, hand_scale: float | str = 1.0, scale_frames: int = 30,
-                 hand: str = "right", cube_scale: float | str = 1.0) -> None:
+                 hand: str = "right", cube_scale: float | str = 1.0, fit: bool = True) -> None:
         super().__init__(models, locate, hand=hand, cube_scale=cube_scale)
         if not (hand_scale == "auto" or (isinstance(hand_scale, (int, float)) and 0.5 <= hand_scale <= 2.0)):
             raise VariantOptionError(f"hand_scale must be 'auto' or a number in [0.5, 2], got {hand_scale!r}")
         self.pso = PartialPSO(pso, self.shape)
+        #: the whole-hand fit to every layer's CNN joints after the last layer (None: off)
+        self.fitter = PoseFitter(self.shape, iters=FIT_ITERS) if fit else None
+        self._cnn_crop = np.zeros((N_JOINTS, 3))   # each layer's CNN joints, crop coordinates
+        self._target = np.zeros((N_JOINTS, 3))
+        #: the fit's joint weights when layers 0..l are placed: 1 for theirs, 0 for the rest
+        self._fit_weights = np.zeros((4, N_JOINTS))
+        for layer in range(4):
+            self._fit_weights[layer, :LAYER_ROWS[layer].stop] = 1.0
         self._auto_scale = hand_scale == "auto"
         self._scale_frames = int(scale_frames)
         self._fixed_scale = 1.0 if self._auto_scale else float(hand_scale)
@@ -677,7 +702,12 @@ class HybrHierSA(HierSA):
         self._last_pose: np.ndarray | None = None
         self._scales: list[float] = []
         self.hand_scale = self._fixed_scale
-        self.pso.set_shape(self.shape.scaled(self.hand_scale))
+        self._set_hand_shape(self.shape.scaled(self.hand_scale))
+
+    def _set_hand_shape(self, shape: HandShape) -> None:
+        self.pso.set_shape(shape)
+        if self.fitter is not None:
+            self.fitter.set_shape(shape)
 
     def _extras(self, posed: bool) -> dict:
         if not posed:
@@ -688,6 +718,7 @@ class HybrHierSA(HierSA):
     def _constrain(self, layer: int, joints_crop: np.ndarray, crop: HandCrop, lat: dict[str, float],
                    deadline: float | None, degraded: list[str]) -> np.ndarray:
         t = time.perf_counter()
+        self._cnn_crop[LAYER_JOINTS[layer], :] = joints_crop
         if layer == 0:
             self.pso.set_previous(self._prev_pose)
             self.pso.observe(crop)
@@ -708,7 +739,26 @@ class HybrHierSA(HierSA):
         lat["pso"] += took
         if g > 0:
             self._gen_ms[layer] = 0.9 * self._gen_ms[layer] + 0.1 * took / g
+        if self.fitter is not None and layer in (1, 2):
+            out = self._fit_hand(layer, crop, lat)
         return out
+
+    def _fit_hand(self, layer: int, crop: HandCrop, lat: dict[str, float]) -> np.ndarray:
+        """Layers 0..``layer`` of the hand fitted at once to their CNN joints, from the PSO's pose
+        (:mod:`hhpe.models.kinematic_fit`), and made the PSO's chain: placing each layer on the
+        last carries a parent's errors into its children, the fit shares them out. Returns the
+        fitted joints of ``layer`` in crop coordinates (what the next layer crops around)."""
+        t = time.perf_counter()
+        rows = LAYER_ROWS[layer]
+        n = rows.stop
+        target = crop.to_camera(self._cnn_crop[:n])
+        if not np.all(np.isfinite(target)):
+            return crop.to_crop(self.pso.joints[rows])
+        self._target[:n] = target
+        pose, _, _ = self.fitter.fit(self._target, self.pso.pose, self._fit_weights[layer])
+        self.pso.sync(pose, layer)
+        lat["fit"] = lat.get("fit", 0.0) + (time.perf_counter() - t) * 1e3
+        return crop.to_crop(self.pso.joints[rows])
 
     def _observe_scale(self, palm_cnn: np.ndarray) -> None:
         if not np.all(np.isfinite(palm_cnn)):
@@ -716,18 +766,20 @@ class HybrHierSA(HierSA):
         self._scales.append(palm_scale(self.shape.palm, palm_cnn))
         if len(self._scales) == self._scale_frames:
             self.hand_scale = float(np.clip(np.median(self._scales), 0.7, 1.4))
-            self.pso.set_shape(self.shape.scaled(self.hand_scale))
+            self._set_hand_shape(self.shape.scaled(self.hand_scale))
 
     def _cut(self, layer: int, out: np.ndarray, crop: HandCrop, degraded: list[str]) -> bool:
-        for l in range(layer, 4):
+        for l in range(layer, len(LAYER_JOINTS)):
             if self._last_pose is not None:
-                self.pso.hold(l, self._last_pose[7 + 15 * (l - 1): 7 + 15 * l].reshape(5, 3)[:, :2].reshape(10))
+                self.pso.hold(l, self._last_pose[layer_slice(l)].reshape(5, 3)[:, :2].reshape(10))
             else:
                 self.pso.hold(l, np.zeros(10))
         degraded.append(f"layers_{'from_last_pose' if self._last_pose is not None else 'neutral'}:{layer}-3")
         return True
 
-    def _finish(self, out_crop: np.ndarray, crop: HandCrop, cut: bool) -> np.ndarray:
+    def _finish(self, out_crop: np.ndarray, crop: HandCrop, cut: bool, lat: dict[str, float]) -> np.ndarray:
+        if self.fitter is not None and not cut:
+            self._fit_hand(3, crop, lat)
         joints = self.pso.joints.copy()
         if not cut:
             self._last = joints

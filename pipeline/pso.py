@@ -49,10 +49,19 @@ import cv2
 import numpy as np
 
 from hhpe.models._numba import kernel
-from hhpe.models.hand import DEFAULT_SHAPE, LAYER_JOINTS, N_JOINTS, POSE_DIM, POSE_LIMITS, HandShape, layer_slice
+from hhpe.models.hand import (
+    DEFAULT_SHAPE,
+    LAYER_JOINTS,
+    LAYER_ROWS,
+    N_JOINTS,
+    POSE_DIM,
+    POSE_LIMITS,
+    HandShape,
+    layer_slice,
+)
 from hhpe.models.hand_kernels import _local_rotation, shape_arrays
 from hhpe.models.rotation import kabsch
-from hhpe.models.rotation_kernels import kabsch_nb, matrix_to_quat_nb, quat_to_matrix_nb
+from hhpe.models.rotation_kernels import kabsch_nb, matrix_to_quat_nb, quat_to_matrix_nb, rodrigues_nb
 from hhpe.pipeline.segment import HandCrop
 from hhpe.replay.errors import HhpeError
 
@@ -166,8 +175,6 @@ Swarm = namedtuple("Swarm", "cfg bounds Z X V PB PBE work vec")
 
 #: The first joint of each layer in the (N_JOINTS, 3) joints (a tuple the kernels index).
 _FIRST_JOINT = tuple(j[0] for j in LAYER_JOINTS)
-#: Each layer's joints, a slice of the (N_JOINTS, 3) joints.
-_LAYER_SLICE = tuple(slice(j[0], j[-1] + 1) for j in LAYER_JOINTS)
 #: Where each layer's φ begins in the (POSE_DIM,) pose (a tuple the kernels index).
 _FIRST_POSE = tuple(layer_slice(layer).start for layer in range(len(LAYER_JOINTS)))
 
@@ -185,22 +192,6 @@ def _hash_uniform(c):
     x = (x * 0x846CA68B) & 0xFFFFFFFF
     x ^= x >> 16
     return x * 2.3283064365386963e-10
-
-
-@kernel(inline="always")
-def _rodrigues(wx, wy, wz, M):
-    th = math.sqrt(wx * wx + wy * wy + wz * wz)
-    if th < 1e-12:
-        M[0, 0], M[0, 1], M[0, 2] = 1.0, -wz, wy
-        M[1, 0], M[1, 1], M[1, 2] = wz, 1.0, -wx
-        M[2, 0], M[2, 1], M[2, 2] = -wy, wx, 1.0
-        return
-    kx, ky, kz = wx / th, wy / th, wz / th
-    c, s = math.cos(th), math.sin(th)
-    v = 1.0 - c
-    M[0, 0], M[0, 1], M[0, 2] = c + kx * kx * v, kx * ky * v - kz * s, kx * kz * v + ky * s
-    M[1, 0], M[1, 1], M[1, 2] = ky * kx * v + kz * s, c + ky * ky * v, ky * kz * v - kx * s
-    M[2, 0], M[2, 1], M[2, 2] = kz * kx * v - ky * s, kz * ky * v + kx * s, c + kz * kz * v
 
 
 @kernel(inline="always")
@@ -499,7 +490,7 @@ def _commit(layer, x, chain, hand):
     T = np.empty((3, 3))
     L = np.empty((3, 3))
     if layer == 0:
-        _rodrigues(x[0], x[1], x[2], M)
+        rodrigues_nb(x[0], x[1], x[2], M)
         for i in range(3):
             for j in range(3):
                 T[i, j] = R0[i, 0] * M[0, j] + R0[i, 1] * M[1, j] + R0[i, 2] * M[2, j]
@@ -535,6 +526,25 @@ def _commit(layer, x, chain, hand):
                 F[f, i, j] = T[i, j]
             P[f, i] = P[f, i] + b * F[f, i, 1]
             out_joints[_FIRST_JOINT[layer] + f, i] = P[f, i]
+
+
+@kernel
+def _sync(layer, pose, chain, hand, x):
+    """The chain of layers 0..``layer`` made that of ``pose`` (e.g. a whole-hand fit's): R0, t0,
+    the joints, and each finger's frame and joint at ``layer``. ``chain`` and ``hand`` as plain
+    tuples (see :func:`run_layer`)."""
+    chain, hand = Chain(*chain), Hand(*hand)
+    quat_to_matrix_nb(pose[0], pose[1], pose[2], pose[3], chain.R0)
+    for i in range(3):
+        chain.t0[i] = pose[4 + i]
+    for k in range(10):
+        x[k] = 0.0
+    _commit(0, x, chain, hand)
+    for l in range(1, layer + 1):
+        for f in range(5):
+            x[2 * f] = pose[_FIRST_POSE[l] + 3 * f]
+            x[2 * f + 1] = pose[_FIRST_POSE[l] + 3 * f + 1]
+        _commit(l, x, chain, hand)
 
 
 # Status codes of run_layer.
@@ -786,6 +796,7 @@ class PartialPSO:
         self.set_shape(shape)
         N = c.particles
         self._out_crop = np.empty((2, 6, 3))
+        self._x10 = np.zeros(10)
         obs = np.zeros(1, dtype=OBS_DTYPE)
         obs[0]["zc"] = obs[0]["r"] = 1.0
         self._seen = Seen(obs=obs, bmap=np.zeros(4, dtype=np.float32), front=np.full(4, -np.inf, dtype=np.float32),
@@ -896,7 +907,7 @@ class PartialPSO:
         Returns the layer's optimised joints (camera mm, a view). Layer 0 raises
         :class:`NoValidPose` for joints that admit no palm."""
         self._layer(layer, joints_mm, 0, generations)
-        return self.joints[_LAYER_SLICE[layer]]
+        return self.joints[LAYER_ROWS[layer]]
 
     def layer_crop(self, layer: int, joints_crop: np.ndarray, generations: int | None = None) -> np.ndarray:
         """:meth:`layer` with the CNN's joints and the result in the crop's coordinates (what
@@ -918,7 +929,14 @@ class PartialPSO:
         e.g. the last good pose's when the frame is over budget."""
         self._swarm.vec[0] = np.clip(angles, self._bounds[layer, 0], self._bounds[layer, 1])
         self._call(layer, self.joints[:5], 1, 0)
-        return self.joints[_LAYER_SLICE[layer]]
+        return self.joints[LAYER_ROWS[layer]]
+
+    def sync(self, pose: np.ndarray, layer: int) -> np.ndarray:
+        """Make layers 0..``layer`` of the chain those of ``pose`` (52,), angles within their
+        limits (a whole-hand fit's), so the next layer's swarm starts from it. Returns the
+        joints of ``layer`` (camera mm, a view)."""
+        _sync(layer, np.ascontiguousarray(pose, dtype=np.float64), tuple(self._chain), tuple(self._hand), self._x10)
+        return self.joints[LAYER_ROWS[layer]]
 
     def angles(self, layer: int) -> np.ndarray:
         """(10,) (flex, abd) of each finger of ``layer`` in :attr:`pose`."""

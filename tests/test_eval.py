@@ -9,8 +9,9 @@ import pytest
 
 from hhpe.models.camera import Intrinsics
 from hhpe.models.hand import DEFAULT_SHAPE, forward_kinematics
+from hhpe.pipeline.cli.eval import eval_main
 from hhpe.pipeline.estimator import available_variants
-from hhpe.pipeline.eval import eval_main, hidden_joints, metrics
+from hhpe.pipeline.eval import hidden_joints, metrics
 
 
 def _hands(n: int) -> np.ndarray:
@@ -133,6 +134,8 @@ def test_eval_command_with_the_shipped_models(tmp_path):
         assert len(v["per_joint_error_mm"]) == 21
         assert list(v["frames_within_mm"]) == [str(d) for d in range(10, 81, 10)]
         assert 0 < v["mean_error_mm"] < 100
+        assert v["fit"]["frames_fitted"] == 12 and "per_frame" not in v["fit"]   # summaries only
+    assert "per_frame" not in r["truth_fit"]
     # The PSO variant outputs real hands; the raw CNN's bones vary.
     assert "hybr_hier_sa" in variants
     assert r["variants"]["hybr_hier_sa"]["bone_length_error_mm"] < 0.01

@@ -43,13 +43,14 @@ from hhpe.pipeline.stream import (
     stay_awake,
 )
 from hhpe.pipeline.wire import STATUSES, StatusMessage
+from hhpe.pipeline.zmq_sink import ZmqSink
 from hhpe.replay.frame import Frame
 from hhpe.replay.recording import RecordingWriter
 from hhpe.replay.sources import open_source
 
 TIMEOUT_S = 120.0   # generous: only reached when something is broken
-STREAM = "import sys; from hhpe.pipeline.stream_cli import stream_main; sys.exit(stream_main(sys.argv[1:]))"
-LISTEN = "import sys; from hhpe.pipeline.record_cli import listen_main; sys.exit(listen_main(sys.argv[1:]))"
+STREAM = "import sys; from hhpe.pipeline.cli.stream import stream_main; sys.exit(stream_main(sys.argv[1:]))"
+LISTEN = "import sys; from hhpe.pipeline.cli.record import listen_main; sys.exit(listen_main(sys.argv[1:]))"
 E2E_FRAMES = 24
 
 
@@ -277,7 +278,7 @@ def test_missing_camera_is_one_line_and_nonzero(endpoint):
 
 
 def test_bad_options_are_typed_errors(tmp_path, endpoint, capsys):
-    from hhpe.pipeline.stream_cli import stream_main
+    from hhpe.pipeline.cli.stream import stream_main
 
     assert stream_main(["--source", "replay:/nonexistent", "--rerun", "off", "--zmq-bind", endpoint]) == 2
     assert stream_main(["--frames", "0", "--rerun", "off", "--zmq-bind", endpoint]) == 2
@@ -576,7 +577,7 @@ def test_latest_frame_slot_replaces_and_never_queues(clip):
 @pytest.mark.subprocess
 def test_the_stream_never_imports_torch(endpoint):
     code = ("import sys; from hhpe.pipeline.stream import Stream, StreamConfig, run_stream; "
-            "import hhpe.pipeline.stream_cli; "
+            "import hhpe.pipeline.cli.stream; "
             f"run_stream(Stream(StreamConfig(variant='hier_sa', frames=2, fast=True, zmq_bind={endpoint!r}))); "
             "assert 'torch' not in sys.modules, 'torch imported'")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=TIMEOUT_S, env=_env())
@@ -595,7 +596,7 @@ def test_loop_plays_the_replay_again(tmp_path, clip, endpoint):
 
 
 def test_bench_stream_reports_latency_and_fps(capsys):
-    from hhpe.pipeline.stream_cli import bench_stream_main
+    from hhpe.pipeline.cli.stream import bench_stream_main
 
     assert bench_stream_main(["--variant", "hier_sa", "--frames", "6"]) == 0
     out = capsys.readouterr().out
@@ -605,7 +606,7 @@ def test_bench_stream_reports_latency_and_fps(capsys):
 
 
 def test_bench_stream_with_rerun_reports_its_cost(capsys, tmp_path):
-    from hhpe.pipeline.stream_cli import bench_stream_main
+    from hhpe.pipeline.cli.stream import bench_stream_main
 
     rrd = tmp_path / "b.rrd"
     assert bench_stream_main(["--variant", "hier_sa", "--frames", "6", "--rerun", f"save:{rrd}"]) == 0
@@ -634,8 +635,9 @@ def test_curve_encrypted_stream_reaches_a_subscriber_with_the_server_key(tmp_pat
     secret, public = write_keypair(tmp_path / "server")
     stream = Stream(dataclasses.replace(_config("replay:nyu", "tcp://127.0.0.1:*", fast=True, frames=3,
                                                 wait_subscriber_s=TIMEOUT_S), zmq_curve_key=str(secret)))
-    assert stream.publisher.curve
-    with subscribe(stream.publisher.endpoint, timeout_s=TIMEOUT_S, server_key=public) as messages:
+    publisher = next(sink.publisher for sink in stream.sinks if isinstance(sink, ZmqSink))
+    assert publisher.curve
+    with subscribe(publisher.endpoint, timeout_s=TIMEOUT_S, server_key=public) as messages:
         s = run_stream(stream)
         got = [next(messages) for _ in range(3)]
     assert [m.frame_index for m in got] == [0, 1, 2] and s["published"] == 3

@@ -30,11 +30,14 @@ class FirstRun:
         return watch_compiles(on_first=lambda kernel: self.tell(
             f"compiling the numba kernels of {variant}{also} (cached in {cache_location()})"))
 
-    def prepare_bundled_clip(self, spec: Any, config: StreamConfig) -> Any:
+    def prepare_bundled_clip(self, spec: Any, config: StreamConfig, *,
+                             on_close: Callable[[Callable[[], object]], None]) -> Any:
         """``replay:nyu`` without a dataset plays hhpe's bundled clip, rendered on first use: a
         child process renders it while this one compiles the estimator's kernels (two cores, half
-        the wait; docs/benchmarks.md, "Cold start"). Returns the ``ModelSet`` it loaded for that
-        (its ONNX sessions are made once), None when there was nothing to render."""
+        the wait), and the stream then follows the rendering from its first frames
+        (docs/benchmarks.md, "Cold start"). ``on_close`` gets the wait for the child, for the stream
+        to call as it closes (the clip is then whole for the next run). Returns the ``ModelSet`` it
+        loaded for that (its ONNX sessions are made once), None when there was nothing to render."""
         if spec.scheme != "replay:nyu":
             return None   # (importing the NYU reader costs a camera's one-line error a quarter second)
         from hhpe.replay.nyu import plays_bundled_clip
@@ -56,7 +59,7 @@ class FirstRun:
             with self.compiling(variant, also=f" while a second process renders {clip}"):
                 warm_up(create_estimator(variant, models, hand=models.hand))
             self.tell(f"rendering {clip}")
-            child.wait()
+            on_close(child.wait)
         except BaseException:
             child.send_signal(signal.SIGINT)   # it removes its half-rendered folder
             child.wait()

@@ -143,7 +143,8 @@ class Stream:
         try:
             spec = parse_uri(config.source)
             live = spec.scheme in LIVE_SCHEMES
-            models = self._first_run.prepare_bundled_clip(spec, config)   # its ONNX sessions are made once
+            models = self._first_run.prepare_bundled_clip(   # its ONNX sessions are made once
+                spec, config, on_close=self._closers.append)   # (closed last: after the source)
             self.source = open_source(config.source)
             self._closers.append(self.source.close)
             if self.source.notice:

@@ -266,7 +266,7 @@ def _cone_distance(qx, qy, qz, ax, ay, az, vx, vy, vz, inv_l2, ra, rb):
     return abs(math.sqrt(ex * ex + ey * ey + ez * ez) - (ra + (rb - ra) * t))
 
 
-@kernel(inline="always")
+@kernel
 def _evaluate(layer, X, n, mu, inv_sigma, chain, hand, seen, fit, Q, E):
     """log E of particles ``X[:, :n]`` (parameter-major) into ``E[:n]``: log P + log Q (the
     paper's) + the data, collision and temporal terms of ``fit`` (see the module docstring), for
@@ -403,7 +403,7 @@ def _evaluate(layer, X, n, mu, inv_sigma, chain, hand, seen, fit, Q, E):
         E[s] += math.log(max(Q[s], 1e-300)) - w_data * acc[s] - coll[s]
 
 
-@kernel(inline="always")
+@kernel
 def _swarm(layer, mu, sigma, inv_sigma, lo, hi, generations, swarm, chain, hand, seen, fit, best):
     """Maximise E = P·Q over φ_layer (``mu.shape[0]`` parameters) with the N particles of
     ``swarm``; the optimum goes to ``best``; returns log E of it. ``swarm.Z[layer]`` (10, N),
@@ -481,7 +481,7 @@ def _finger_prior(layer, joints, F, P, lo, hi, mu):
         mu[k + 1] = min(max(abd, lo[k + 1]), hi[k + 1])
 
 
-@kernel(inline="always")
+@kernel
 def _commit(layer, x, chain, hand):
     """Fix φ_layer = ``x``: update the chain (R0/t0 or F, P), write its joints and pose entries."""
     R0, t0, F, P, out_joints, pose = chain.R0, chain.t0, chain.F, chain.P, chain.joints, chain.pose
@@ -589,7 +589,7 @@ def run_layer(layer, cnn_in, mode, generations, hand, chain, seen, swarm, fit, o
     return status
 
 
-@kernel(inline="always")
+@kernel
 def _run_layer(layer, cnn, mode, generations, hand, chain, seen, swarm, fit):
     R0, t0, F, P, palm, bones, bounds = chain.R0, chain.t0, chain.F, chain.P, hand.palm, hand.bones, swarm.bounds
     mu, best = swarm.vec[0], swarm.vec[1]

@@ -392,3 +392,11 @@ def test_the_chain_follows_a_synced_pose_and_the_next_layer_builds_on_it(clean_s
     np.testing.assert_allclose(pso.joints[:LAYER_ROWS[1].stop], expected[:LAYER_ROWS[1].stop], atol=1e-9)
     pso.hold(2, pose[22:37].reshape(5, 3)[:, :2].reshape(10))
     np.testing.assert_allclose(pso.joints[LAYER_ROWS[2]], expected[LAYER_ROWS[2]], atol=1e-9)
+
+
+def test_hybr_crops_option_is_parsed_and_a_bad_value_named():
+    est = create_estimator("hybr_hier_sa?crops=hand&fit=0")
+    assert est.crops_on_cnn is False and est.fitter is None
+    assert create_estimator("hybr_hier_sa").crops_on_cnn is True
+    with pytest.raises(VariantOptionError, match="crops"):
+        create_estimator("hybr_hier_sa?crops=palm")

@@ -43,7 +43,7 @@ from hhpe.pipeline.measure import machine, machine_line, percentiles_ms
 from hhpe.replay.errors import HhpeError
 
 #: The stream's default variant first (the headline), then the paper's full method.
-DEFAULT_VARIANTS = ("hier_sa", "hybr_hier_sa")
+DEFAULT_VARIANTS = ("hybr_hier_sa", "hier_sa")
 DEFAULT_SOURCE = "replay:nyu"
 PEER_SEED = 2016
 

@@ -11,10 +11,11 @@ from hhpe.pipeline.slot import DEFAULT_SPIN_MS
 from hhpe.pipeline.smooth import OneEuroParams
 from hhpe.replay.errors import HhpeError, SettingError
 
-#: The default variant: the better one on measured data (README, "Results"): Hier_SA, the
-#: hierarchy of spatial-attention networks without the partial PSO (``hybr_hier_sa``, the paper's
-#: full method, is a --variant away; docs/architecture.md has why it is not the default).
-DEFAULT_VARIANT = "hier_sa"
+#: The default variant: the better one on measured data (README, "Results"): Hybr_Hier_SA, the
+#: paper's full method (Hier_SA's networks, the partial PSO between the layers and our whole-hand
+#: fit; docs/architecture.md). On a first run it starts as Hier_SA while its kernels compile in a
+#: second process (hhpe.pipeline.warmup).
+DEFAULT_VARIANT = "hybr_hier_sa"
 #: What the CLI uses while ``DEFAULT_VARIANT`` has no models.
 FALLBACK_VARIANT = "holi"
 #: Frame rate assumed for a source that does not say (for the default budget and pacing).

@@ -51,13 +51,15 @@ class FirstRun:
             return None
         try:
             from hhpe.pipeline.estimator import ModelSet, create_estimator
-            from hhpe.pipeline.warmup import warm_up
+            from hhpe.pipeline.warmup import interim_for, mark_compiled, warm_up
 
             variant, _ = choose_variant(config.variant, config.models)
+            variant = interim_for(variant) or variant   # a PSO variant not compiled yet: the stream's interim one
             models = ModelSet(config.models)
             clip = f"hhpe's bundled clip into {cache_root()}"
             with self.compiling(variant, also=f" while a second process renders {clip}"):
                 warm_up(create_estimator(variant, models, hand=models.hand))
+                mark_compiled(variant)
             self.tell(f"rendering {clip}")
             on_close(child.wait)
         except BaseException:

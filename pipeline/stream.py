@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -185,7 +186,20 @@ class Stream:
             self.variant, notice = choose_variant(config.variant, config.models)
             if notice:
                 notify(notice)
-            self.estimator = create_estimator(self.variant, models or ModelSet(config.models), hand=self.hand)
+            self._models = models or ModelSet(config.models)
+            # A PSO variant whose kernels were never compiled here: they compile in a second
+            # process while the interim variant estimates (hhpe.pipeline.warmup).
+            from hhpe.pipeline.warmup import interim_for, start_compiling
+
+            self.interim = interim_for(self.variant)
+            self.interim_frames = 0
+            self._compiling: subprocess.Popen | None = None
+            if self.interim is not None:
+                self._compiling = start_compiling(self.variant, config.models, self.hand)
+                self._closers.append(self._stop_compiling)
+                notify(f"first run: {self.variant}'s PSO kernels compile in a second process (about a minute on two "
+                       f"cores, once); until they are ready, poses come from {self.interim}")
+            self.estimator = create_estimator(self.interim or self.variant, self._models, hand=self.hand)
             self.takes_deadline = "deadline" in inspect.signature(self.estimator).parameters
             self.stats = StreamStats(self.budgets)
             context = SinkContext(realtime=self.realtime, budget_ms=self.budgets.total_ms,
@@ -282,7 +296,10 @@ class Stream:
         for sink in self._publish_to_sinks():
             parts.update(sink.summary())
         c = self.config
-        return {"source": c.source, "variant": self.variant, "hand": self.hand, "fast": c.fast, "loop": c.loop,
+        interim = ({} if self.interim is None else
+                   {"interim_variant": self.interim, "interim_frames": self.interim_frames})
+        return {"source": c.source, "variant": self.variant, **interim, "hand": self.hand, "fast": c.fast,
+                "loop": c.loop,
                 "smooth": None if c.smooth is None else c.smooth.__dict__, "end": self.end_reason,
                 **{key: parts.pop(key, None) for key in SUMMARY_KEYS},
                 "source_fps": self.fps, "budget_total_ms": round(self.budgets.total_ms, 3),
@@ -306,10 +323,11 @@ class Stream:
     def _warm_up(self) -> None:
         """Untimed estimates before the clock starts: on a drawn hand (``hhpe.pipeline.warmup``:
         every kernel compiles, or loads from numba's cache, now), then on a replay's first frame."""
-        from hhpe.pipeline.warmup import warm_up
+        from hhpe.pipeline.warmup import mark_compiled, warm_up
 
-        with self._first_run.compiling(self.variant):
+        with self._first_run.compiling(self.estimator.name):
             warm_up(self.estimator)
+            mark_compiled(self.estimator.name)
             if not (self.indexed and len(self.source)):
                 return
             try:
@@ -445,7 +463,42 @@ class Stream:
         else:
             self._process(arrival)
 
+    def _stop_compiling(self) -> None:
+        """At close: the second process stops (what it compiled so far stays in numba's cache)."""
+        if self._compiling is not None:
+            if self._compiling.poll() is None:
+                self._compiling.terminate()
+                self._compiling.wait()
+            self._compiling.stderr.close()
+            self._compiling = None
+
+    def _adopt_compiled(self) -> None:
+        """Between frames: once the second process has compiled the variant asked for, load its
+        kernels from the cache and estimate with it from this frame on."""
+        from hhpe.pipeline.estimator import create_estimator
+        from hhpe.pipeline.warmup import warm_up
+
+        rc = self._compiling.poll()
+        if rc is None:
+            return
+        err = self._compiling.stderr.read().decode(errors="replace").strip().splitlines()
+        self._compiling.stderr.close()
+        self._compiling = None
+        if rc != 0:
+            self.notify(f"compiling {self.variant}'s kernels failed (exit {rc}: {err[-1] if err else 'no message'}); "
+                        f"staying with {self.interim}")
+            return
+        estimator = create_estimator(self.variant, self._models, hand=self.hand)
+        warm_up(estimator)
+        self.estimator = estimator
+        self.notify(f"{self.variant}'s kernels are compiled: its poses from here on (the "
+                    f"{self.interim_frames} frames before came from {self.interim})")
+
     def _estimate(self, depth: np.ndarray, k: Intrinsics, arrival: Arrival) -> Any:
+        if self._compiling is not None:
+            self._adopt_compiled()
+        if self.estimator is not None and self.interim is not None and self.estimator.name != self.variant:
+            self.interim_frames += 1
         if self.takes_deadline:
             return self.estimator(depth, k, deadline=self.budgets.deadline_s(arrival.handed_over_s))
         return self.estimator(depth, k)

@@ -11,7 +11,13 @@ estimator's own arrays, so what compiles here is exactly what real frames call (
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
+import subprocess
+import sys
+from importlib import resources
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -59,3 +65,63 @@ def warm_up(estimator) -> None:
     reset = getattr(estimator, "reset", None)
     if reset is not None:
         reset()
+
+
+# -- a first run of a PSO variant: its kernels compile in a second process -----------------------
+#
+# The partial PSO and the whole-hand fit (hybr_hier_sa) compile for about a minute of CPU on a
+# fresh install, several times what Hier_SA's kernels take. Rather than keep a new user waiting,
+# the stream starts with INTERIM_VARIANT, on the same networks, while a second process (``python
+# -m hhpe.pipeline.cli.warmup``) compiles the PSO variant into numba's cache; once that process is
+# done, the stream loads the cached kernels and goes on with the variant asked for
+# (docs/streaming.md, "A first run"). hhpe knows the kernels are compiled from a marker it writes
+# after a warm-up, in its cache folder (it never reads numba's own index, which is a pickle).
+
+#: What a stream runs while its PSO variant's kernels compile in a second process.
+INTERIM_VARIANT = "hier_sa"
+#: The sources of the kernels a PSO variant adds to Hier_SA's (numba recompiles when one changes).
+_PSO_SOURCES = (("pipeline", "pso.py"), ("models", "kinematic_fit.py"), ("models", "hand_kernels.py"),
+                ("models", "rotation_kernels.py"), ("models", "_numba.py"))
+
+
+def _needs_pso(variant: str) -> bool:
+    from hhpe.pipeline.estimator import ESTIMATORS, HybrHierSA
+
+    cls = ESTIMATORS.get(variant.partition("?")[0])
+    return cls is not None and issubclass(cls, HybrHierSA)
+
+
+def compiled_marker() -> Path:
+    """The file that says the PSO variants' kernels are in numba's cache, named by what numba's
+    cache depends on: numba's and Python's versions, the cache's place, each source's size and time."""
+    import numba
+
+    from hhpe.replay.bundled import cache_root
+
+    h = hashlib.sha256(f"{numba.__version__}|{sys.version}|{os.environ.get('NUMBA_CACHE_DIR', '')}".encode())
+    for package, name in _PSO_SOURCES:
+        st = os.stat(str(resources.files(f"hhpe.{package}") / name))
+        h.update(f"|{package}/{name}:{st.st_size}:{st.st_mtime_ns}".encode())
+    return cache_root() / "kernels" / f"pso-{h.hexdigest()[:16]}.ok"
+
+
+def mark_compiled(variant: str) -> None:
+    """After a warm-up of ``variant``: a PSO variant's kernels are in the cache from now on."""
+    if _needs_pso(variant):
+        path = compiled_marker()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(f"{variant}\n")
+
+
+def interim_for(variant: str) -> str | None:
+    """What a stream of ``variant`` runs until its kernels are compiled: INTERIM_VARIANT for a
+    PSO variant whose kernels were never compiled for these sources, else None."""
+    return INTERIM_VARIANT if _needs_pso(variant) and not compiled_marker().is_file() else None
+
+
+def start_compiling(variant: str, models: str | None, hand: str) -> subprocess.Popen:
+    """A second process that compiles ``variant``'s kernels into numba's cache and marks them
+    (``python -m hhpe.pipeline.cli.warmup``), at a lower priority than the stream."""
+    return subprocess.Popen([sys.executable, "-m", "hhpe.pipeline.cli.warmup", variant, models or "", hand],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            preexec_fn=lambda: os.nice(10))

@@ -13,6 +13,14 @@ def _private_cache(tmp_path_factory: pytest.TempPathFactory):
     old = os.environ.get("HHPE_CACHE_DIR")
     os.environ["HHPE_CACHE_DIR"] = str(tmp_path_factory.mktemp("hhpe-cache"))
     os.environ.pop("HHPE_NYU_ROOT", None)
+    # The default variant's PSO kernels compiled (or loaded from numba's cache) and marked in this
+    # private cache once, as a user's first run leaves them: every stream a test starts then runs
+    # the variant it asks for from its first frame (tests/test_warmup.py takes the interim path).
+    from hhpe.pipeline.estimator import create_estimator
+    from hhpe.pipeline.warmup import mark_compiled, warm_up
+
+    warm_up(create_estimator("hybr_hier_sa"))
+    mark_compiled("hybr_hier_sa")
     yield
     if old is None:
         os.environ.pop("HHPE_CACHE_DIR", None)

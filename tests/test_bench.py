@@ -75,7 +75,7 @@ def test_short_bench_writes_the_documented_json_without_torch_or_onnx(tmp_path):
                        capture_output=True, text=True, timeout=240, cwd=tmp_path)
     assert p.returncode == 0, p.stderr
     r = json.loads(out.read_text())
-    assert r["variant"] == "hier_sa" and set(r["variants"]) == {"hybr_hier_sa", "hier_sa"}   # the default first
+    assert r["variant"] == "hybr_hier_sa" and set(r["variants"]) == {"hybr_hier_sa", "hier_sa"}   # the default first
     for v, stages in ((v, r["variants"][v]["stages"]) for v in r["variants"]):
         assert {"segment", "crops", "layer0.onnx", "layer3.onnx", "total"} <= set(stages), v
         for p_ in stages.values():

@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
+import pytest
 
 from hhpe.models._numba import kernel, watch_compiles
 from hhpe.pipeline.segment import HandLocator
@@ -85,3 +89,59 @@ def test_the_compile_watch_tells_once_and_only_of_real_compilations():
     with watch_compiles(on_first=told.append, prefix=__name__) as compiled:
         assert twice(4) == 8
     assert compiled == [] and len(told) == 1
+
+
+@pytest.mark.subprocess
+def test_a_first_run_of_the_pso_variant_starts_as_hier_sa_and_goes_on_with_it_once_compiled(tmp_path):
+    """A cache where the PSO's kernels were never marked (a fresh install's): the stream's first
+    poses come from the interim variant while a second process compiles (here: loads them from
+    numba's cache, which the session filled), then from hybr_hier_sa; the summary counts the
+    interim frames, the wire says which variant made each pose, and the kernels are marked for
+    the next run."""
+    import zmq
+
+    from hhpe.pipeline.warmup import INTERIM_VARIANT, compiled_marker
+    from hhpe.pipeline.wire import decode
+
+    env = {**os.environ, "HHPE_CACHE_DIR": str(tmp_path / "cache"), "PYTHONUNBUFFERED": "1"}
+    ep = f"ipc://{tmp_path}/s.sock"
+    proc = subprocess.Popen([sys.executable, "-c", "from hhpe.pipeline.cli.stream import stream_main; "
+                             "raise SystemExit(stream_main())", "--source", "synthetic:nyu-test?frames=30", "--loop",
+                             "--frames", "100000", "--fast", "--rerun", "off", "--zmq-bind", ep,
+                             "--wait-subscriber", "60", "--summary-json", str(tmp_path / "s.json")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    ctx = zmq.Context()
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, b"hhpe.joints")
+    sub.setsockopt(zmq.RCVTIMEO, 500)
+    sub.connect(ep)
+    variants = []
+    deadline = time.monotonic() + 240
+    try:
+        # Until 20 poses of the PSO variant came (the second process runs at a lower priority,
+        # so on a busy machine it takes a while), then Ctrl-C.
+        while variants.count("hybr_hier_sa") < 20 and time.monotonic() < deadline and proc.poll() is None:
+            try:
+                variants.append(decode(sub.recv_multipart()).header["variant"])
+            except zmq.Again:
+                pass
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        sub.close(0)
+        ctx.term()
+    assert proc.returncode == 130, err      # Ctrl-C's
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["variant"] == "hybr_hier_sa" and s["interim_variant"] == INTERIM_VARIANT
+    assert 0 < s["interim_frames"] < s["published"], s
+    assert "poses come from hier_sa" in err and "kernels are compiled" in err
+    assert variants and variants[0] == INTERIM_VARIANT and variants[-1] == "hybr_hier_sa"
+    first = variants.index("hybr_hier_sa")
+    assert set(variants[first:]) == {"hybr_hier_sa"}         # no way back once switched
+    os.environ["HHPE_CACHE_DIR"], old = str(tmp_path / "cache"), os.environ["HHPE_CACHE_DIR"]
+    try:
+        assert compiled_marker().is_file()
+    finally:
+        os.environ["HHPE_CACHE_DIR"] = old

@@ -291,14 +291,20 @@ def bench_cold_start(variant: str, *, source: str, frames: int) -> dict[str, Any
         env = {"HHPE_CACHE_DIR": hhpe_cache}
         cold = first_pose_s(variant, source=source, frames=frames, numba_cache=numba_cache,
                             env={**env, COMPILE_LOG_ENV: log})
+        # A PSO variant's kernels compile on in a second process after the cold stream (its
+        # first poses came from the interim variant): wait for it, timed, before the warm start.
+        t = time.perf_counter()
+        background_ok = _wait_background_compile({**env, "NUMBA_CACHE_DIR": numba_cache})
+        background_s = time.perf_counter() - t
         warm = first_pose_s(variant, source=source, frames=frames, numba_cache=numba_cache, env=env)
         kernels = []
         if Path(log).is_file():
             for line in Path(log).read_text().splitlines():
                 pid, name, wall, cpu = line.split("\t")
-                kernels.append({"kernel": name, "process": "stream" if int(pid) == cold.pid else "clip renderer",
+                kernels.append({"kernel": name, "process": "stream" if int(pid) == cold.pid else "other",
                                 "wall_s": float(wall), "cpu_s": float(cpu)})
     return {"cold_s": round(cold.seconds, 3), "warm_s": round(warm.seconds, 3),
+            "background_compile_s": round(background_s, 1) if background_ok else None,
             "cold_cpu_s": round(cold.cpu_s, 2), "warm_cpu_s": round(warm.cpu_s, 2),
             "stream_peak_rss_mb": round(warm.rss_mb, 1), "frames": frames, "what": (
                 "cold: a fresh install (empty NUMBA_CACHE_DIR and HHPE_CACHE_DIR: every kernel compiles and the "
@@ -307,6 +313,22 @@ def bench_cold_start(variant: str, *, source: str, frames: int) -> dict[str, Any
             "cold_first_run_line": _first_run_line(cold.stderr), "warm_first_run_line": _first_run_line(warm.stderr),
             "kernels_compiled": kernels}
 
+
+
+def _wait_background_compile(env: dict[str, str], timeout_s: float = 900.0) -> bool:
+    """Wait for a stream's second process (``hhpe.pipeline.warmup``) under ``env``'s caches."""
+    from hhpe.pipeline.warmup import wait_compiled
+
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        return wait_compiled(timeout_s)
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _process_cpu_s(pid: int) -> float:
@@ -603,6 +625,9 @@ def table_text(r: dict[str, Any]) -> str:
                      f"({c['warm_cpu_s']:.1f} CPU s)")
         if c.get("cold_first_run_line"):
             lines.append(f"  it said: {c['cold_first_run_line']}")
+        if c.get("background_compile_s") is not None:
+            lines.append(f"  its second process went on compiling the PSO's kernels for "
+                         f"{c['background_compile_s']:.1f} s after the cold stream ended")
         ks = c.get("kernels_compiled") or []
         if ks:
             lines.append(f"  {len(ks)} kernels compiled, {sum(k['cpu_s'] for k in ks):.1f} CPU s in all:")

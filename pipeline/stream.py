@@ -464,30 +464,32 @@ class Stream:
             self._process(arrival)
 
     def _stop_compiling(self) -> None:
-        """At close: the second process stops (what it compiled so far stays in numba's cache)."""
+        """At close: a second process still compiling goes on by itself (for the next run)."""
         if self._compiling is not None:
             if self._compiling.poll() is None:
-                self._compiling.terminate()
-                self._compiling.wait()
-            self._compiling.stderr.close()
+                self.notify(f"{self.variant}'s PSO kernels go on compiling in a second process (pid "
+                            f"{self._compiling.pid}) for the next run")
             self._compiling = None
 
     def _adopt_compiled(self) -> None:
-        """Between frames: once the second process has compiled the variant asked for, load its
-        kernels from the cache and estimate with it from this frame on."""
+        """Between frames: once the variant asked for is compiled (the second process is done and
+        the marker is there), load its kernels from the cache and estimate with it from this
+        frame on. A second process that found another one compiling exits at once: the marker
+        is then looked for every 30 frames."""
         from hhpe.pipeline.estimator import create_estimator
-        from hhpe.pipeline.warmup import warm_up
+        from hhpe.pipeline.warmup import compiled_marker, compiling_log, warm_up
 
         rc = self._compiling.poll()
         if rc is None:
             return
-        err = self._compiling.stderr.read().decode(errors="replace").strip().splitlines()
-        self._compiling.stderr.close()
-        self._compiling = None
         if rc != 0:
-            self.notify(f"compiling {self.variant}'s kernels failed (exit {rc}: {err[-1] if err else 'no message'}); "
+            self._compiling = None
+            self.notify(f"compiling {self.variant}'s kernels failed (exit {rc}; its messages: {compiling_log()}); "
                         f"staying with {self.interim}")
             return
+        if not compiled_marker().is_file():
+            return
+        self._compiling = None
         estimator = create_estimator(self.variant, self._models, hand=self.hand)
         warm_up(estimator)
         self.estimator = estimator

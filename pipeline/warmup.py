@@ -119,9 +119,44 @@ def interim_for(variant: str) -> str | None:
     return INTERIM_VARIANT if _needs_pso(variant) and not compiled_marker().is_file() else None
 
 
+def compiling_lock() -> Path:
+    """The file a second process holds locked (``fcntl.flock``) while it compiles: one at a time."""
+    return compiled_marker().parent / "compiling.lock"
+
+
 def start_compiling(variant: str, models: str | None, hand: str) -> subprocess.Popen:
     """A second process that compiles ``variant``'s kernels into numba's cache and marks them
-    (``python -m hhpe.pipeline.cli.warmup``), at a lower priority than the stream."""
-    return subprocess.Popen([sys.executable, "-m", "hhpe.pipeline.cli.warmup", variant, models or "", hand],
-                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            preexec_fn=lambda: os.nice(10))
+    (``python -m hhpe.pipeline.cli.warmup``), at a lower priority than the stream, in a session of
+    its own: it outlives a stream that ends first (Ctrl-C included), so the next run has them.
+    It exits at once when another such process holds :func:`compiling_lock`."""
+    log = compiling_log()
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "ab") as err:
+        return subprocess.Popen([sys.executable, "-m", "hhpe.pipeline.cli.warmup", variant, models or "", hand],
+                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
+                                start_new_session=True, preexec_fn=lambda: os.nice(10))
+
+
+def compiling_log() -> Path:
+    """Where the second process writes its messages (stderr)."""
+    return compiled_marker().parent / "compiling.log"
+
+
+def wait_compiled(timeout_s: float) -> bool:
+    """Wait until no second process compiles (its lock is free); whether the kernels are marked."""
+    import fcntl
+    import time
+
+    lock = compiling_lock()
+    end = time.monotonic() + timeout_s
+    if lock.is_file():
+        with open(lock, "a") as f:
+            while True:
+                try:
+                    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    if time.monotonic() > end:
+                        return False
+                    time.sleep(0.2)
+    return compiled_marker().is_file()

@@ -13,11 +13,21 @@ def warmup_main(argv: list[str] | None = None) -> int:
         print("usage: python -m hhpe.pipeline.cli.warmup VARIANT MODELS HAND", file=sys.stderr)
         return 2
     variant, models, hand = args
-    from hhpe.pipeline.estimator import ModelSet, create_estimator
-    from hhpe.pipeline.warmup import mark_compiled, warm_up
+    import fcntl
 
-    warm_up(create_estimator(variant, ModelSet(models or None), hand=hand))
-    mark_compiled(variant)
+    from hhpe.pipeline.estimator import ModelSet, create_estimator
+    from hhpe.pipeline.warmup import compiled_marker, compiling_lock, mark_compiled, warm_up
+
+    lock = compiling_lock()
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock, "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return 0    # another process compiles them; the stream watches for the marker
+        if not compiled_marker().is_file():
+            warm_up(create_estimator(variant, ModelSet(models or None), hand=hand))
+            mark_compiled(variant)
     return 0
 
 

@@ -201,9 +201,11 @@ def _crops_option(v: str) -> str:
     return v
 
 
-#: What ``hybr_hier_sa``'s next layer crops around (``?crops=``): the CNN's own joints of the
-#: layer (default), or the kinematic hand placed so far (the paper's hierarchy).
-CROPS_ON = ("cnn", "hand")
+#: What ``hybr_hier_sa``'s next layer crops around (``?crops=``): the midpoint of the layer's CNN
+#: joints and the kinematic hand's (default: the best of the three on rendered and on real frames,
+#: docs/architecture.md), the CNN's own joints, or the kinematic hand placed so far (the paper's
+#: hierarchy).
+CROPS_ON = ("mid", "cnn", "hand")
 
 
 def _scale_option(v: str) -> float | str:
@@ -673,9 +675,9 @@ class HybrHierSA(HierSA):
     After each layer's swarm the hand placed so far is fitted at once to every CNN joint of its
     layers (``fit``, on: :mod:`hhpe.models.kinematic_fit`); the last fit is the output, a hand
     with the model's bones and angles within their limits. ``crops``: the next layer crops
-    around the CNN's own joints (``cnn``, default: measured better, docs/architecture.md) or
-    around the kinematic hand (``hand``, the paper's hierarchy; ``?fit=0&crops=hand`` is the
-    partial PSO alone, as the paper has it).
+    around the midpoint of the CNN's joints and the kinematic hand's (``mid``, default: measured
+    best, docs/architecture.md), the CNN's own joints (``cnn``) or the kinematic hand (``hand``,
+    the paper's hierarchy; ``?fit=0&crops=hand`` is the partial PSO alone, as the paper has it).
 
     ``hand_scale``: a number fixes the hand model's global scale (1.0, the model hand, by
     default); ``"auto"`` estimates it over the first ``scale_frames`` frames with a pose (the
@@ -696,7 +698,7 @@ class HybrHierSA(HierSA):
     def __init__(self, models: ModelSet | None = None, locate: LocateConfig = DEFAULT_LOCATE, *,
                  pso: PSOConfig = DEFAULT_PSO, hand_scale: float | str = 1.0, scale_frames: int = 30,
                  hand: str = "right", cube_scale: float | str = 1.0, fit: bool = True,
-                 crops: str = "cnn") -> None:
+                 crops: str = "mid") -> None:
         super().__init__(models, locate, hand=hand, cube_scale=cube_scale)
         if not (hand_scale == "auto" or (isinstance(hand_scale, (int, float)) and 0.5 <= hand_scale <= 2.0)):
             raise VariantOptionError(f"hand_scale must be 'auto' or a number in [0.5, 2], got {hand_scale!r}")
@@ -704,6 +706,7 @@ class HybrHierSA(HierSA):
             raise VariantOptionError(f"crops must be one of {', '.join(CROPS_ON)}, got {crops!r}")
         #: whether the next layer crops around the CNN's joints (else around the kinematic hand)
         self.crops_on_cnn = crops == "cnn"
+        self.crops_mid = crops == "mid"
         self.pso = PartialPSO(pso, self.shape)
         #: the whole-hand fit to every layer's CNN joints after the last layer (None: off)
         self.fitter = PoseFitter(self.shape, iters=FIT_ITERS) if fit else None
@@ -765,6 +768,8 @@ class HybrHierSA(HierSA):
             self._gen_ms[layer] = 0.9 * self._gen_ms[layer] + 0.1 * took / g
         if self.fitter is not None and layer in (1, 2):
             out = self._fit_hand(layer, crop, lat)
+        if self.crops_mid:
+            return 0.5 * (joints_crop + out)
         return joints_crop if self.crops_on_cnn else out
 
     def _fit_hand(self, layer: int, crop: HandCrop, lat: dict[str, float]) -> np.ndarray:

@@ -193,6 +193,7 @@ class Stream:
 
             self.interim = interim_for(self.variant)
             self.interim_frames = 0
+            self._on_interim = self.interim is not None
             self._compiling: subprocess.Popen | None = None
             if self.interim is not None:
                 self._compiling = start_compiling(self.variant, config.models, self.hand)
@@ -325,9 +326,10 @@ class Stream:
         every kernel compiles, or loads from numba's cache, now), then on a replay's first frame."""
         from hhpe.pipeline.warmup import mark_compiled, warm_up
 
-        with self._first_run.compiling(self.estimator.name):
+        running = self.interim or self.variant
+        with self._first_run.compiling(running):
             warm_up(self.estimator)
-            mark_compiled(self.estimator.name)
+            mark_compiled(running)
             if not (self.indexed and len(self.source)):
                 return
             try:
@@ -493,13 +495,14 @@ class Stream:
         estimator = create_estimator(self.variant, self._models, hand=self.hand)
         warm_up(estimator)
         self.estimator = estimator
+        self._on_interim = False
         self.notify(f"{self.variant}'s kernels are compiled: its poses from here on (the "
                     f"{self.interim_frames} frames before came from {self.interim})")
 
     def _estimate(self, depth: np.ndarray, k: Intrinsics, arrival: Arrival) -> Any:
         if self._compiling is not None:
             self._adopt_compiled()
-        if self.estimator is not None and self.interim is not None and self.estimator.name != self.variant:
+        if self._on_interim:
             self.interim_frames += 1
         if self.takes_deadline:
             return self.estimator(depth, k, deadline=self.budgets.deadline_s(arrival.handed_over_s))

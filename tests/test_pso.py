@@ -397,6 +397,6 @@ def test_the_chain_follows_a_synced_pose_and_the_next_layer_builds_on_it(clean_s
 def test_hybr_crops_option_is_parsed_and_a_bad_value_named():
     est = create_estimator("hybr_hier_sa?crops=hand&fit=0")
     assert est.crops_on_cnn is False and est.fitter is None
-    assert create_estimator("hybr_hier_sa").crops_on_cnn is True
+    assert create_estimator("hybr_hier_sa").crops_mid and create_estimator("hybr_hier_sa?crops=cnn").crops_on_cnn
     with pytest.raises(VariantOptionError, match="crops"):
         create_estimator("hybr_hier_sa?crops=palm")

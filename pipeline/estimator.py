@@ -685,6 +685,7 @@ class HybrHierSA(HierSA):
     """
 
     name = "hybr_hier_sa"
+    _built = False
     options: ClassVar[dict[str, Callable[[str], object]]] = {**HierSA.options, "hand_scale": _scale_option,
                                                              "fit": _flag, "crops": _crops_option,
                                                              **PSO_OPTIONS}
@@ -723,6 +724,7 @@ class HybrHierSA(HierSA):
         #: the previous frame's pose, for the PSO's temporal prior (None: no previous frame)
         self._prev_pose: np.ndarray | None = None
         self.reset()
+        self._built = True
 
     def reset(self) -> None:
         super().reset()
@@ -818,6 +820,14 @@ class HybrHierSA(HierSA):
 
     def forget_motion(self) -> None:
         self._prev_pose = None
+
+    def forget_hand(self) -> None:
+        """As Hier_SA's, and the hand model's scale too (``hand_scale=auto`` learns it again)."""
+        super().forget_hand()
+        if self._built:    # (Hier_SA's constructor forgets the hand before this one's is done)
+            self._scales.clear()
+            self.hand_scale = self._fixed_scale
+            self._set_hand_shape(self.shape.scaled(self.hand_scale))
 
 
 ESTIMATORS: dict[str, Callable[..., Estimator]] = {

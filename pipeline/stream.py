@@ -56,7 +56,6 @@ each stage has a share of it (``STAGE_SHARES``) unless given in ms. Degradation 
 
 from __future__ import annotations
 
-import inspect
 import math
 import subprocess
 import threading
@@ -201,7 +200,6 @@ class Stream:
                 notify(f"first run: {self.variant}'s PSO kernels compile in a second process (about a minute on two "
                        f"cores, once); until they are ready, poses come from {self.interim}")
             self.estimator = create_estimator(self.interim or self.variant, self._models, hand=self.hand)
-            self.takes_deadline = "deadline" in inspect.signature(self.estimator).parameters
             self.stats = StreamStats(self.budgets)
             context = SinkContext(realtime=self.realtime, budget_ms=self.budgets.total_ms,
                                   cube_mm=self.estimator.locator.config.cube_mm, stats=self.stats, notify=notify)
@@ -504,9 +502,8 @@ class Stream:
             self._adopt_compiled()
         if self._on_interim:
             self.interim_frames += 1
-        if self.takes_deadline:
-            return self.estimator(depth, k, deadline=self.budgets.deadline_s(arrival.handed_over_s))
-        return self.estimator(depth, k)
+        # Every estimator takes a deadline (hhpe.pipeline.estimator.Estimator.__call__).
+        return self.estimator(depth, k, deadline=self.budgets.deadline_s(arrival.handed_over_s))
 
     def _process(self, arrival: Arrival) -> None:
         t0 = time.perf_counter()

@@ -400,3 +400,16 @@ def test_hybr_crops_option_is_parsed_and_a_bad_value_named():
     assert create_estimator("hybr_hier_sa").crops_mid and create_estimator("hybr_hier_sa?crops=cnn").crops_on_cnn
     with pytest.raises(VariantOptionError, match="crops"):
         create_estimator("hybr_hier_sa?crops=palm")
+
+
+def test_forget_hand_forgets_the_learnt_hand_scale():
+    """hand_scale=auto learns the model's scale over frames; forgetting the hand (another person's
+    next) starts it again at the model hand."""
+    est = create_estimator("hybr_hier_sa?hand_scale=auto")
+    est._observe_scale(1.2 * est.shape.palm + [0.0, 0.0, 400.0])
+    assert est._scales and abs(est._scales[0] - 1.2) < 1e-6
+    est._scales[:] = [1.2] * (est._scale_frames - 1)
+    est._observe_scale(1.2 * est.shape.palm + [0.0, 0.0, 400.0])
+    assert abs(est.hand_scale - 1.2) < 1e-6 and abs(est.pso.shape.scale - 1.2) < 1e-6
+    est.forget_hand()
+    assert est.hand_scale == 1.0 and not est._scales and abs(est.pso.shape.scale - 1.0) < 1e-9

@@ -526,7 +526,6 @@ def test_the_estimator_gets_a_deadline_and_its_degradation_is_published(endpoint
     _DeadlineHierSA.deadlines.clear()
     stream = Stream(_config("replay:nyu", endpoint, variant="test_hier_sa_deadline", fast=True, frames=6,
                             budget_ms=0.01, wait_subscriber_s=TIMEOUT_S))
-    assert stream.takes_deadline
     with subscribe(endpoint, timeout_s=TIMEOUT_S) as messages:
         s = run_stream(stream)
         got = [next(messages) for _ in range(6)]

@@ -228,6 +228,17 @@ def jacobian(pose, w, palm, root_frames, bones, joints, Jac, F, L, T):
                 Jac[3 * j + i, 3 + kk] = sw if i == kk else 0.0
 
 
+@kernel(inline="always")
+def _cost(joints, target, w):
+    """Σ_j w_j |joints_j − target_j|² (mm²)."""
+    c = 0.0
+    for j in range(N_JOINTS):
+        for i in range(3):
+            d = joints[j, i] - target[j, i]
+            c += w[j] * d * d
+    return c
+
+
 @kernel
 def fit_pose_kernel(target, w, pose, lo, hi, palm, root_frames, bones, iters,
                     P, H, M, R, T, t, q, Jac, A, g, dx):
@@ -242,11 +253,7 @@ def fit_pose_kernel(target, w, pose, lo, hi, palm, root_frames, bones, iters,
     for k in range(POSE_DIM):
         P[0, k] = pose[k]
     fk_batch(P[0:1], palm, root_frames, bones, H[0:1])
-    cost = 0.0
-    for j in range(N_JOINTS):
-        for i in range(3):
-            d = H[0, j, i] - target[j, i]
-            cost += w[j] * d * d
+    cost = _cost(H[0], target, w)
     for _ in range(iters):
         jacobian(P[0], w, palm, root_frames, bones, H[0], Jac, M, R, T)
         # Normal equations, skipping the zeros: a finger's joint moves with the palm's six
@@ -285,11 +292,7 @@ def fit_pose_kernel(target, w, pose, lo, hi, palm, root_frames, bones, iters,
             break
         _apply(P[0], dx, 1.0, P[1], lo, hi, M, R, T, q)
         fk_batch(P[1:2], palm, root_frames, bones, H[1:2])
-        c = 0.0
-        for j in range(N_JOINTS):
-            for i in range(3):
-                d = H[1, j, i] - target[j, i]
-                c += w[j] * d * d
+        c = _cost(H[1], target, w)
         if c < cost:
             cost = c
             lam = lam / LM_GROWTH

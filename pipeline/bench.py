@@ -24,6 +24,7 @@ Everything uses one intra-op thread by default (the estimator is built for one c
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import resource
@@ -42,7 +43,7 @@ import numpy as np
 from hhpe.pipeline.measure import machine, machine_line, percentiles_ms
 from hhpe.replay.errors import HhpeError
 
-#: The stream's default variant first (the headline), then the paper's full method.
+#: The stream's default variant first (the headline, the paper's full method), then its networks alone.
 DEFAULT_VARIANTS = ("hybr_hier_sa", "hier_sa")
 DEFAULT_SOURCE = "replay:nyu"
 PEER_SEED = 2016
@@ -315,20 +316,27 @@ def bench_cold_start(variant: str, *, source: str, frames: int) -> dict[str, Any
 
 
 
-def _wait_background_compile(env: dict[str, str], timeout_s: float = 900.0) -> bool:
-    """Wait for a stream's second process (``hhpe.pipeline.warmup``) under ``env``'s caches."""
-    from hhpe.pipeline.warmup import wait_compiled
-
-    old = {k: os.environ.get(k) for k in env}
+@contextlib.contextmanager
+def _environment(**env: str):
+    """This process's environment with ``env`` set, as it was again afterwards."""
+    saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
     try:
-        return wait_compiled(timeout_s)
+        yield
     finally:
-        for k, v in old.items():
+        for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+def _wait_background_compile(env: dict[str, str], timeout_s: float = 900.0) -> bool:
+    """Wait for a stream's second process (``hhpe.pipeline.warmup``) under ``env``'s caches."""
+    from hhpe.pipeline.warmup import wait_compiled
+
+    with _environment(**env):
+        return wait_compiled(timeout_s)
 
 
 def _process_cpu_s(pid: int) -> float:
@@ -348,9 +356,7 @@ def bench_cold_halves(variant: str = "hier_sa", *, source: str = "replay:nyu") -
     from hhpe.replay import bundled
 
     with tempfile.TemporaryDirectory(prefix="hhpe-halves-") as tmp:
-        saved = {k: os.environ.get(k) for k in ("NUMBA_CACHE_DIR", "HHPE_CACHE_DIR")}
-        os.environ.update(NUMBA_CACHE_DIR=str(Path(tmp) / "numba"), HHPE_CACHE_DIR=str(Path(tmp) / "hhpe"))
-        try:
+        with _environment(NUMBA_CACHE_DIR=str(Path(tmp) / "numba"), HHPE_CACHE_DIR=str(Path(tmp) / "hhpe")):
             split = Path(tmp) / "hhpe" / bundled._CLIP_DIR / "test"
             watch = {"labels": split / "joint_data.mat", "first_frame": split / "depth_1_0000001.png"}
             seen: dict[str, tuple[float, float]] = {}
@@ -370,12 +376,6 @@ def bench_cold_halves(variant: str = "hier_sa", *, source: str = "replay:nyu") -
                 raise BenchError(f"python -m hhpe.replay.bundled: exit code {child.returncode}, no clip")
             seen["clip"] = (end, usage.ru_utime + usage.ru_stime - before.ru_utime - before.ru_stime)
             stream = first_pose_s(variant, source=source, frames=1, numba_cache=str(Path(tmp) / "numba-stream"))
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
     return {"renderer": {k: {"wall_s": round(w, 2), "cpu_s": round(c, 2)} for k, (w, c) in seen.items()},
             "stream": {"wall_s": round(stream.seconds, 2), "cpu_s": round(stream.cpu_s, 2)},
             "what": ("renderer: python -m hhpe.replay.bundled alone from empty caches, when its files appear; "

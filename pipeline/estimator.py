@@ -824,7 +824,9 @@ class HybrHierSA(HierSA):
     def forget_hand(self) -> None:
         """As Hier_SA's, and the hand model's scale too (``hand_scale=auto`` learns it again)."""
         super().forget_hand()
-        if self._built:    # (Hier_SA's constructor forgets the hand before this one's is done)
+        # (Hier_SA's constructor forgets the hand before this one's is done; a scale not learnt
+        # yet leaves nothing to forget)
+        if self._built and (self._scales or self.hand_scale != self._fixed_scale):
             self._scales.clear()
             self.hand_scale = self._fixed_scale
             self._set_hand_shape(self.shape.scaled(self.hand_scale))

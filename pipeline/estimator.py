@@ -212,9 +212,8 @@ def _scale_option(v: str) -> float | str:
     return v if v == "auto" else float(v)
 
 
-#: Levenberg-Marquardt steps of ``hybr_hier_sa``'s whole-hand fits (models/kinematic_fit.py):
-#: 4 give most of what more would (tests/test_kinematic_fit.py shows the fit's gain), at half
-#: the time of 8.
+#: Levenberg-Marquardt steps of ``hybr_hier_sa``'s whole-hand fits (models/kinematic_fit.py),
+#: the number every measurement in docs/architecture.md and the README was made with.
 FIT_ITERS = 4
 
 #: What ``hhpe.pipeline.diagnostics`` adds to a spec; create_estimator says so when given one.

@@ -148,8 +148,11 @@ _TERMS = 12
 #: of the current layer may explain, ``grid`` / ``gmeta`` the palm's distance grid (hand frame),
 #: ``terms``, ``prev`` (5, 10) the previous frame's φ per layer (row 4: its palm's quaternion and
 #: wrist), ``radii`` (4, 5) the fingers' radii at each layer's joint, and scratch: ``ends`` (5, 3, N)
-#: the bones' ends per particle, ``acc`` / ``coll`` (N,) the data and collision sums, ``oldP`` (5, 3).
-Fit = namedtuple("Fit", "pts dfix fidx fcnt grid gmeta terms prev radii ends acc coll oldP")
+#: the bones' ends per particle, ``acc`` / ``coll`` (N,) the data and collision sums, ``oldP`` (5, 3),
+#: and the palm's data term's: ``palm32`` (12, N) float32 each particle's palm rotation (row-major)
+#: and wrist, ``gidx`` (N,) int32 a point's voxel or a joint's crop pixel per particle, ``pj`` (6, 3, N)
+#: the palm's joints per particle, ``sc`` (5, N) the joint scores' intermediates.
+Fit = namedtuple("Fit", "pts dfix fidx fcnt grid gmeta terms prev radii ends acc coll oldP palm32 gidx pj sc")
 
 #: The hand model the kernels place (:func:`hhpe.models.hand_kernels.shape_arrays`): ``palm`` (6, 3)
 #: the layer-0 joints in the hand frame, ``root_frames`` (5, 3, 3) the fingers' root frames in it,
@@ -183,14 +186,15 @@ _FIRST_POSE = tuple(layer_slice(layer).start for layer in range(len(LAYER_JOINTS
 
 @kernel(inline="always")
 def _hash_uniform(c):
-    """A counter-based uniform in [0, 1): the lowbias32 integer hash of ``c`` (branch free, so
-    the swarm update vectorises; the same counter always gives the same number)."""
-    x = c & 0xFFFFFFFF
-    x ^= x >> 16
-    x = (x * 0x7FEB352D) & 0xFFFFFFFF
-    x ^= x >> 15
-    x = (x * 0x846CA68B) & 0xFFFFFFFF
-    x ^= x >> 16
+    """A counter-based uniform in [0, 1): the lowbias32 integer hash of the uint32 ``c`` (branch
+    free and in 32-bit arithmetic, so the swarm update vectorises, AVX2 having no 64-bit
+    multiply; the same counter always gives the same number)."""
+    # (numba widens a uint32 product to 64 bits: each step is cast back, which LLVM narrows again)
+    x = np.uint32(c ^ (c >> np.uint32(16)))
+    x = np.uint32(x * np.uint32(0x7FEB352D))
+    x = np.uint32(x ^ (x >> np.uint32(15)))
+    x = np.uint32(x * np.uint32(0x846CA68B))
+    x = np.uint32(x ^ (x >> np.uint32(16)))
     return x * 2.3283064365386963e-10
 
 
@@ -205,26 +209,36 @@ def _soft(e):
 
 
 @kernel(inline="always")
-def _joint_score(x, y, z, seen, S):
-    """B + D of one joint (each in [0, 1]), the maps (flattened S×S) sampled at the nearest crop
-    pixel. ``seen.bmap``: B per pixel; ``seen.front``: per pixel, the depth (mm) a joint may not be
-    in front of (-inf off the hand). Branch free, so the loop over particles vectorises."""
+def _scores(x, y, z, dz, w, n, seen, S, fit, Q):
+    """``Q[:n] += w · (B + D)`` of one joint per particle at (``x``, ``y``, ``z - dz``)[:n] (each
+    term in [0, 1]), the maps (flattened S×S) sampled at the nearest crop pixel. ``seen.bmap``: B
+    per pixel; ``seen.front``: per pixel, the depth (mm) a joint may not be in front of (-inf off
+    the hand). Three loops over the particles: the pixel and what needs no map (vectorised),
+    the maps read at the pixel (a gather), the score (vectorised); ``fit.gidx`` and ``fit.sc``
+    hold what passes between them. A joint behind the camera scores 0."""
     o = seen.obs[0]
-    bmap, front = seen.bmap, seen.front
-    ok = z > 1.0
-    zz = max(z, 1.0)
-    iz = 1.0 / zz
-    px = o.ax * x * iz + o.bx
-    py = o.ay * y * iz + o.by
-    cx = min(max(px, 0.0), S - 1.0)
-    cy = min(max(py, 0.0), S - 1.0)
-    idx = int(cy + 0.5) * S + int(cx + 0.5)
-    # Outside the crop, B falls off further with the distance to it.
-    out = abs(px - cx) + abs(py - cy)
-    B = bmap[idx] * _soft(out * o.inv_tau_px)
-    D = _soft(max(o.z_lo - zz, 0.0, zz - o.z_hi) * o.inv_depth_sigma) * _soft(max(front[idx] - zz, 0.0)
-                                                                              * o.inv_front_sigma)
-    return (B + D) if ok else 0.0
+    bmap, front, gi, sc = seen.bmap, seen.front, fit.gidx, fit.sc
+    for s in range(n):
+        zr = z[s] - dz
+        zz = max(zr, 1.0)
+        iz = 1.0 / zz
+        px = o.ax * x[s] * iz + o.bx
+        py = o.ay * y[s] * iz + o.by
+        cx = min(max(px, 0.0), S - 1.0)
+        cy = min(max(py, 0.0), S - 1.0)
+        gi[s] = np.int32(cy + 0.5) * np.int32(S) + np.int32(cx + 0.5)
+        # Outside the crop, B falls off further with the distance to it.
+        sc[0, s] = _soft((abs(px - cx) + abs(py - cy)) * o.inv_tau_px)
+        sc[1, s] = _soft(max(o.z_lo - zz, 0.0, zz - o.z_hi) * o.inv_depth_sigma)
+        sc[2, s] = zz
+        sc[3, s] = w if zr > 1.0 else 0.0
+    for s in range(n):
+        i = gi[s]
+        sc[4, s] = bmap[i]
+        sc[2, s] = front[i] - sc[2, s]
+    for s in range(n):
+        D = sc[1, s] * _soft(max(sc[2, s], 0.0) * o.inv_front_sigma)
+        Q[s] += sc[3, s] * (sc[4, s] * sc[0, s] + D)
 
 
 @kernel(inline="always")
@@ -247,13 +261,13 @@ def _cos(x):
 @kernel(inline="always")
 def _palm_distance(x, y, z, grid, gmeta):
     """Distance (mm, at most ``tau``) from a hand-frame point to the palm volume's surface: the
-    nearest voxel of the precomputed grid (``gmeta``: origin xyz, 1/voxel). The grid reaches
-    ``tau`` beyond the volume on every side, so its border holds ``tau`` and a point outside it
-    reads the nearest border voxel (branch free)."""
+    nearest voxel of the precomputed grid (``gmeta``: origin xyz, 1/voxel, mm per grid unit).
+    The grid reaches ``tau`` beyond the volume on every side, so its border holds ``tau`` and a
+    point outside it reads the nearest border voxel (branch free)."""
     ix = min(max(int((x - gmeta[0]) * gmeta[3] + 0.5), 0), grid.shape[0] - 1)
     iy = min(max(int((y - gmeta[1]) * gmeta[3] + 0.5), 0), grid.shape[1] - 1)
     iz = min(max(int((z - gmeta[2]) * gmeta[3] + 0.5), 0), grid.shape[2] - 1)
-    return grid[ix, iy, iz]
+    return grid[ix, iy, iz] * gmeta[4]
 
 
 @kernel(inline="always")
@@ -266,6 +280,41 @@ def _cone_distance(qx, qy, qz, ax, ay, az, vx, vy, vz, inv_l2, ra, rb):
     return abs(math.sqrt(ex * ex + ey * ey + ez * ez) - (ra + (rb - ra) * t))
 
 
+@kernel(inline="always")
+def _palm_data(n, fit):
+    """The palm's data term of particles ``:n`` into ``fit.acc``: Σ over the data points of the
+    squared distance to the palm at each particle's pose (``fit.palm32``), read from the palm's
+    distance grid at the nearest voxel. Points outermost, particles innermost in float32, so
+    the voxel's index vectorises (8 particles an instruction); the grid is read in a second,
+    scalar loop (a gather; the grid's bytes are few enough to stay in the cache)."""
+    T, gi, acc = fit.palm32, fit.gidx, fit.acc
+    grid = fit.grid
+    nx, ny, nz = grid.shape
+    G = grid.reshape(nx * ny * nz)
+    g0, g1, g2 = np.float32(fit.gmeta[0]), np.float32(fit.gmeta[1]), np.float32(fit.gmeta[2])
+    inv, half, zero = np.float32(fit.gmeta[3]), np.float32(0.5), np.float32(0.0)
+    mx, my, mz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
+    sy, sz = np.int32(ny), np.int32(nz)
+    for k in range(int(fit.terms[_T_NPTS])):
+        px, py, pz = np.float32(fit.pts[k, 0]), np.float32(fit.pts[k, 1]), np.float32(fit.pts[k, 2])
+        for s in range(n):
+            qx, qy, qz = px - T[9, s], py - T[10, s], pz - T[11, s]
+            # Rᵀ q: the point in the particle's hand frame, then in voxels
+            x = (T[0, s] * qx + T[3, s] * qy + T[6, s] * qz - g0) * inv + half
+            y = (T[1, s] * qx + T[4, s] * qy + T[7, s] * qz - g1) * inv + half
+            z = (T[2, s] * qx + T[5, s] * qy + T[8, s] * qz - g2) * inv + half
+            ix = np.int32(min(max(x, zero), mx))
+            iy = np.int32(min(max(y, zero), my))
+            iz = np.int32(min(max(z, zero), mz))
+            gi[s] = (ix * sy + iy) * sz + iz
+        for s in range(n):
+            u = np.int32(G[gi[s]])
+            acc[s] += u * u
+    unit2 = fit.gmeta[4] * fit.gmeta[4]
+    for s in range(n):
+        acc[s] *= unit2
+
+
 @kernel
 def _evaluate(layer, X, n, mu, inv_sigma, chain, hand, seen, fit, Q, E):
     """log E of particles ``X[:, :n]`` (parameter-major) into ``E[:n]``: log P + log Q (the
@@ -275,7 +324,8 @@ def _evaluate(layer, X, n, mu, inv_sigma, chain, hand, seen, fit, Q, E):
     Layer 0: the palm rotated by ``R0 · exp(ω)`` (Rodrigues with series coefficients, exact to
     1e-9 for |ω| < 1) and moved by Δt; layers 1-3: each finger's bone from its parent joint
     ``P`` in its parent frame ``F``. Loops run over particles innermost (vectorised) where they
-    can; the data term loops over the points of each particle."""
+    can: the joints' scores (:func:`_scores`) and the palm's data term (:func:`_palm_data`); the
+    fingers' data term loops over the points of each particle."""
     R0, t0, F, P = chain.R0, chain.t0, chain.F, chain.P
     palm, bones = hand.palm, hand.bones
     S = int(math.sqrt(seen.bmap.shape[0]) + 0.5)
@@ -289,6 +339,7 @@ def _evaluate(layer, X, n, mu, inv_sigma, chain, hand, seen, fit, Q, E):
         Q[s] = 0.0
         acc[s] = 0.0
         coll[s] = 0.0
+    pj = fit.pj
     if layer == 0:
         for s in range(n):
             wx, wy, wz = X[0, s], X[1, s], X[2, s]
@@ -310,20 +361,18 @@ def _evaluate(layer, X, n, mu, inv_sigma, chain, hand, seen, fit, Q, E):
             t21 = R0[2, 0] * m01 + R0[2, 1] * m11 + R0[2, 2] * m21
             t22 = R0[2, 0] * m02 + R0[2, 1] * m12 + R0[2, 2] * m22
             ox, oy, oz = t0[0] + X[3, s], t0[1] + X[4, s], t0[2] + X[5, s]
-            q = 0.0
             for p in range(6):
                 a0, a1, a2 = palm[p, 0], palm[p, 1], palm[p, 2]
-                q += _joint_score(t00 * a0 + t01 * a1 + t02 * a2 + ox, t10 * a0 + t11 * a1 + t12 * a2 + oy,
-                                  t20 * a0 + t21 * a1 + t22 * a2 + oz, seen, S)
-            Q[s] = q * (1.0 / 12.0)
-            if w_data > 0.0:
-                a = 0.0
-                for k in range(n_pts):
-                    qx, qy, qz = fit.pts[k, 0] - ox, fit.pts[k, 1] - oy, fit.pts[k, 2] - oz
-                    dk = _palm_distance(t00 * qx + t10 * qy + t20 * qz, t01 * qx + t11 * qy + t21 * qz,
-                                        t02 * qx + t12 * qy + t22 * qz, fit.grid, fit.gmeta)
-                    a += dk * dk
-                acc[s] = a
+                pj[p, 0, s] = t00 * a0 + t01 * a1 + t02 * a2 + ox
+                pj[p, 1, s] = t10 * a0 + t11 * a1 + t12 * a2 + oy
+                pj[p, 2, s] = t20 * a0 + t21 * a1 + t22 * a2 + oz
+            T = fit.palm32
+            T[0, s], T[1, s], T[2, s], T[3, s], T[4, s], T[5, s] = t00, t01, t02, t10, t11, t12
+            T[6, s], T[7, s], T[8, s], T[9, s], T[10, s], T[11, s] = t20, t21, t22, ox, oy, oz
+        for p in range(6):
+            _scores(pj[p, 0], pj[p, 1], pj[p, 2], 0.0, 1.0 / 12.0, n, seen, S, fit, Q)
+        if w_data > 0.0:
+            _palm_data(n, fit)
     else:
         radii, ends = fit.radii, fit.ends
         for f in range(5):
@@ -342,14 +391,17 @@ def _evaluate(layer, X, n, mu, inv_sigma, chain, hand, seen, fit, Q, E):
                 ey = p1 + f10 * d0 + f11 * d1 + f12 * d2
                 ez = p2 + f20 * d0 + f21 * d1 + f22 * d2
                 ends[f, 0, s], ends[f, 1, s], ends[f, 2, s] = ex, ey, ez
-                # The paper's: the joint (on the bone's axis). With the surface term: the joint
-                # and the bone's middle, each on the surface facing the camera.
-                qj = _joint_score(ex, ey, ez - surf * rb, seen, S)
-                if surf == 0.0:
-                    Q[s] += 0.1 * qj
-                else:
-                    Q[s] += 0.05 * (qj + _joint_score(0.5 * (p0 + ex), 0.5 * (p1 + ey),
-                                                      0.5 * (p2 + ez) - 0.5 * (ra + rb), seen, S))
+            # The paper's: the joint (on the bone's axis). With the surface term: the joint and
+            # the bone's middle, each on the surface facing the camera.
+            if surf == 0.0:
+                _scores(ends[f, 0], ends[f, 1], ends[f, 2], 0.0, 0.1, n, seen, S, fit, Q)
+            else:
+                _scores(ends[f, 0], ends[f, 1], ends[f, 2], rb, 0.05, n, seen, S, fit, Q)
+                for s in range(n):
+                    pj[0, 0, s] = 0.5 * (p0 + ends[f, 0, s])
+                    pj[0, 1, s] = 0.5 * (p1 + ends[f, 1, s])
+                    pj[0, 2, s] = 0.5 * (p2 + ends[f, 2, s])
+                _scores(pj[0, 0], pj[0, 1], pj[0, 2], 0.5 * (ra + rb), 0.05, n, seen, S, fit, Q)
             cnt = fit.fcnt[f]
             if w_data > 0.0 and cnt > 0:
                 inv_l2 = 1.0 / (b * b)
@@ -435,12 +487,14 @@ def _swarm(layer, mu, sigma, inv_sigma, lo, hi, generations, swarm, chain, hand,
         w = w0 + (w1 - w0) * (g - 1) / max(generations - 2, 1)
         for k in range(D):
             vmax, a, b, bk = 2.0 * sigma[k], lo[k], hi[k], best[k]
-            k1 = (key ^ ((g * 64 + 2 * k) * 0x01000193)) * 0x10000
-            k2 = (key ^ ((g * 64 + 2 * k + 1) * 0x01000193)) * 0x10000
+            # The counters' low 32 bits: (k1 + s) mod 2³².
+            k1 = np.uint32(((key ^ ((g * 64 + 2 * k) * 0x01000193)) * 0x10000) & 0xFFFFFFFF)
+            k2 = np.uint32(((key ^ ((g * 64 + 2 * k + 1) * 0x01000193)) * 0x10000) & 0xFFFFFFFF)
             for s in range(N):
                 x = X[k, s]
-                v = (w * V[k, s] + c1 * _hash_uniform(k1 + s) * (PB[k, s] - x)
-                     + c2 * _hash_uniform(k2 + s) * (bk - x))
+                u = np.uint32(s)
+                v = (w * V[k, s] + c1 * _hash_uniform(np.uint32(k1 + u)) * (PB[k, s] - x)
+                     + c2 * _hash_uniform(np.uint32(k2 + u)) * (bk - x))
                 v = min(max(v, -vmax), vmax)
                 xn = x + v
                 hit = (xn < a) | (xn > b)
@@ -839,7 +893,8 @@ class PartialPSO:
         self._fit = Fit(pts=np.zeros((M, 3)), dfix=np.zeros(M), fidx=np.zeros((5, M), dtype=np.int64),
                         fcnt=np.zeros(5, dtype=np.int64), grid=self._grid, gmeta=self._gmeta, terms=terms,
                         prev=np.zeros((5, 10)), radii=self._radii, ends=np.zeros((5, 3, N)), acc=np.zeros(N),
-                        coll=np.zeros(N), oldP=np.zeros((5, 3)))
+                        coll=np.zeros(N), oldP=np.zeros((5, 3)), palm32=np.zeros((12, N), dtype=np.float32),
+                        gidx=np.zeros(N, dtype=np.int32), pj=np.zeros((6, 3, N)), sc=np.zeros((5, N)))
 
     def set_shape(self, shape: HandShape) -> None:
         """The hand model the forward kinematics uses (e.g. after a hand-scale estimate)."""
@@ -990,7 +1045,9 @@ def _palm_distance_grid(shape: HandShape, tau_mm: float, voxel_mm: float) -> tup
     inside = d.min(1) < 0
     dist = np.where(inside, -np.where(d < 0, d, 0.0).min(1), d.min(1))
     grid = np.minimum(dist, tau_mm).reshape(len(axes[0]), len(axes[1]), len(axes[2]))
-    return np.ascontiguousarray(grid, dtype=np.float32), np.array([lo[0], lo[1], lo[2], 1.0 / voxel_mm])
+    unit = tau_mm / 255.0
+    return (np.ascontiguousarray(np.rint(grid / unit), dtype=np.uint8),
+            np.array([lo[0], lo[1], lo[2], 1.0 / voxel_mm, unit]))
 
 
 def palm_scale(model: np.ndarray, observed: np.ndarray) -> float:

@@ -413,3 +413,99 @@ def test_forget_hand_forgets_the_learnt_hand_scale():
     assert abs(est.hand_scale - 1.2) < 1e-6 and abs(est.pso.shape.scale - 1.2) < 1e-6
     est.forget_hand()
     assert est.hand_scale == 1.0 and not est._scales and abs(est.pso.shape.scale - 1.0) < 1e-9
+
+
+def _round_cone_surface(a: np.ndarray, ra: float, b: np.ndarray, rb: float, step_mm: float = 0.5) -> np.ndarray:
+    """Points on the surface of a round cone (circles of radius ra → rb across the axis a → b,
+    capped by the half spheres at its ends), about ``step_mm`` apart."""
+    v = b - a
+    length = float(np.linalg.norm(v))
+    u = v / length
+    e1 = np.cross(u, [1.0, 0.0, 0.0] if abs(u[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u, e1)
+    r_max = max(ra, rb)
+    t = np.linspace(0.0, 1.0, max(int(length / step_mm), 2))
+    th = np.linspace(0.0, 2 * np.pi, max(int(2 * np.pi * r_max / step_mm), 8), endpoint=False)
+    T, TH = np.meshgrid(t, th, indexing="ij")
+    r = ra + (rb - ra) * T
+    side = (a + T[..., None] * v + r[..., None] * (np.cos(TH)[..., None] * e1 + np.sin(TH)[..., None] * e2))
+    caps = []
+    for centre, radius, outward in ((a, ra, -u), (b, rb, u)):
+        n = max(int(4 * np.pi * radius ** 2 / step_mm ** 2), 50)
+        d = np.random.default_rng(0).normal(size=(n, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        d[d @ outward < 0] -= 2 * np.outer(d[d @ outward < 0] @ outward, outward)   # the outer half
+        caps.append(centre + radius * d)
+    return np.concatenate([side.reshape(-1, 3), *caps])
+
+
+@pytest.mark.slow
+def test_the_palm_distance_grid_is_the_distance_to_the_rendered_palm():
+    """The data term's palm grid, from first principles: at hand-frame points near the palm, the
+    grid (a byte a voxel) gives the distance to the surface of the renderer's palm volume (its
+    round cones' union, sampled densely here): outside the palm to within the half diagonal of a
+    2 mm voxel (the distance is 1-Lipschitz) and the byte's rounding; inside it, the deepest
+    cone's depth, at most that much above the distance to the union's surface (where cones
+    overlap it is less). A palm mirrored or shifted would not be."""
+    from numba import njit
+
+    from hhpe.pipeline.pso import _palm_distance, palm_distance_grid
+    from hhpe.replay.render import palm_primitives
+
+    lookup = njit(lambda p, grid, meta: np.array([_palm_distance(q[0], q[1], q[2], grid, meta) for q in p]))
+    tau = 10.0
+    for shape in (DEFAULT_SHAPE, DEFAULT_SHAPE.with_side("left").scaled(1.2)):
+        grid, meta = palm_distance_grid(shape, tau)
+        assert grid.dtype == np.uint8 and grid.nbytes < 256 * 1024   # half the L2 cache of a core
+        prims = palm_primitives(shape.side, shape.palm_scale) * shape.scale
+        a, ra, b, rb = prims[:, 0:3], prims[:, 3], prims[:, 4:7], prims[:, 7]
+
+        def inside(p, a=a, ra=ra, b=b, rb=rb):
+            v = b - a
+            t = np.clip(np.einsum("pki,ki->pk", p[:, None] - a, v) / np.einsum("ki,ki->k", v, v), 0, 1)
+            d = np.linalg.norm(p[:, None] - (a + t[..., None] * v), axis=-1) - (ra + (rb - ra) * t)
+            return (d < -1e-6).any(1)
+
+        surface = np.concatenate([_round_cone_surface(a[k], ra[k], b[k], rb[k]) for k in range(len(a))])
+        surface = surface[~inside(surface)]        # the union's surface only
+        rng = np.random.default_rng(3)
+        lo, hi = surface.min(0) - tau, surface.max(0) + tau
+        p = rng.uniform(lo, hi, (300, 3))
+        exact = np.array([np.linalg.norm(surface - q, axis=1).min() for q in p])
+        near = exact < tau - 2.0                  # where the grid is not clipped at τ
+        assert near.sum() > 60
+        got, exact, inner = lookup(p[near], grid, meta), exact[near], inside(p[near])
+        bound = np.sqrt(3.0) + 0.2
+        assert np.abs(got - exact)[~inner].max() < bound
+        assert (got - exact)[inner].max() < bound
+        assert np.abs(got - exact).mean() < 0.6
+
+
+def test_the_data_term_is_the_sum_of_squared_palm_distances(clean_samples):
+    """The palm's data term in the energy (vectorised, float32) is w · Σ_k d_k² over the frame's
+    data points, d_k the grid's distance of point k in the particle's hand frame (numpy here)."""
+    from hhpe.models.rotation import quat_from_axis_angle
+
+    s, crop, truth = clean_samples[0]
+    with_data, without = PartialPSO(PSOConfig(temporal=False)), PartialPSO(PSOConfig(temporal=False, data=False))
+    for pso in (with_data, without):
+        pso.set_shape(s.shape)
+        pso.observe(crop)
+        pso.layer(0, truth[:6], generations=0)
+    c = with_data.config
+    fit = with_data._fit
+    n = int(fit.terms[0])
+    pts, grid, meta = fit.pts[:n], fit.grid, fit.gmeta
+    assert n == c.data_points
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        x = np.concatenate([rng.normal(0, 0.1, 3), rng.normal(0, 8.0, 3)])
+        angle = np.linalg.norm(x[:3])
+        R = with_data.R0 @ quat_to_matrix(quat_from_axis_angle(x[:3] / angle, np.array(angle)))
+        local = (pts - (with_data.t0 + x[3:])) @ R
+        idx = np.clip(np.floor((local - meta[:3]) * meta[3] + 0.5).astype(int), 0, np.array(grid.shape) - 1)
+        d = grid[idx[:, 0], idx[:, 1], idx[:, 2]] * meta[4]
+        expected = c.data_weight / (2 * c.data_sigma_mm ** 2) / n * np.sum(d ** 2)
+        got = np.log(without.energy_of(0, x)) - np.log(with_data.energy_of(0, x))
+        np.testing.assert_allclose(got, expected, rtol=1e-3, atol=1e-3)

@@ -509,3 +509,23 @@ def test_the_data_term_is_the_sum_of_squared_palm_distances(clean_samples):
         expected = c.data_weight / (2 * c.data_sigma_mm ** 2) / n * np.sum(d ** 2)
         got = np.log(without.energy_of(0, x)) - np.log(with_data.energy_of(0, x))
         np.testing.assert_allclose(got, expected, rtol=1e-3, atol=1e-3)
+
+
+def test_the_swarms_uniforms_are_lowbias32_in_32_bit_arithmetic():
+    """The swarm's counter-based uniforms (32-bit arithmetic, so they vectorise) are the lowbias32
+    hash of the counter (Python's integers here), and spread over [0, 1)."""
+    from hhpe.pipeline.pso import _hash_uniform
+
+    def lowbias32(x: int) -> float:
+        x &= 0xFFFFFFFF
+        x ^= x >> 16
+        x = (x * 0x7FEB352D) & 0xFFFFFFFF
+        x ^= x >> 15
+        x = (x * 0x846CA68B) & 0xFFFFFFFF
+        x ^= x >> 16
+        return x / 2.0 ** 32
+
+    counters = np.random.default_rng(5).integers(0, 2 ** 32, 2000)
+    got = np.array([_hash_uniform(np.uint32(c)) for c in counters])
+    np.testing.assert_array_equal(got, [lowbias32(int(c)) for c in counters])
+    assert got.min() >= 0.0 and got.max() < 1.0 and abs(got.mean() - 0.5) < 0.02

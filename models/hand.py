@@ -40,7 +40,7 @@ from enum import IntEnum
 
 import numpy as np
 
-from hhpe.models.rotation import kabsch, matrix_to_quat, quat_to_matrix, rot_x, rot_y, rot_z
+from hhpe.models.rotation import kabsch, matrix_to_quat, quat_normalize, quat_to_matrix, rot_x, rot_y, rot_z
 
 N_JOINTS = 21
 N_LAYERS = 4
@@ -393,8 +393,6 @@ def mirror_x(points: np.ndarray, dtype: type = np.float64) -> np.ndarray:
     return out
 
 
-_MIRROR_CAM = np.diag([-1.0, 1.0, 1.0])
-_MIRROR_HAND = np.diag([1.0, 1.0, -1.0])
 
 
 def mirror_pose(pose: np.ndarray) -> np.ndarray:
@@ -404,10 +402,13 @@ def mirror_pose(pose: np.ndarray) -> np.ndarray:
     The rotation becomes ``diag(-1, 1, 1) @ R @ diag(1, 1, -1)`` (a proper rotation again: the
     camera's mirror and the hand frame's), the wrist ``x → −x``; the finger angles stay (they
     mean the same anatomical motion on either hand). An involution.
+
+    That rotation is ``Rx(π) @ R @ Rz(π)`` (each diagonal is minus a half turn), so its
+    quaternion is ``i ⊗ q ⊗ k = -(y, z, w, x)`` for ``q = (w, x, y, z)``: a permutation, made
+    canonical (no matrices; this runs for every mirrored frame).
     """
     pose = np.array(pose, dtype=np.float64, copy=True)
-    R = _MIRROR_CAM @ quat_to_matrix(pose[..., 0:4]) @ _MIRROR_HAND
-    pose[..., 0:4] = matrix_to_quat(R)
+    pose[..., 0:4] = quat_normalize(pose[..., [2, 3, 0, 1]])
     pose[..., 4] = -pose[..., 4]
     return pose
 

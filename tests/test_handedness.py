@@ -13,7 +13,7 @@ import pytest
 
 from hhpe.models import hand as H
 from hhpe.models.camera import NYU_KINECT
-from hhpe.models.rotation import quat_random
+from hhpe.models.rotation import quat_random, quat_to_matrix
 from hhpe.replay import render as R
 from hhpe.replay.sampler import FRONTAL_LEFT_Q, FRONTAL_Q, gesture_angles
 from hhpe.replay.sources import open_source
@@ -71,6 +71,11 @@ def test_chirality_survives_any_rotation_and_flips_in_a_mirror(side, sign):
     other = shape.with_side("left" if side == "right" else "right")
     np.testing.assert_allclose(H.forward_kinematics(H.mirror_pose(pose), other), H.mirror_x(joints), atol=1e-9)
     np.testing.assert_allclose(H.mirror_pose(H.mirror_pose(pose))[:, 4:], pose[:, 4:], atol=1e-12)
+    # Its rotation is the camera's mirror after the hand frame's: diag(-1, 1, 1) R diag(1, 1, -1).
+    mirrored = quat_to_matrix(H.mirror_pose(pose)[:, 0:4])
+    np.testing.assert_allclose(mirrored, np.diag([-1.0, 1, 1]) @ quat_to_matrix(pose[:, 0:4]) @ np.diag([1.0, 1, -1]),
+                               atol=1e-12)
+    assert np.all(H.mirror_pose(pose)[:, 0] >= 0)   # canonical
 
 
 @pytest.mark.slow

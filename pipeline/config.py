@@ -71,6 +71,7 @@ class StreamConfig:
         rerun_depth_every: log the depth image every N-th frame.
         spin_ms: in real time, the estimator thread stays awake this long before the next frame
             is due (``DEFAULT_SPIN_MS``; 0: it sleeps until the frame comes).
+        summary_json: write the run's summary as JSON there at the end (``SummaryJsonSink``); None: not.
     """
 
     source: str = "replay:nyu"
@@ -91,6 +92,7 @@ class StreamConfig:
     rerun: str = "off"
     rerun_depth_every: int = 1
     spin_ms: float = DEFAULT_SPIN_MS
+    summary_json: str | None = None
 
     def __post_init__(self) -> None:
         if self.hand is not None and self.hand not in HANDS:

@@ -25,11 +25,13 @@ cannot go on at all. A new sink is one class::
 
 from __future__ import annotations
 
+import json
 import threading
 import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
@@ -128,6 +130,42 @@ class Sink(ABC):
         """What this sink adds to the run's summary (its own keys)."""
         return {}
 
+    def final_summary(self, summary: Mapping[str, Any]) -> None:  # noqa: B027 (most sinks keep no summary)
+        """The run's whole summary, once, after :meth:`finish` (a summary writer writes it).
+
+        Raises:
+            HhpeError: it could not be kept (the stream hands it to every other sink first)."""
+
+
+class SummaryJsonSink(Sink):
+    """Writes the run's summary as JSON to ``path`` when the run ends (``--summary-json``); a
+    frame's message costs it nothing.
+
+    Raises:
+        StreamConfigError: ``path``'s folder does not exist (at once, before the run).
+        StreamError: the file cannot be written at the end."""
+
+    name = "summary JSON"
+
+    def __init__(self, path: str | Path) -> None:
+        from hhpe.pipeline.config import StreamConfigError
+
+        self.path = Path(path)
+        folder = self.path.resolve().parent
+        if not folder.is_dir():
+            raise StreamConfigError("summary_json", f"{{setting}} {path}: directory {folder} does not exist")
+
+    def publish(self, msg: PoseMessage) -> bool:
+        return True
+
+    def final_summary(self, summary: Mapping[str, Any]) -> None:
+        from hhpe.pipeline.config import StreamError
+
+        try:
+            self.path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+        except OSError as e:
+            raise StreamError(f"{self.path}: cannot write the summary ({e.strerror})") from None
+
 
 class Scorer(ABC):
     """A sink that measures each estimate against the frame's labels before the message is
@@ -163,19 +201,20 @@ class SinkContext:
 
 
 def build_sinks(config: StreamConfig, context: SinkContext) -> list[Sink]:
-    """The sinks ``config`` asks for, in the order they get each message: the eval sink, ZeroMQ,
-    Rerun (``config.rerun`` not ``off``, and a viewer there). Opens them in that order; on an
-    error closes those already open and raises it.
+    """The sinks ``config`` asks for, in the order they get each message: the summary writer
+    (``config.summary_json``), the eval sink, ZeroMQ, Rerun (``config.rerun`` not ``off``, and a
+    viewer there). Opens them in that order; on an error closes those already open and raises it.
 
     Raises:
-        ZmqSinkError, CurveKeyError, RerunSinkError: a sink that cannot be opened.
+        StreamConfigError, ZmqSinkError, CurveKeyError, RerunSinkError: a sink that cannot be opened.
     """
     from hhpe.pipeline.eval_sink import EvalSink
     from hhpe.pipeline.rerun_sink import open_rerun
     from hhpe.pipeline.rerun_worker import RerunWorker
     from hhpe.pipeline.zmq_sink import ZmqPublisher, ZmqSink
 
-    sinks: list[Sink] = [EvalSink()]
+    sinks: list[Sink] = [] if config.summary_json is None else [SummaryJsonSink(config.summary_json)]
+    sinks.append(EvalSink())
     try:
         publisher = ZmqPublisher(config.zmq_bind, insecure=config.zmq_insecure, curve_secret_key=config.zmq_curve_key)
         sinks.append(ZmqSink(publisher, wait_subscriber_s=config.wait_subscriber_s, notify=context.notify))

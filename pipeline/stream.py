@@ -139,6 +139,7 @@ class Stream:
         self._status_messages: list[tuple[str, str]] = []
         self._error: BaseException | None = None
         self.end_reason = "end_of_source"
+        self._summarised = False   # final_summary() has run
         self._first_run = FirstRun(notify)
         try:
             spec = parse_uri(config.source)
@@ -303,6 +304,24 @@ class Stream:
                 **{key: parts.pop(key, None) for key in SUMMARY_KEYS},
                 "source_fps": self.fps, "budget_total_ms": round(self.budgets.total_ms, 3),
                 "handoff_max_waiting": self.slot.max_waiting, **self.stats.summary(), **parts}
+
+    def final_summary(self) -> dict[str, Any]:
+        """:meth:`summary`, handed once to every sink's ``final_summary`` (a summary writer
+        writes it) after the run; the first error of a sink that could not keep it is raised once
+        all have had it."""
+        summary = self.summary()
+        if self._summarised:
+            return summary
+        self._summarised = True
+        error: HhpeError | None = None
+        for sink in self._publish_to_sinks():
+            try:
+                sink.final_summary(summary)
+            except HhpeError as e:
+                error = error or e
+        if error is not None:
+            raise error
+        return summary
 
     def _publish_to_sinks(self) -> list[Sink]:
         """Every sink, also once :meth:`close` has emptied ``sinks``."""
@@ -575,7 +594,8 @@ class Stream:
 def run_stream(stream: Stream, *, on_tick: Callable[[StreamStats], None] | None = None,
                tick_s: float = 0.5) -> dict[str, Any]:
     """Start ``stream``, wait for its end (end of source, ``frames``, :meth:`Stream.request_stop`),
-    calling ``on_tick`` every ``tick_s``; finish it and return the summary. What ended a run early
+    calling ``on_tick`` every ``tick_s``; finish it and return the summary
+    (:meth:`Stream.final_summary`: the sinks have had it). What ended a run early
     is ``stream.error`` (not raised here); a KeyboardInterrupt while waiting stops the run cleanly
     and is raised again."""
     try:
@@ -588,4 +608,4 @@ def run_stream(stream: Stream, *, on_tick: Callable[[StreamStats], None] | None 
         raise
     finally:
         stream.finish()
-    return stream.summary()
+    return stream.final_summary()

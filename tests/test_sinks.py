@@ -8,6 +8,7 @@ ZeroMQ sockets. No timing assertions: waits are bounded by generous timeouts.
 
 from __future__ import annotations
 
+import json
 import threading
 
 import numpy as np
@@ -16,8 +17,9 @@ import pytest
 from hhpe.models.camera import Intrinsics
 from hhpe.models.hand import N_JOINTS
 from hhpe.pipeline.client import subscribe
+from hhpe.pipeline.config import StreamConfigError, StreamError
 from hhpe.pipeline.eval_sink import EvalSink
-from hhpe.pipeline.sinks import PoseMessage, Sink
+from hhpe.pipeline.sinks import PoseMessage, Sink, SummaryJsonSink
 from hhpe.pipeline.stream import Stream, StreamConfig, run_stream
 from hhpe.pipeline.wire import STATUSES, decode, encode
 from hhpe.pipeline.zmq_sink import ZmqSink, pose_header
@@ -40,6 +42,7 @@ class Recorder(Sink):
         self.threads: set[str] = set()
         self.started = self.closed = 0
         self.ended: list[str] = []
+        self.summaries: list[dict] = []
 
     def start(self, stop: threading.Event) -> None:
         self.started += 1
@@ -60,6 +63,9 @@ class Recorder(Sink):
 
     def summary(self) -> dict:
         return {"recorder_frames": len(self.messages)}
+
+    def final_summary(self, summary) -> None:
+        self.summaries.append(dict(summary))
 
 
 def _config(source: str = "replay:nyu", **kw) -> StreamConfig:
@@ -165,3 +171,26 @@ def test_a_stream_that_cannot_open_closes_the_sinks_it_was_given(tmp_path):
     with pytest.raises(DatasetNotFoundError):
         Stream(_config(source=f"replay:png:{tmp_path / 'absent'}"), sinks=[mine])
     assert mine.closed == 1 and mine.started == 0 and not mine.messages
+
+
+def test_the_summary_writer_is_a_sink_that_writes_the_runs_whole_summary_once(tmp_path):
+    """``summary_json`` (``--summary-json``) is a sink: the file holds the summary run_stream
+    returns, which every sink is handed once, after the run (the file before anything prints)."""
+    mine = Recorder()
+    path = tmp_path / "s.json"
+    stream = Stream(_config(summary_json=str(path)), sinks=[mine])
+    assert isinstance(stream.sinks[0], SummaryJsonSink)
+    s = run_stream(stream)
+    assert json.loads(path.read_text()) == json.loads(json.dumps(s))
+    assert s["published"] == FRAMES and mine.summaries == [s]
+    assert stream.final_summary() == s and len(mine.summaries) == 1   # once
+
+
+def test_a_summary_writer_with_nowhere_to_write_is_a_typed_error(tmp_path):
+    with pytest.raises(StreamConfigError, match="does not exist") as e:
+        SummaryJsonSink(tmp_path / "absent" / "s.json")
+    assert e.value.setting == "summary_json"
+    # A file that cannot be written at the end (here a folder by that name): a StreamError naming it.
+    (tmp_path / "taken").mkdir()
+    with pytest.raises(StreamError, match="taken: cannot write the summary"):
+        SummaryJsonSink(tmp_path / "taken").final_summary({"frames_in": 1})

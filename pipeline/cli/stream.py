@@ -14,14 +14,12 @@ stream had started), 1 when the benchmark published nothing.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import signal
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from pathlib import Path
 from typing import Any, TextIO
 
 from hhpe.pipeline.cli import run_cli
@@ -167,19 +165,7 @@ def _config(args: argparse.Namespace, variant: str | None, rerun: str) -> Stream
                         hand=args.hand, smooth=smooth, zmq_bind=args.zmq_bind, zmq_insecure=args.zmq_insecure,
                         zmq_curve_key=args.zmq_curve_key,
                         wait_subscriber_s=args.wait_subscriber, rerun=rerun, rerun_depth_every=args.rerun_depth_every,
-                        spin_ms=args.spin_ms)
-
-
-def _check_writable(path: str | None) -> None:
-    if path is not None and not Path(path).resolve().parent.is_dir():
-        raise StreamError(f"--summary-json {path}: directory {Path(path).resolve().parent} does not exist")
-
-
-def _write_json(path: str, data: dict) -> None:
-    try:
-        Path(path).write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
-    except OSError as e:
-        raise StreamError(f"{path}: cannot write the summary ({e.strerror})") from None
+                        spin_ms=args.spin_ms, summary_json=args.summary_json)
 
 
 def run_and_report(args: argparse.Namespace, *, prog: str, rerun: str, status_every_s: float,
@@ -190,7 +176,6 @@ def run_and_report(args: argparse.Namespace, *, prog: str, rerun: str, status_ev
         print(f"{prog}: {text}", file=sys.stderr, flush=True)
 
     status = StatusLine(sys.stderr, every_s=status_every_s)
-    _check_writable(args.summary_json)
     holder: dict[str, Stream] = {}
 
     def stop() -> bool:
@@ -208,11 +193,11 @@ def run_and_report(args: argparse.Namespace, *, prog: str, rerun: str, status_ev
         try:
             summary = run_stream(stream, on_tick=status.tick, tick_s=0.1)
         except KeyboardInterrupt:
-            summary = stream.summary()
+            summary = stream.final_summary()
         finally:
             status.clear()
-    if args.summary_json:   # first: a closed stdout (``| head``) must not cost the file
-        _write_json(args.summary_json, summary)
+    # --summary-json's file is written (SummaryJsonSink) before anything is printed: a closed
+    # stdout (``| head``) must not cost the file.
     if print_summary:
         print(summary_text(summary), flush=True)
     error = stream.error

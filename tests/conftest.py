@@ -4,8 +4,15 @@ registrations of test sources and variants that end with the test."""
 from __future__ import annotations
 
 import os
+import sys
 
 import pytest
+
+# Keep the test modules' assertion-rewritten bytecode (and hhpe's) between runs even where
+# PYTHONDONTWRITEBYTECODE is set (as on the development machine): rewriting every test module
+# again took about 6 of a fast run's seconds. __pycache__ beside the sources holds numba's cache
+# anyway, and git ignores it.
+sys.dont_write_bytecode = False
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -152,8 +152,8 @@ def test_a_hand_the_networks_do_not_know_is_mirrored_to_theirs_exactly():
                                            a.joints_mm, atol=1e-3)
 
 
+@pytest.mark.slow
 def test_the_crop_cube_follows_the_hand_size():
-    import pytest
 
     from hhpe.pipeline.estimator import SCALE_FRAMES, VariantOptionError
 

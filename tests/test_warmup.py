@@ -59,6 +59,7 @@ print(json.dumps(out))
 """
 
 
+@pytest.mark.subprocess
 def test_warming_up_compiles_every_kernel_real_frames_call():
     p = subprocess.run([sys.executable, "-c", _PROBE, "hier_sa", "hybr_hier_sa"], capture_output=True, text=True,
                        timeout=1800)

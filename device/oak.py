@@ -284,6 +284,7 @@ class OakSource(ReconnectingSource):
     """
 
     name = "oak"
+    kind, kind_long, id_name, connect_hint = "OAK", "OAK device", "id", "connect one"
 
     def __init__(self, device_id: str | None = None, *, config: OakConfig = OakConfig(),
                  reconnect: ReconnectPolicy = DEFAULT_RECONNECT, record_mcap: str | Path | None = None,
@@ -298,18 +299,6 @@ class OakSource(ReconnectingSource):
         self._open = open_session or (lambda *args: open_device(*args))
         super().__init__(device_id, reconnect=reconnect, frame_timeout_s=config.frame_timeout_s,
                          first_frame_timeout_s=config.first_frame_timeout_s, on_status=on_status)
-
-    def _label(self) -> str:
-        return f"OAK {self.device_id}" if self.device_id else "OAK"
-
-    def _check_present(self) -> None:
-        devices = self._find()
-        if not devices:
-            raise DeviceNotFoundError(f"{self.name}: no OAK device found (connect one; on Linux check the "
-                                      f"udev rules)")
-        if self.device_id and self.device_id not in {d.device_id for d in devices}:
-            raise DeviceNotFoundError(f"{self.name}: no OAK with id {self.device_id}; found "
-                                      f"{', '.join(d.device_id for d in devices)}")
 
     def _start_session(self) -> OakSession:
         mcap = None if self.record_mcap is None else session_file(self.record_mcap, self._sessions)

@@ -440,6 +440,7 @@ class RealSenseSource(ReconnectingSource):
     """
 
     name = "realsense"
+    kind, kind_long, id_name, connect_hint = "RealSense", "RealSense camera", "serial", "connect one to a USB 3 port"
 
     def __init__(self, serial: str | None = None, *, config: RealSenseConfig = DEFAULT_CONFIG,
                  reconnect: ReconnectPolicy = DEFAULT_RECONNECT, hand: str = "unknown",
@@ -459,18 +460,6 @@ class RealSenseSource(ReconnectingSource):
         self._open = open_session or (lambda *args: open_device(*args))
         super().__init__(serial, reconnect=reconnect, frame_timeout_s=config.frame_timeout_s,
                          first_frame_timeout_s=config.first_frame_timeout_s, on_status=on_status)
-
-    def _label(self) -> str:
-        return f"RealSense {self.device_id}" if self.device_id else "RealSense"
-
-    def _check_present(self) -> None:
-        devices = self._find()
-        if not devices:
-            raise DeviceNotFoundError(f"{self.name}: no RealSense camera found (connect one to a USB 3 port; "
-                                      f"on Linux check the udev rules)")
-        if self.device_id and self.device_id not in {d.device_id for d in devices}:
-            raise DeviceNotFoundError(f"{self.name}: no RealSense with serial {self.device_id}; found "
-                                      f"{', '.join(d.device_id for d in devices)}")
 
     def _start_session(self) -> RealSenseSession:
         if self.record_sdk is None:

@@ -17,7 +17,7 @@ from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import Any, ClassVar, Literal, Protocol
 
 from hhpe.replay.errors import SourceError
 from hhpe.replay.frame import Frame
@@ -149,8 +149,10 @@ class DeviceSession(Protocol):
 class ReconnectingSource(Source):
     """Frames from a device session, reopened with backoff after an unplug (see the module docstring).
 
-    Subclasses set their own attributes, then call ``super().__init__``, which checks that the
-    device is present and opens the first session.
+    Subclasses set their own attributes (``_find`` among them: the devices their SDK sees now),
+    then call ``super().__init__``, which checks that the device is present and opens the first
+    session. Their class attributes name the camera in statuses and errors: ``kind`` ("OAK"),
+    ``kind_long`` ("OAK device"), ``id_name`` ("id") and ``connect_hint``.
 
     Attributes:
         status: the latest :class:`DeviceStatus`.
@@ -178,15 +180,28 @@ class ReconnectingSource(Source):
         self.device_info = self._open_session().device_info
         self._set_status(DeviceStatus("streaming", f"{self._label()} streaming", self.device_id))
 
-    # -- what a camera supplies ------------------------------------------------------------------
+    kind: ClassVar[str] = "camera"
+    kind_long: ClassVar[str] = "camera"
+    id_name: ClassVar[str] = "id"
+    connect_hint: ClassVar[str] = "connect one"
+    _find: Callable[[], list[DeviceDescription]]
 
-    @abc.abstractmethod
     def _label(self) -> str:
         """The device in a status line, e.g. ``"OAK 1444..."``."""
+        return f"{self.kind} {self.device_id}" if self.device_id else self.kind
 
-    @abc.abstractmethod
     def _check_present(self) -> None:
-        """Raise :class:`DeviceNotFoundError` unless the device can be opened now (quickly)."""
+        """Raise :class:`DeviceNotFoundError` unless the device can be opened now (quickly):
+        none found, or none with the id asked for (the error lists those found)."""
+        devices = self._find()
+        if not devices:
+            raise DeviceNotFoundError(f"{self.name}: no {self.kind_long} found ({self.connect_hint}; on Linux "
+                                      f"check the udev rules)")
+        if self.device_id and self.device_id not in {d.device_id for d in devices}:
+            raise DeviceNotFoundError(f"{self.name}: no {self.kind} with {self.id_name} {self.device_id}; found "
+                                      f"{', '.join(d.device_id for d in devices)}")
+
+    # -- what a camera supplies ------------------------------------------------------------------
 
     @abc.abstractmethod
     def _start_session(self) -> DeviceSession:

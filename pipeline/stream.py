@@ -188,15 +188,15 @@ class Stream:
                 notify(notice)
             self._models = models or ModelSet(config.models)
             # A PSO variant whose kernels were never compiled here: they compile in a second
-            # process while the interim variant estimates (hhpe.pipeline.warmup).
-            from hhpe.pipeline.warmup import interim_for, start_compiling
+            # process while the interim variant estimates (hhpe.pipeline.warmup), started once the
+            # interim's own kernels are in (start()): before, it would take CPU from them.
+            from hhpe.pipeline.warmup import interim_for
 
             self.interim = interim_for(self.variant)
             self.interim_frames = 0
             self._on_interim = self.interim is not None
             self._compiling: subprocess.Popen | None = None
             if self.interim is not None:
-                self._compiling = start_compiling(self.variant, config.models, self.hand)
                 self._closers.append(self._stop_compiling)
                 notify(f"first run: {self.variant}'s PSO kernels compile in a second process (about a minute on two "
                        f"cores, once); until they are ready, poses come from {self.interim}")
@@ -253,8 +253,14 @@ class Stream:
         return self._error
 
     def start(self) -> None:
-        """Warm up the estimator, start the sinks (wait for a subscriber if asked), start both threads."""
+        """Warm up the estimator, start the second process that compiles the variant asked for
+        when the interim one runs meanwhile, start the sinks (wait for a subscriber if asked),
+        start both threads."""
         self._warm_up()
+        if self.interim is not None and self._compiling is None:
+            from hhpe.pipeline.warmup import start_compiling
+
+            self._compiling = start_compiling(self.variant, self.config.models, self.hand)
         for sink in self.sinks:   # a ZeroMQ sink waits for a subscriber when asked to
             sink.start(self.stop_event)
         self._consumer.start()

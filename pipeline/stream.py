@@ -188,9 +188,10 @@ class Stream:
                 notify(notice)
             self._models = models or ModelSet(config.models)
             # A PSO variant whose kernels were never compiled here: they compile in a second
-            # process while the interim variant estimates (hhpe.pipeline.warmup), started once the
-            # interim's own kernels are in (start()): before, it would take CPU from them.
-            from hhpe.pipeline.warmup import interim_for
+            # process while the interim variant estimates (hhpe.pipeline.warmup). Beside the bundled
+            # clip's renderer it starts once the interim's own kernels are in (start()): a third
+            # process on two cores would take CPU from them; otherwise now, on the free core.
+            from hhpe.pipeline.warmup import interim_for, start_compiling
 
             self.interim = interim_for(self.variant)
             self.interim_frames = 0
@@ -198,6 +199,8 @@ class Stream:
             self._compiling: subprocess.Popen | None = None
             if self.interim is not None:
                 self._closers.append(self._stop_compiling)
+                if models is None:   # no renderer beside this process
+                    self._compiling = start_compiling(self.variant, config.models, self.hand)
                 notify(f"first run: {self.variant}'s PSO kernels compile in a second process (about a minute on two "
                        f"cores, once); until they are ready, poses come from {self.interim}")
             self.estimator = create_estimator(self.interim or self.variant, self._models, hand=self.hand)
@@ -254,8 +257,8 @@ class Stream:
 
     def start(self) -> None:
         """Warm up the estimator, start the second process that compiles the variant asked for
-        when the interim one runs meanwhile, start the sinks (wait for a subscriber if asked),
-        start both threads."""
+        when the interim one runs meanwhile (if it has not started yet), start the sinks (wait
+        for a subscriber if asked), start both threads."""
         self._warm_up()
         if self.interim is not None and self._compiling is None:
             from hhpe.pipeline.warmup import start_compiling

@@ -591,13 +591,12 @@ def _sync(layer, pose, chain, hand, x):
     quat_to_matrix_nb(pose[0], pose[1], pose[2], pose[3], chain.R0)
     for i in range(3):
         chain.t0[i] = pose[4 + i]
-    for k in range(10):
-        x[k] = 0.0
-    _commit(0, x, chain, hand)
-    for l in range(1, layer + 1):
+    # One call site, its layer an int64 (a literal 0 would be a second specialisation of
+    # _commit: seconds more of a first run's compiling).
+    for l in range(layer + 1):
         for f in range(5):
-            x[2 * f] = pose[_FIRST_POSE[l] + 3 * f]
-            x[2 * f + 1] = pose[_FIRST_POSE[l] + 3 * f + 1]
+            x[2 * f] = 0.0 if l == 0 else pose[_FIRST_POSE[l] + 3 * f]
+            x[2 * f + 1] = 0.0 if l == 0 else pose[_FIRST_POSE[l] + 3 * f + 1]
         _commit(l, x, chain, hand)
 
 
@@ -694,7 +693,9 @@ def _run_layer(layer, cnn, mode, generations, hand, chain, seen, swarm, fit):
         for k in range(D):
             best[k] = mu[k]
             X[k, 0] = mu[k]
-        _evaluate(layer, X, 1, mu[:D], inv_sigma, chain, hand, seen, fit, work[1], work[0])
+        # n as an int64, not the literal 1: _swarm's specialisation serves (another would
+        # compile for seconds on a first run)
+        _evaluate(layer, X, np.int64(1), mu[:D], inv_sigma, chain, hand, seen, fit, work[1], work[0])
         e = work[0, 0]
     chain.energy[layer] = math.exp(e)
     for f in range(5):

@@ -49,8 +49,8 @@ class EvalSink(Sink, Scorer):
     def summary(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
         if self.errors.n:
-            out["mean_error_mm"] = round(float(self.errors.data().mean()), 3)
+            out["mean_error_mm"] = round(float(self.errors.mean), 3)
             out["error_frames"] = self.errors.n
         if self.raw_errors.n:
-            out["mean_error_raw_mm"] = round(float(self.raw_errors.data().mean()), 3)
+            out["mean_error_raw_mm"] = round(float(self.raw_errors.mean), 3)
         return out

@@ -188,9 +188,7 @@ class Stream:
                 notify(notice)
             self._models = models or ModelSet(config.models)
             # A PSO variant whose kernels were never compiled here: they compile in a second
-            # process while the interim variant estimates (hhpe.pipeline.warmup). Beside the bundled
-            # clip's renderer it starts once the interim's own kernels are in (start()): a third
-            # process on two cores would take CPU from them; otherwise now, on the free core.
+            # process while the interim variant estimates (hhpe.pipeline.warmup).
             from hhpe.pipeline.warmup import interim_for, start_compiling
 
             self.interim = interim_for(self.variant)
@@ -198,9 +196,8 @@ class Stream:
             self._on_interim = self.interim is not None
             self._compiling: subprocess.Popen | None = None
             if self.interim is not None:
+                self._compiling = start_compiling(self.variant, config.models, self.hand)
                 self._closers.append(self._stop_compiling)
-                if models is None:   # no renderer beside this process
-                    self._compiling = start_compiling(self.variant, config.models, self.hand)
                 notify(f"first run: {self.variant}'s PSO kernels compile in a second process (about a minute on two "
                        f"cores, once); until they are ready, poses come from {self.interim}")
             self.estimator = create_estimator(self.interim or self.variant, self._models, hand=self.hand)
@@ -256,14 +253,8 @@ class Stream:
         return self._error
 
     def start(self) -> None:
-        """Warm up the estimator, start the second process that compiles the variant asked for
-        when the interim one runs meanwhile (if it has not started yet), start the sinks (wait
-        for a subscriber if asked), start both threads."""
+        """Warm up the estimator, start the sinks (wait for a subscriber if asked), start both threads."""
         self._warm_up()
-        if self.interim is not None and self._compiling is None:
-            from hhpe.pipeline.warmup import start_compiling
-
-            self._compiling = start_compiling(self.variant, self.config.models, self.hand)
         for sink in self.sinks:   # a ZeroMQ sink waits for a subscriber when asked to
             sink.start(self.stop_event)
         self._consumer.start()

@@ -486,6 +486,7 @@ def test_the_data_term_is_the_sum_of_squared_palm_distances(clean_samples):
     """The palm's data term in the energy (vectorised, float32) is w · Σ_k d_k² over the frame's
     data points, d_k the grid's distance of point k in the particle's hand frame (numpy here)."""
     from hhpe.models.rotation import quat_from_axis_angle
+    from hhpe.pipeline.pso import _T_NPTS
 
     s, crop, truth = clean_samples[0]
     with_data, without = PartialPSO(PSOConfig(temporal=False)), PartialPSO(PSOConfig(temporal=False, data=False))
@@ -495,7 +496,7 @@ def test_the_data_term_is_the_sum_of_squared_palm_distances(clean_samples):
         pso.layer(0, truth[:6], generations=0)
     c = with_data.config
     fit = with_data._fit
-    n = int(fit.terms[0])
+    n = int(fit.terms[_T_NPTS])
     pts, grid, meta = fit.pts[:n], fit.grid, fit.gmeta
     assert n == c.data_points
     rng = np.random.default_rng(4)

@@ -34,7 +34,8 @@ class FirstRun:
                              on_close: Callable[[Callable[[], object]], None]) -> Any:
         """``replay:nyu`` without a dataset plays hhpe's bundled clip, rendered on first use: a
         child process renders it while this one compiles the estimator's kernels (two cores, half
-        the wait), and the stream then follows the rendering from its first frames
+        the wait; after its first frames the child compiles the cascade's kernels from the other
+        end), and the stream then follows the rendering from its first frames
         (docs/benchmarks.md, "Cold start"). ``on_close`` gets the wait for the child, for the stream
         to call as it closes (the clip is then whole for the next run). Returns the ``ModelSet`` it
         loaded for that (its ONNX sessions are made once), None when there was nothing to render."""
@@ -44,9 +45,13 @@ class FirstRun:
 
         if not plays_bundled_clip(spec):
             return None
+        from hhpe.pipeline.warmup import ahead_for
         from hhpe.replay.bundled import cache_root, start_rendering
 
-        child = start_rendering()
+        # After its first frames the child compiles the cascade's kernels, the last called first,
+        # while this process compiles the localiser's (hhpe.pipeline.warmup.compile_ahead).
+        child = start_rendering(after_urgent="hhpe.pipeline.warmup:compile_ahead" if ahead_for(config.variant)
+                                else None)
         if child is None:
             return None
         try:

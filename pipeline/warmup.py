@@ -67,6 +67,59 @@ def warm_up(estimator) -> None:
         reset()
 
 
+# -- a first run's kernels, compiled by two processes at once ------------------------------------
+#
+# On a fresh install the stream compiles the localiser's kernels (``hhpe.pipeline.segment``, about
+# three quarters of Hier_SA's compile) before the cascade's. Meanwhile a second process (the
+# bundled clip's renderer once its first frames are out, the PSO's compiler otherwise) compiles
+# the cascade's kernels into numba's cache from the other end, the last one called first
+# (:func:`compile_ahead`); the stream, coming to them in call order, loads from the cache what that
+# process has done and compiles the rest itself (at most the one both are on).
+
+#: The kernels a hierarchical variant's first frame (AHEAD_VARIANTS) calls after the localiser's,
+#: with the types its estimator calls them with, in the reverse of their call order (their
+#: callees, ``attention._warp_plane`` and ``attention._pool2``, compile inside them).
+#: tests/test_warmup.py checks them against what :func:`warm_up` compiles.
+AHEAD = (
+    ("hhpe.pipeline.attention", "kinematic_context",
+     "(float64[:, :, ::1], float64, float64[:, ::1], float32[:, ::1])"),
+    ("hhpe.pipeline.attention", "pyramid",
+     "(float32[:, :, :, ::1], float32[:, :, :, ::1], float32[:, :, :, ::1])"),
+    ("hhpe.pipeline.attention", "from_attended",
+     "(float64[:, :, ::1], float64, float64[:, ::1], float32[:, ::1], float64[:, ::1])"),
+    ("hhpe.pipeline.attention", "attend",
+     "(float32[:, :, :, ::1], float64, float64[:, ::1], float64, float64, float64[:, :, ::1], "
+     "float32[:, :, :, ::1], int64)"),
+    ("hhpe.pipeline.segment", "crop_cube",
+     "(uint16[:, ::1], float64, float64, float64, float64, float64[::1], float64, float32[:, ::1])"),
+)
+#: The variants whose first frame calls the AHEAD kernels (None: the stream's default, one of them).
+AHEAD_VARIANTS = ("hier_sa", "hybr_hier_sa")
+
+
+def ahead_signatures() -> list[tuple[object, tuple]]:
+    """(dispatcher, argument types) of each AHEAD kernel, in AHEAD's order."""
+    import importlib
+
+    from numba.core import sigutils
+
+    # The types as a tuple, as a call makes them: numba's cache is keyed by them (a signature
+    # string given to ``compile`` would be saved under the string, found by no call).
+    return [(getattr(importlib.import_module(module), name), tuple(sigutils.normalize_signature(sig)[0]))
+            for module, name, sig in AHEAD]
+
+
+def compile_ahead() -> None:
+    """Compile the AHEAD kernels (or load them from numba's cache), in AHEAD's order."""
+    for dispatcher, types in ahead_signatures():
+        dispatcher.compile(types)
+
+
+def ahead_for(variant: str | None) -> bool:
+    """Whether a stream of ``variant`` (None: the default) calls the AHEAD kernels on its first frame."""
+    return variant is None or variant.partition("?")[0] in AHEAD_VARIANTS
+
+
 # -- a first run of a PSO variant: its kernels compile in a second process -----------------------
 #
 # The partial PSO and the whole-hand fit (hybr_hier_sa) compile for about a minute of CPU on a

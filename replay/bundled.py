@@ -19,6 +19,7 @@ import shutil
 import subprocess
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -68,9 +69,10 @@ def _yield_cpu() -> None:
             pass
 
 
-def _render_clip(root: Path, *, for_follower: bool = False) -> None:
+def _render_clip(root: Path, *, for_follower: bool = False, after_urgent: Callable[[], None] | None = None) -> None:
     """Render the clip into ``root`` (empty or missing): labels, frames, then the marker.
-    ``for_follower``: a child of a first run, which yields the CPU after its first frames."""
+    ``for_follower``: a child of a first run, which yields the CPU after its first frames, once
+    it has called ``after_urgent`` (the follower's own work, at its priority)."""
     from hhpe.replay.nyu import write_nyu_split
     from hhpe.replay.synthetic import open_synthetic
 
@@ -82,6 +84,8 @@ def _render_clip(root: Path, *, for_follower: bool = False) -> None:
     def frames():
         for i in range(CLIP_FRAMES):
             if for_follower and i == _URGENT_FRAMES:
+                if after_urgent is not None:
+                    after_urgent()
                 _yield_cpu()
             yield src.read(i).depth_mm
 
@@ -101,6 +105,11 @@ def _clip_dir() -> Path:
 
 def _lock_path() -> Path:
     return cache_root() / f"{_CLIP_DIR}.lock"
+
+
+def render_log() -> Path:
+    """Where a child renderer (``start_rendering``) writes its stderr, appended."""
+    return cache_root() / f"{_CLIP_DIR}.log"
 
 
 def clip_rendered() -> bool:
@@ -131,25 +140,34 @@ def rendering_elsewhere() -> bool:
         os.close(fd)   # (and with it the shared lock, if taken)
 
 
-def start_rendering() -> subprocess.Popen | None:
+def start_rendering(after_urgent: str | None = None) -> subprocess.Popen | None:
     """Render the bundled clip into the cache in a child process (``python -m hhpe.replay.bundled``),
     so that a first run compiles its estimator meanwhile and then follows the rendering; None when
     the clip is rendered already or another process renders it. The child holds the lock from
     before it starts (this process takes it and hands it over), so an ``open_source`` made right
-    after this call follows it. The caller waits for the child."""
+    after this call follows it. The caller waits for the child.
+
+    ``after_urgent``: ``"hhpe.module:function"``, a function of no arguments the child calls after
+    its first frames, before it yields the CPU (the stream's first run: kernels the stream wants
+    later, compiled in the child meanwhile). What it raises is written to the child's stderr
+    (:func:`render_log`, as everything the child writes there) and the rendering goes on."""
+    if after_urgent is not None and not (after_urgent.startswith("hhpe.") and ":" in after_urgent):
+        raise ValueError(f"after_urgent {after_urgent!r}: not an 'hhpe.module:function' name")
     if clip_rendered():
         return None
     fd = _open_lock()
     try:
         if not _try_lock(fd, fcntl.LOCK_EX):
             return None
-        return subprocess.Popen([sys.executable, "-m", "hhpe.replay.bundled", str(fd)], pass_fds=(fd,),
-                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        hook = [] if after_urgent is None else [after_urgent]
+        with open(render_log(), "ab") as err:
+            return subprocess.Popen([sys.executable, "-m", "hhpe.replay.bundled", str(fd), *hook], pass_fds=(fd,),
+                                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
     finally:
         os.close(fd)   # the child's copy keeps the lock
 
 
-def nyu_clip_root(*, lock_fd: int | None = None) -> Path:
+def nyu_clip_root(*, lock_fd: int | None = None, after_urgent: Callable[[], None] | None = None) -> Path:
     """Root of the bundled clip (``<root>/test/`` in NYU layout), rendering it if needed.
 
     Safe against concurrent first uses: the renderer holds the clip's lock (``lock_fd``: one it
@@ -169,7 +187,7 @@ def nyu_clip_root(*, lock_fd: int | None = None) -> Path:
         if not clip_rendered():   # (another process may have finished it while this one waited)
             shutil.rmtree(final, ignore_errors=True)
             try:
-                _render_clip(final, for_follower=lock_fd is not None)
+                _render_clip(final, for_follower=lock_fd is not None, after_urgent=after_urgent)
             except BaseException:
                 shutil.rmtree(final, ignore_errors=True)
                 raise
@@ -227,5 +245,18 @@ def open_clip() -> NyuSource:
     return NyuSource(nyu_clip_root(), "test", 1)
 
 
-if __name__ == "__main__":   # start_rendering's child: argv[1] is the lock it was handed
-    nyu_clip_root(lock_fd=int(sys.argv[1]))
+def _hook(name: str) -> Callable[[], None]:
+    """start_rendering's ``after_urgent``, resolved; what it raises is told, not raised."""
+    def call() -> None:
+        import importlib
+
+        module, _, function = name.partition(":")
+        try:
+            getattr(importlib.import_module(module), function)()
+        except Exception as e:   # the clip matters more: the stream does without the hook's work
+            sys.stderr.write(f"hhpe.replay.bundled: {name} failed ({type(e).__name__}: {e}); rendering on\n")
+    return call
+
+
+if __name__ == "__main__":   # start_rendering's child: argv[1] is the lock it was handed, argv[2] a hook
+    nyu_clip_root(lock_fd=int(sys.argv[1]), after_urgent=_hook(sys.argv[2]) if len(sys.argv) > 2 else None)

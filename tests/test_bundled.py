@@ -67,8 +67,10 @@ def _same_frame(f, t):
 @pytest.mark.subprocess
 @pytest.mark.slow
 def test_a_first_run_plays_the_clip_while_a_child_renders_it(tmp_path, monkeypatch):
+    """... and the child's hook (the stream's: kernels compiled after the first frames) failing
+    is written to the child's log, the clip rendered all the same."""
     truth = _fresh_cache(tmp_path, monkeypatch)
-    child = start_rendering()
+    child = start_rendering(after_urgent="hhpe.replay.bundled:no_such_hook")
     assert child is not None and rendering_elsewhere()   # the lock is the child's from its start
     try:
         src = open_source("replay:nyu")   # at once: it follows the rendering
@@ -84,6 +86,15 @@ def test_a_first_run_plays_the_clip_while_a_child_renders_it(tmp_path, monkeypat
     assert clip_rendered() and not rendering_elsewhere()
     assert sorted(p.name for p in nyu_clip_root().iterdir()) == ["hhpe-clip.json", "test"]
     assert not [p for p in (nyu_clip_root() / "test").iterdir() if p.name.startswith(".")]  # no partial file
+    assert "hhpe.replay.bundled:no_such_hook failed (AttributeError" in B.render_log().read_text()
+
+
+def test_a_renderer_hook_must_be_a_function_of_hhpe(tmp_path, monkeypatch):
+    _fresh_cache(tmp_path, monkeypatch)
+    for bad in ("os:system", "hhpe.pipeline.warmup", "compile_ahead"):
+        with pytest.raises(ValueError, match=r"not an 'hhpe\.module:function' name"):
+            start_rendering(after_urgent=bad)
+    assert not rendering_elsewhere()   # nothing started
 
 
 @pytest.mark.slow

@@ -75,6 +75,54 @@ def test_warming_up_compiles_every_kernel_real_frames_call():
         assert all(len(sigs) == 1 for sigs in r["before"].values() if sigs), variant   # one specialisation each
 
 
+# A fresh numba cache: compile_ahead (the second process's part of a first run), then the stream's
+# warm-up, which must find every kernel after the localiser's in the cache.
+_AHEAD_PROBE = """
+import json
+from hhpe.models._numba import watch_compiles
+from hhpe.pipeline.estimator import create_estimator
+from hhpe.pipeline.warmup import compile_ahead, warm_up
+with watch_compiles() as ahead:
+    compile_ahead()
+out = {"ahead": [c[0] for c in ahead]}
+for variant in ("hier_sa", "hybr_hier_sa"):
+    with watch_compiles() as compiled:
+        warm_up(create_estimator(variant))
+    out[variant] = [c[0] for c in compiled]
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.subprocess
+def test_after_compile_ahead_a_warm_up_compiles_only_the_localiser_and_the_pso(tmp_path):
+    """AHEAD names the cascade's kernels with the types the estimators call them with: once
+    compile_ahead has put them in an empty cache, warming up Hier_SA compiles the localiser's
+    kernels and nothing else, and the PSO variant adds only its own (pso, kinematic_fit, ...)."""
+    from hhpe.pipeline.warmup import AHEAD
+
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    p = subprocess.run([sys.executable, "-c", _AHEAD_PROBE], capture_output=True, text=True, timeout=1800, env=env)
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout.splitlines()[-1])
+    assert {f"{m}.{n}" for m, n, _ in AHEAD} <= set(r["ahead"])
+    assert set(r["ahead"]) <= {f"{m}.{n}" for m, n, _ in AHEAD} | {"hhpe.pipeline.attention._warp_plane",
+                                                                   "hhpe.pipeline.attention._pool2"}
+    assert r["hier_sa"] and all(k.startswith("hhpe.pipeline.segment._") for k in r["hier_sa"]), r["hier_sa"]
+    assert r["hybr_hier_sa"] and not any(k.startswith(("hhpe.pipeline.segment", "hhpe.pipeline.attention"))
+                                         for k in r["hybr_hier_sa"]), r["hybr_hier_sa"]
+
+
+def test_the_ahead_variants_are_the_cascades():
+    """compile_ahead runs for the variants built on Hier_SA's cascade (the default among them)."""
+    from hhpe.pipeline.config import DEFAULT_VARIANT
+    from hhpe.pipeline.estimator import ESTIMATORS, HierSA
+    from hhpe.pipeline.warmup import AHEAD_VARIANTS, ahead_for
+
+    assert set(AHEAD_VARIANTS) == {name for name, cls in ESTIMATORS.items() if issubclass(cls, HierSA)}
+    assert ahead_for(None) and ahead_for(DEFAULT_VARIANT)
+    assert ahead_for("hybr_hier_sa?crops=cnn") and not ahead_for("holi")
+
+
 def test_the_compile_watch_tells_once_and_only_of_real_compilations():
     @kernel(cache=False)
     def twice(x):

@@ -1,6 +1,8 @@
 """``python -m hhpe.pipeline.cli.warmup VARIANT MODELS HAND``: compile VARIANT's numba kernels
 into the cache and mark them (hhpe.pipeline.warmup), then exit: the stream's second process on
-a first run of a PSO variant. MODELS: a model folder, or empty for the shipped models."""
+a first run of a PSO variant. It compiles the cascade's kernels first (``compile_ahead``), which the
+stream, compiling the localiser's meanwhile, then loads. MODELS: a model folder, or empty for the
+shipped models."""
 
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ def warmup_main(argv: list[str] | None = None) -> int:
     import fcntl
 
     from hhpe.pipeline.estimator import ModelSet, create_estimator
-    from hhpe.pipeline.warmup import compiled_marker, compiling_lock, mark_compiled, warm_up
+    from hhpe.pipeline.warmup import compile_ahead, compiled_marker, compiling_lock, mark_compiled, warm_up
 
     lock = compiling_lock()
     lock.parent.mkdir(parents=True, exist_ok=True)
@@ -26,6 +28,7 @@ def warmup_main(argv: list[str] | None = None) -> int:
         except BlockingIOError:
             return 0    # another process compiles them; the stream watches for the marker
         if not compiled_marker().is_file():
+            compile_ahead()   # the cascade's kernels first, from the end the stream comes to last
             warm_up(create_estimator(variant, ModelSet(models or None), hand=hand))
             mark_compiled(variant)
     return 0

@@ -14,7 +14,7 @@ import pytest
 
 from hhpe.models._numba import kernel, watch_compiles
 from hhpe.pipeline.segment import HandLocator
-from hhpe.pipeline.warmup import WARMUP_DEPTH_MM, warmup_frame
+from hhpe.pipeline.warmup import WARMUP_DEPTH_MM, ahead_signatures, warmup_frame
 
 
 def test_the_drawn_hand_is_found_where_it_was_drawn():
@@ -73,6 +73,9 @@ def test_warming_up_compiles_every_kernel_real_frames_call():
                 "hhpe.pipeline.attention.attend", "hhpe.pipeline.attention.pyramid"} <= warmed, variant
         assert ("hhpe.pipeline.pso.run_layer" in warmed) == (variant == "hybr_hier_sa"), variant
         assert all(len(sigs) == 1 for sigs in r["before"].values() if sigs), variant   # one specialisation each
+        for dispatcher, types in ahead_signatures():   # compile_ahead's kernels: the types these calls make
+            f = dispatcher.py_func
+            assert r["before"][f"{f.__module__}.{f.__name__}"] == [str(types)], (variant, f.__name__)
 
 
 # A fresh numba cache: compile_ahead (the second process's part of a first run), then the stream's
@@ -84,20 +87,18 @@ from hhpe.pipeline.estimator import create_estimator
 from hhpe.pipeline.warmup import compile_ahead, warm_up
 with watch_compiles() as ahead:
     compile_ahead()
-out = {"ahead": [c[0] for c in ahead]}
-for variant in ("hier_sa", "hybr_hier_sa"):
-    with watch_compiles() as compiled:
-        warm_up(create_estimator(variant))
-    out[variant] = [c[0] for c in compiled]
-print(json.dumps(out))
+with watch_compiles() as compiled:
+    warm_up(create_estimator("hier_sa"))
+print(json.dumps({"ahead": [c[0] for c in ahead], "hier_sa": [c[0] for c in compiled]}))
 """
 
 
 @pytest.mark.subprocess
-def test_after_compile_ahead_a_warm_up_compiles_only_the_localiser_and_the_pso(tmp_path):
-    """AHEAD names the cascade's kernels with the types the estimators call them with: once
+def test_after_compile_ahead_a_warm_up_compiles_only_the_localiser(tmp_path):
+    """AHEAD names the cascade's kernels with the types the estimator calls them with: once
     compile_ahead has put them in an empty cache, warming up Hier_SA compiles the localiser's
-    kernels and nothing else, and the PSO variant adds only its own (pso, kinematic_fit, ...)."""
+    kernels and nothing else (that the PSO variant calls them with the same types:
+    test_warming_up_compiles_every_kernel_real_frames_call)."""
     from hhpe.pipeline.warmup import AHEAD
 
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
@@ -108,8 +109,6 @@ def test_after_compile_ahead_a_warm_up_compiles_only_the_localiser_and_the_pso(t
     assert set(r["ahead"]) <= {f"{m}.{n}" for m, n, _ in AHEAD} | {"hhpe.pipeline.attention._warp_plane",
                                                                    "hhpe.pipeline.attention._pool2"}
     assert r["hier_sa"] and all(k.startswith("hhpe.pipeline.segment._") for k in r["hier_sa"]), r["hier_sa"]
-    assert r["hybr_hier_sa"] and not any(k.startswith(("hhpe.pipeline.segment", "hhpe.pipeline.attention"))
-                                         for k in r["hybr_hier_sa"]), r["hybr_hier_sa"]
 
 
 def test_the_ahead_variants_are_the_cascades():

@@ -28,7 +28,10 @@ def warmup_main(argv: list[str] | None = None) -> int:
         except BlockingIOError:
             return 0    # another process compiles them; the stream watches for the marker
         if not compiled_marker().is_file():
-            compile_ahead()   # the cascade's kernels first, from the end the stream comes to last
+            try:   # the cascade's kernels first, from the end the stream comes to last
+                compile_ahead()
+            except Exception as e:   # only a head start: the warm-up below compiles what is missing
+                print(f"hhpe.pipeline.cli.warmup: compile_ahead failed ({type(e).__name__}: {e})", file=sys.stderr)
             warm_up(create_estimator(variant, ModelSet(models or None), hand=hand))
             mark_compiled(variant)
     return 0

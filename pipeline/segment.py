@@ -205,17 +205,16 @@ def _neighbour(v, u, q):
     return v, u + 1
 
 
+# The localiser is two kernels, called one after the other (HandLocator.locate): the blobs, then the
+# choice among them. They compile apart, each with its callees, so that a first run can compile them
+# in two processes at once (hhpe.pipeline.warmup).
 @kernel
-def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min_support, min_pixels,
-            max_area_mm2, cube_half, iters, solid_fraction, hand_area_mm2, depth_scale, convex_ratio,
-            hand_ratio, convex_factor, arm_reach, hand_reach, wrist_reach, tracking, last,
-            track_radius, track_min_score, track_share, label, seed_bin, queue, order, bins, table, keep, out, info):
-    """Centre (x, y, z) mm of the best-scoring hand into ``out``; returns its grid pixels (0: none).
-
-    ``last`` (3,) mm: the hand's centre in the previous frame, used when ``tracking``. ``table``
-    (R, _CANDIDATE_COLUMNS): scratch, a row per candidate blob; ``keep`` (gh·gw,) int8 scratch, per
-    blob whether the refinement may take its pixels. ``info`` (len(INFO_FIELDS),) describes the chosen
-    one."""
+def _blobs(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min_support, min_pixels,
+           max_area_mm2, solid_fraction, label, seed_bin, queue, order, bins, table, keep, out, info):
+    """The candidate blobs into ``table`` (R, _CANDIDATE_COLUMNS: a row per blob that passes the
+    gates, in sweep order); returns how many. ``label`` gets each grid pixel's blob, ``keep``
+    (gh·gw,) int8 whether the refinement may take a blob's pixels; ``out`` and ``info`` are
+    cleared."""
     H, W = depth.shape
     gh, gw = (H + step - 1) // step, (W + step - 1) // step
     nbins = bins.shape[1] - 1
@@ -305,6 +304,19 @@ def _locate(depth, fx, fy, cx, cy, z_min, z_max, band, com_band, cont, step, min
             t[_V0], t[_V1], t[_U0], t[_U1] = bv0, bv1, bu0, bu1
             rows += 1
             k += 1
+    return rows
+
+
+@kernel
+def _choose(depth, fx, fy, cx, cy, com_band, cont, step, cube_half, iters, hand_area_mm2, depth_scale,
+            convex_ratio, hand_ratio, convex_factor, arm_reach, hand_reach, wrist_reach, tracking, last,
+            track_radius, track_min_score, track_share, rows, label, seed_bin, queue, table, keep, out, info):
+    """Centre (x, y, z) mm of the best-scoring of ``_blobs``' ``rows`` candidates into ``out``;
+    returns its grid pixels (0: none).
+
+    ``last`` (3,) mm: the hand's centre in the previous frame, used when ``tracking``. ``seed_bin``
+    and ``queue`` are scratch from here on. ``info`` (len(INFO_FIELDS),) describes the chosen one."""
+    H, W = depth.shape
     # Score every candidate: near-part area (up to a hand's) × how freely it ends × how near it is.
     best = best_t = -1.0
     pick = pick_t = -1
@@ -652,12 +664,15 @@ class HandLocator:
             self._keep = np.zeros(gh * gw + 1, dtype=np.int8)
         K = intrinsics
         tracking = c.track and self._has_last
-        n = _locate(depth_mm, K.fx, K.fy, K.cx, K.cy, c.z_min_mm, c.z_max_mm, c.band_mm, c.com_band_mm,
-                    c.continuity_mm, c.step, c.min_support, c.min_pixels, c.max_area_m2 * 1e6, c.cube_mm / 2,
-                    c.refine_iters, c.solid_fraction, c.hand_area_cm2 * 100.0, c.depth_scale_mm, c.convex_ratio,
-                    c.hand_ratio, c.convex_factor, c.arm_reach_mm, c.hand_reach_mm, c.wrist_reach_mm, tracking,
-                    self._last, c.track_radius_mm, c.track_min_score, c.track_share, self._label, self._seed_bin,
-                    self._queue, self._order, self._bins, self._table, self._keep, self._out, self._info)
+        rows = _blobs(depth_mm, K.fx, K.fy, K.cx, K.cy, c.z_min_mm, c.z_max_mm, c.band_mm, c.com_band_mm,
+                      c.continuity_mm, c.step, c.min_support, c.min_pixels, c.max_area_m2 * 1e6, c.solid_fraction,
+                      self._label, self._seed_bin, self._queue, self._order, self._bins, self._table, self._keep,
+                      self._out, self._info)
+        n = _choose(depth_mm, K.fx, K.fy, K.cx, K.cy, c.com_band_mm, c.continuity_mm, c.step, c.cube_mm / 2,
+                    c.refine_iters, c.hand_area_cm2 * 100.0, c.depth_scale_mm, c.convex_ratio, c.hand_ratio,
+                    c.convex_factor, c.arm_reach_mm, c.hand_reach_mm, c.wrist_reach_mm, tracking, self._last,
+                    c.track_radius_mm, c.track_min_score, c.track_share, rows, self._label, self._seed_bin,
+                    self._queue, self._table, self._keep, self._out, self._info)
         centre = self._out[:3]
         if n == 0 or not np.all(np.isfinite(centre)) or centre[2] <= 0:
             self._has_last = False

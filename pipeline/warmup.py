@@ -74,7 +74,9 @@ def warm_up(estimator) -> None:
 # bundled clip's renderer once its first frames are out, the PSO's compiler otherwise) compiles
 # the cascade's kernels into numba's cache from the other end, the last one called first
 # (:func:`compile_ahead`); the stream, coming to them in call order, loads from the cache what that
-# process has done and compiles the rest itself (at most the one both are on).
+# process has done and compiles the rest itself (at most the one both are on). The PSO's compiler,
+# which starts beside the stream, first compiles the localiser's second kernel while the stream
+# compiles its first.
 
 #: The kernels a hierarchical variant's first frame (AHEAD_VARIANTS) calls after the localiser's,
 #: with the types its estimator calls them with, in the reverse of their call order (their
@@ -93,12 +95,24 @@ AHEAD = (
     ("hhpe.pipeline.segment", "crop_cube",
      "(uint16[:, ::1], float64, float64, float64, float64, float64[::1], float64, float32[:, ::1])"),
 )
+#: The localiser's second kernel (``segment._choose``, with its callees ``_filled_ratio`` and
+#: ``_arm_end`` half the localiser's compile), with the types HandLocator calls it with: what a
+#: second process that starts beside the stream compiles first, while the stream compiles the
+#: first (``segment._blobs``).
+LOCALISER_AHEAD = (
+    ("hhpe.pipeline.segment", "_choose",
+     "(uint16[:, ::1], float64, float64, float64, float64, float64, float64, int64, float64, int64, float64, "
+     "float64, float64, float64, float64, float64, float64, float64, boolean, float64[::1], float64, float64, "
+     "float64, int64, int32[:, ::1], int32[:, ::1], int64[:, ::1], float64[:, ::1], int8[::1], float64[::1], "
+     "float64[::1])"),
+)
 #: The variants whose first frame calls the AHEAD kernels (None: the stream's default, one of them).
 AHEAD_VARIANTS = ("hier_sa", "hybr_hier_sa")
 
 
-def ahead_signatures() -> list[tuple[object, tuple]]:
-    """(dispatcher, argument types) of each AHEAD kernel, in AHEAD's order."""
+def ahead_signatures(*, localiser: bool = False) -> list[tuple[object, tuple]]:
+    """(dispatcher, argument types) of each AHEAD kernel, in AHEAD's order; with ``localiser``,
+    LOCALISER_AHEAD's first."""
     import importlib
 
     from numba.core import sigutils
@@ -106,12 +120,14 @@ def ahead_signatures() -> list[tuple[object, tuple]]:
     # The types as a tuple, as a call makes them: numba's cache is keyed by them (a signature
     # string given to ``compile`` would be saved under the string, found by no call).
     return [(getattr(importlib.import_module(module), name), tuple(sigutils.normalize_signature(sig)[0]))
-            for module, name, sig in AHEAD]
+            for module, name, sig in (LOCALISER_AHEAD if localiser else ()) + AHEAD]
 
 
-def compile_ahead() -> None:
-    """Compile the AHEAD kernels (or load them from numba's cache), in AHEAD's order."""
-    for dispatcher, types in ahead_signatures():
+def compile_ahead(*, localiser: bool = False) -> None:
+    """Compile the AHEAD kernels (or load them from numba's cache), in AHEAD's order; with
+    ``localiser`` (a process that starts beside the stream, not one that joins it late as the
+    clip's renderer does), the localiser's second kernel first."""
+    for dispatcher, types in ahead_signatures(localiser=localiser):
         dispatcher.compile(types)
 
 

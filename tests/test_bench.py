@@ -142,7 +142,7 @@ def test_a_first_run_says_once_that_it_compiles_and_a_warm_one_says_nothing(tmp_
     told = [line for line in cold.stderr.splitlines() if "first run:" in line]
     assert len(told) == 1 and "compiling the numba kernels of hier_sa" in told[0] and "one-time" in told[0], told
     kernels = {line.split("\t")[1] for line in log.read_text().splitlines()}
-    assert {"hhpe.pipeline.segment._locate", "hhpe.pipeline.attention.attend"} <= kernels
+    assert {"hhpe.pipeline.segment._blobs", "hhpe.pipeline.attention.attend"} <= kernels
     assert not any(k.startswith("hhpe.pipeline.pso") for k in kernels)   # Hier_SA has no PSO to compile
     log.unlink()
     warm = first_pose_s("hier_sa", source="replay:nyu", frames=3, numba_cache=str(tmp_path / "numba"),

@@ -69,11 +69,11 @@ def test_warming_up_compiles_every_kernel_real_frames_call():
         assert r["compiled"] == [], variant
         assert r["after"] == r["before"], variant             # no kernel gained a signature
         warmed = {k for k, sigs in r["before"].items() if sigs}
-        assert {"hhpe.pipeline.segment._locate", "hhpe.pipeline.segment.crop_cube",
+        assert {"hhpe.pipeline.segment._blobs", "hhpe.pipeline.segment._choose", "hhpe.pipeline.segment.crop_cube",
                 "hhpe.pipeline.attention.attend", "hhpe.pipeline.attention.pyramid"} <= warmed, variant
         assert ("hhpe.pipeline.pso.run_layer" in warmed) == (variant == "hybr_hier_sa"), variant
         assert all(len(sigs) == 1 for sigs in r["before"].values() if sigs), variant   # one specialisation each
-        for dispatcher, types in ahead_signatures():   # compile_ahead's kernels: the types these calls make
+        for dispatcher, types in ahead_signatures(localiser=True):   # compile_ahead's: the types these calls make
             f = dispatcher.py_func
             assert r["before"][f"{f.__module__}.{f.__name__}"] == [str(types)], (variant, f.__name__)
 
@@ -86,7 +86,7 @@ from hhpe.models._numba import watch_compiles
 from hhpe.pipeline.estimator import create_estimator
 from hhpe.pipeline.warmup import compile_ahead, warm_up
 with watch_compiles() as ahead:
-    compile_ahead()
+    compile_ahead(localiser=True)
 with watch_compiles() as compiled:
     warm_up(create_estimator("hier_sa"))
 print(json.dumps({"ahead": [c[0] for c in ahead], "hier_sa": [c[0] for c in compiled]}))
@@ -94,21 +94,24 @@ print(json.dumps({"ahead": [c[0] for c in ahead], "hier_sa": [c[0] for c in comp
 
 
 @pytest.mark.subprocess
-def test_after_compile_ahead_a_warm_up_compiles_only_the_localiser(tmp_path):
-    """AHEAD names the cascade's kernels with the types the estimator calls them with: once
-    compile_ahead has put them in an empty cache, warming up Hier_SA compiles the localiser's
-    kernels and nothing else (that the PSO variant calls them with the same types:
-    test_warming_up_compiles_every_kernel_real_frames_call)."""
-    from hhpe.pipeline.warmup import AHEAD
+def test_after_compile_ahead_a_warm_up_compiles_only_the_localisers_first_kernel(tmp_path):
+    """AHEAD and LOCALISER_AHEAD name the kernels with the types the estimator calls them with:
+    once compile_ahead(localiser=True) has put them in an empty cache, warming up Hier_SA compiles
+    the localiser's first kernel (``_blobs`` and its callee) and nothing else (that the PSO
+    variant calls them with the same types: test_warming_up_compiles_every_kernel_real_frames_call)."""
+    from hhpe.pipeline.warmup import AHEAD, LOCALISER_AHEAD
 
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
     p = subprocess.run([sys.executable, "-c", _AHEAD_PROBE], capture_output=True, text=True, timeout=1800, env=env)
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout.splitlines()[-1])
-    assert {f"{m}.{n}" for m, n, _ in AHEAD} <= set(r["ahead"])
-    assert set(r["ahead"]) <= {f"{m}.{n}" for m, n, _ in AHEAD} | {"hhpe.pipeline.attention._warp_plane",
-                                                                   "hhpe.pipeline.attention._pool2"}
-    assert r["hier_sa"] and all(k.startswith("hhpe.pipeline.segment._") for k in r["hier_sa"]), r["hier_sa"]
+    named = {f"{m}.{n}" for m, n, _ in LOCALISER_AHEAD + AHEAD}
+    callees = {"hhpe.pipeline.segment._filled_ratio", "hhpe.pipeline.segment._arm_end",
+               "hhpe.pipeline.attention._warp_plane", "hhpe.pipeline.attention._pool2"}
+    assert named <= set(r["ahead"]) <= named | callees
+    assert r["ahead"][:3] == ["hhpe.pipeline.segment._filled_ratio", "hhpe.pipeline.segment._arm_end",
+                              "hhpe.pipeline.segment._choose"]   # the localiser's second kernel first
+    assert sorted(r["hier_sa"]) == ["hhpe.pipeline.segment._blobs", "hhpe.pipeline.segment._solid_order"]
 
 
 def test_the_ahead_variants_are_the_cascades():

@@ -1,8 +1,8 @@
 """``python -m hhpe.pipeline.cli.warmup VARIANT MODELS HAND``: compile VARIANT's numba kernels
 into the cache and mark them (hhpe.pipeline.warmup), then exit: the stream's second process on
-a first run of a PSO variant. It compiles the cascade's kernels first (``compile_ahead``), which the
-stream, compiling the localiser's meanwhile, then loads. MODELS: a model folder, or empty for the
-shipped models."""
+a first run of a PSO variant. It compiles the localiser's second kernel and the cascade's first
+(``compile_ahead``), which the stream, compiling the localiser's first kernel meanwhile, then
+loads. MODELS: a model folder, or empty for the shipped models."""
 
 from __future__ import annotations
 
@@ -28,8 +28,8 @@ def warmup_main(argv: list[str] | None = None) -> int:
         except BlockingIOError:
             return 0    # another process compiles them; the stream watches for the marker
         if not compiled_marker().is_file():
-            try:   # the cascade's kernels first, from the end the stream comes to last
-                compile_ahead()
+            try:   # the localiser's second kernel and the cascade's first, from the end the stream comes to last
+                compile_ahead(localiser=True)
             except Exception as e:   # only a head start: the warm-up below compiles what is missing
                 print(f"hhpe.pipeline.cli.warmup: compile_ahead failed ({type(e).__name__}: {e})", file=sys.stderr)
             warm_up(create_estimator(variant, ModelSet(models or None), hand=hand))

@@ -74,9 +74,9 @@ def warm_up(estimator) -> None:
 # bundled clip's renderer once its first frames are out, the PSO's compiler otherwise) compiles
 # the cascade's kernels into numba's cache from the other end, the last one called first
 # (:func:`compile_ahead`); the stream, coming to them in call order, loads from the cache what that
-# process has done and compiles the rest itself (at most the one both are on). The PSO's compiler,
-# which starts beside the stream, first compiles the localiser's second kernel while the stream
-# compiles its first.
+# process has done and compiles the rest itself (both compile the kernel they meet on, with its
+# callees: hhpe-bench's kernel log, docs/benchmarks.md). The PSO's compiler, which starts beside
+# the stream, first compiles the localiser's second kernel while the stream compiles its first.
 
 #: The kernels a hierarchical variant's first frame (AHEAD_VARIANTS) calls after the localiser's,
 #: with the types its estimator calls them with, in the reverse of their call order (their
@@ -107,6 +107,9 @@ LOCALISER_AHEAD = (
      "float64[::1])"),
 )
 #: The variants whose first frame calls the AHEAD kernels (None: the stream's default, one of them).
+#: Named rather than found among the estimator's classes: the stream asks before it starts the
+#: clip's renderer, and importing the estimator (onnxruntime) would hold the renderer back; the
+#: test checks them against the HierSA subclasses.
 AHEAD_VARIANTS = ("hier_sa", "hybr_hier_sa")
 
 
